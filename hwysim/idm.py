@@ -1,0 +1,94 @@
+"""Longitudinal models: IDM for traffic, an IDM-based ACC for the ego. Scalar numba functions.
+
+Gaps are bumper to bumper [m]; `NO_LEADER_GAP` stands for "nobody ahead" (finite, so fastmath-safe).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from hwysim.jit import hot_kernel
+
+NO_LEADER_GAP = 1.0e6  # [m] gap used when there is no leader
+MIN_GAP_FOR_DIVISION = 0.01  # [m] gaps below this are treated as this (overlap -> maximal braking)
+STOPPED_DESIRED_SPEED = 0.01  # [m/s] a desired speed below this means "stand still"
+
+
+@hot_kernel
+def idm_acceleration(v, v_desired, gap, v_leader, accel_max, comfort_brake, time_gap, min_gap, max_brake):
+    """IDM acceleration [m/s2] of a follower at speed v [m/s] behind a leader at v_leader.
+
+    The free-road term a(1 - (v/v0)^4) is floored at -comfort_brake so a vehicle entering a lower speed
+    zone slows comfortably instead of by several g. A desired speed below STOPPED_DESIRED_SPEED holds the
+    vehicle still (a broken-down car). The result is clipped to [-max_brake, accel_max].
+    """
+    if v_desired < STOPPED_DESIRED_SPEED:
+        free = -comfort_brake if v > 0.0 else 0.0
+    else:
+        ratio = v / v_desired
+        ratio2 = ratio * ratio
+        free = accel_max * (1.0 - ratio2 * ratio2)
+        if free < -comfort_brake:
+            free = -comfort_brake
+    interaction = 0.0
+    if gap < NO_LEADER_GAP:
+        closing = v - v_leader
+        dynamic = v * time_gap + v * closing / (2.0 * np.sqrt(accel_max * comfort_brake))
+        if dynamic < 0.0:
+            dynamic = 0.0
+        desired_gap = min_gap + dynamic
+        g = gap if gap > MIN_GAP_FOR_DIVISION else MIN_GAP_FOR_DIVISION
+        q = desired_gap / g
+        interaction = -accel_max * q * q
+    a = free + interaction
+    if a < -max_brake:
+        a = -max_brake
+    if a > accel_max:
+        a = accel_max
+    return a
+
+
+@hot_kernel
+def acc_acceleration(v, v_set, gap, v_leader, max_accel, comfort_brake, max_brake, speed_gain, time_gap, min_gap):
+    """Ego ACC acceleration [m/s2]: the smaller of speed tracking and IDM-style gap keeping.
+
+    Speed tracking: speed_gain * (v_set - v), clipped to [-comfort_brake, max_accel].
+    Gap keeping: IDM without its free-road term, max_accel * (1 - (s*/s)^2), which is strongly negative when
+    the gap closes fast (hard braking "when it must", limited to -max_brake).
+    """
+    track = speed_gain * (v_set - v)
+    if track > max_accel:
+        track = max_accel
+    if track < -comfort_brake:
+        track = -comfort_brake
+    a = track
+    if gap < NO_LEADER_GAP:
+        closing = v - v_leader
+        dynamic = v * time_gap + v * closing / (2.0 * np.sqrt(max_accel * comfort_brake))
+        if dynamic < 0.0:
+            dynamic = 0.0
+        desired_gap = min_gap + dynamic
+        g = gap if gap > MIN_GAP_FOR_DIVISION else MIN_GAP_FOR_DIVISION
+        q = desired_gap / g
+        follow = max_accel * (1.0 - q * q)
+        if follow < a:
+            a = follow
+    if a < -max_brake:
+        a = -max_brake
+    if v <= 0.0 and a < 0.0:
+        a = 0.0
+    return a
+
+
+@hot_kernel
+def ballistic_update(v, a, dt):
+    """Advance speed and distance over dt with constant a, stopping at v = 0 (no reversing).
+
+    Returns (new speed [m/s], distance [m]).
+    """
+    v_new = v + a * dt
+    if v_new >= 0.0:
+        return v_new, 0.5 * (v + v_new) * dt
+    # stops within the step
+    if a < 0.0:
+        return 0.0, -0.5 * v * v / a
+    return 0.0, 0.0

@@ -1,0 +1,81 @@
+"""Per-vehicle quantities refreshed after every move: curvature, desired speed, lateral offset."""
+from __future__ import annotations
+
+import numpy as np
+
+from hwysim.jit import hot_kernel
+from hwysim.road import kappa_at, limit_ahead
+from hwysim.state import (
+    BEHAVIOUR_EGO, EF_CMD_SPEED, F_KAPPA, F_LC_DURATION, F_LC_ELAPSED, F_S, F_SPEED_FACTOR, F_V_DESIRED,
+    I_BEHAVIOUR, I_LANE, I_LANE_FROM,
+)
+
+
+@hot_kernel
+def smoothstep5(p):
+    """Quintic smoothstep 10p^3 - 15p^4 + 6p^5: zero lateral speed and acceleration at both ends.
+
+    Symmetric, smoothstep5(1 - p) = 1 - smoothstep5(p), so a lane change can be reversed mid-way.
+    """
+    if p <= 0.0:
+        return 0.0
+    if p >= 1.0:
+        return 1.0
+    return p * p * p * (10.0 + p * (-15.0 + 6.0 * p))
+
+
+@hot_kernel
+def smoothstep5_rate(p):
+    """d smoothstep5 / dp = 30 p^2 (1 - p)^2."""
+    if p <= 0.0 or p >= 1.0:
+        return 0.0
+    q = p * (1.0 - p)
+    return 30.0 * q * q
+
+
+@hot_kernel
+def limit_with_lookahead(zones, cells, ref_length, lookahead_brake, s):
+    """Local speed limit [m/s], lowered ahead of a lower-limit zone so it is met at the zone start.
+
+    v_allowed = min(limit here, sqrt(limit_next^2 + 2 b d)) with b = lookahead_brake [m/s2] and d the
+    reference distance to the next zone start.
+    """
+    limit_here, distance, limit_next = limit_ahead(zones, cells, ref_length, s)
+    if limit_next < limit_here:
+        allowed = np.sqrt(limit_next * limit_next + 2.0 * lookahead_brake * distance)
+        if allowed < limit_here:
+            return allowed
+    return limit_here
+
+
+@hot_kernel
+def refresh_vehicle(vf, vi, ef, segs, zones, cells, ref_length, lookahead_brake, i):
+    """Curvature at slot i and its desired speed (the ego's is its ACC set speed, ef[EF_CMD_SPEED])."""
+    s = vf[F_S, i]
+    vf[F_KAPPA, i] = kappa_at(segs, cells, ref_length, s)
+    if vi[I_BEHAVIOUR, i] == BEHAVIOUR_EGO:
+        vf[F_V_DESIRED, i] = ef[EF_CMD_SPEED] if ef[EF_CMD_SPEED] > 0.0 else 0.0
+    else:
+        vf[F_V_DESIRED, i] = vf[F_SPEED_FACTOR, i] * limit_with_lookahead(zones, cells, ref_length,
+                                                                        lookahead_brake, s)
+
+
+@hot_kernel
+def lateral_offset(vf, vi, lane_offset, i):
+    """Lateral offset [m] of slot i from its lane-change state (the lane centre when not changing)."""
+    target = lane_offset[vi[I_LANE, i]]
+    duration = vf[F_LC_DURATION, i]
+    if duration <= 0.0:
+        return target
+    origin = lane_offset[vi[I_LANE_FROM, i]]
+    return origin + (target - origin) * smoothstep5(vf[F_LC_ELAPSED, i] / duration)
+
+
+@hot_kernel
+def lateral_speed(vf, vi, lane_offset, i):
+    """d(d)/dt [m/s] of slot i (0 when not changing lanes)."""
+    duration = vf[F_LC_DURATION, i]
+    if duration <= 0.0:
+        return 0.0
+    delta = lane_offset[vi[I_LANE, i]] - lane_offset[vi[I_LANE_FROM, i]]
+    return delta * smoothstep5_rate(vf[F_LC_ELAPSED, i] / duration) / duration

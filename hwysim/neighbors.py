@@ -1,0 +1,96 @@
+"""Leader/follower search over the per-environment order of vehicles by arc length.
+
+Each environment keeps `order` (slots sorted by s) and its inverse `rank`. The order changes little from
+one step to the next, so an insertion sort restores it in O(N). A leader in lane k is found by walking
+forward through the order from the vehicle until a vehicle occupying lane k turns up (usually within a
+few places), never by comparing all pairs. A vehicle changing lanes occupies both its lanes.
+
+Kernels take one environment's packed rows: vf = vehicle_f[e] (NF, N), vi = vehicle_i[e] (NI, N).
+"""
+from __future__ import annotations
+
+
+from hwysim.jit import hot_kernel
+from hwysim.idm import NO_LEADER_GAP
+from hwysim.state import F_KAPPA, F_LC_DURATION, F_LENGTH, F_S, F_V, I_LANE, I_LANE_FROM, I_ORDER, I_RANK
+
+
+@hot_kernel
+def occupies(vf, vi, j, k):
+    """True if vehicle slot j is (partly) in lane k."""
+    if vi[I_LANE, j] == k:
+        return True
+    return vf[F_LC_DURATION, j] > 0.0 and vi[I_LANE_FROM, j] == k
+
+
+@hot_kernel
+def resort(vf, vi, count):
+    """Restore order[:count] by increasing s (insertion sort, ties by slot) and refresh rank."""
+    order = vi[I_ORDER]
+    s = vf[F_S]
+    for r in range(1, count):
+        slot = order[r]
+        key = s[slot]
+        q = r - 1
+        while q >= 0 and (s[order[q]] > key or (s[order[q]] == key and order[q] > slot)):
+            order[q + 1] = order[q]
+            q -= 1
+        order[q + 1] = slot
+    rank = vi[I_RANK]
+    for r in range(count):
+        rank[order[r]] = r
+
+
+@hot_kernel
+def find_leader(vf, vi, lane_offset, ref_length, count, i, k):
+    """Nearest vehicle ahead of slot i occupying lane k.
+
+    Returns (slot or -1, bumper-to-bumper gap [m] along lane k, leader speed [m/s]). The reference-line
+    distance is scaled to lane k with the curvature at the follower (exact on a constant-curvature piece).
+    """
+    order = vi[I_ORDER]
+    r = vi[I_RANK, i]
+    s_i = vf[F_S, i]
+    for step in range(1, count):
+        rr = r + step
+        if rr >= count:
+            rr -= count
+        j = order[rr]
+        if occupies(vf, vi, j, k):
+            ds = vf[F_S, j] - s_i
+            if ds < 0.0 or (ds == 0.0 and rr < r):
+                ds += ref_length
+            scale = 1.0 - vf[F_KAPPA, i] * lane_offset[k]
+            return j, ds * scale - 0.5 * (vf[F_LENGTH, i] + vf[F_LENGTH, j]), vf[F_V, j]
+    return -1, NO_LEADER_GAP, 0.0
+
+
+@hot_kernel
+def find_follower(vf, vi, lane_offset, ref_length, count, i, k):
+    """Nearest vehicle behind slot i occupying lane k: (slot or -1, gap [m], follower speed [m/s])."""
+    order = vi[I_ORDER]
+    r = vi[I_RANK, i]
+    s_i = vf[F_S, i]
+    for step in range(1, count):
+        rr = r - step
+        if rr < 0:
+            rr += count
+        j = order[rr]
+        if occupies(vf, vi, j, k):
+            ds = s_i - vf[F_S, j]
+            if ds < 0.0 or (ds == 0.0 and rr > r):
+                ds += ref_length
+            scale = 1.0 - vf[F_KAPPA, i] * lane_offset[k]
+            return j, ds * scale - 0.5 * (vf[F_LENGTH, i] + vf[F_LENGTH, j]), vf[F_V, j]
+    return -1, NO_LEADER_GAP, 0.0
+
+
+@hot_kernel
+def leader_in_occupied_lanes(vf, vi, lane_offset, ref_length, count, i):
+    """The closest leader over the lane(s) slot i occupies: (slot or -1, gap [m], leader speed [m/s])."""
+    j, gap, v_lead = find_leader(vf, vi, lane_offset, ref_length, count, i, vi[I_LANE, i])
+    if vf[F_LC_DURATION, i] > 0.0 and vi[I_LANE_FROM, i] != vi[I_LANE, i]:
+        j2, gap2, v2 = find_leader(vf, vi, lane_offset, ref_length, count, i, vi[I_LANE_FROM, i])
+        if gap2 < gap:
+            return j2, gap2, v2
+    return j, gap, v_lead

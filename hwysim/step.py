@@ -1,0 +1,130 @@
+"""One 20 ms step of every environment: Travel Assist, MOBIL decisions, IDM/ACC, motion, collisions.
+
+Order inside an environment (all sequential, so the result never depends on threads):
+  1. ego set speed -> desired speed; Travel Assist state machine (may start or reverse the ego's motion)
+  2. traffic lane-change decisions (staggered: slot i decides when (step + i) % decision_steps == 0),
+     applied at once so a later decider sees an earlier one in its target lane
+  3. accelerations of all vehicles from the state at the start of the step (leaders in occupied lanes)
+  4. ballistic motion along the lane (ds_ref = ds_lane / (1 - kappa d)), lateral motion, refresh
+  5. restore the s-order; collisions; lap and step budget
+Environments are independent; hwysim.threads runs contiguous ranges of them on parallel threads.
+Per-environment kernels take the packed rows vf = vehicle_f[e] (NF, N), vi = vehicle_i[e] (NI, N),
+ef = env_f[e] (NEF,), ei = env_i[e] (NEI,), and the road tables of hwysim.road as plain arrays.
+"""
+from __future__ import annotations
+
+from numba import njit
+
+from hwysim.jit import hot_kernel
+from hwysim.collisions import detect_collisions
+from hwysim.idm import acc_acceleration, ballistic_update
+from hwysim.kinematics import lateral_offset, refresh_vehicle
+from hwysim.mobil import decide_lane_change, vehicle_idm
+from hwysim.neighbors import leader_in_occupied_lanes, resort
+from hwysim.state import (
+    BEHAVIOUR_EGO, DONE_COLLISION, DONE_LAP, DONE_TIMEOUT, EGO, EI_COLLISION_KIND, EI_COLLISION_WITH, EI_COUNT,
+    EI_DONE, EI_DONE_REASON, EI_EVENTS, EI_STEP, EI_TRAFFIC_COLLISIONS, EV_COLLISION, EV_LAP, EV_TIMEOUT,
+    F_ACCEL, F_D, F_KAPPA, F_LC_COOLDOWN, F_LC_DURATION, F_LC_ELAPSED, F_S, F_TRAVELLED, F_V, F_V_DESIRED,
+    I_BEHAVIOUR, I_LANE, I_LANE_FROM,
+)
+from hwysim.travel_assist import travel_assist_step
+
+
+@hot_kernel
+def vehicle_acceleration(vf, vi, lane_offset, ref_length, params, count, i):
+    """Acceleration [m/s2] of slot i: ACC for the ego, IDM for traffic, behind the closest occupied-lane leader."""
+    leader, gap, v_leader = leader_in_occupied_lanes(vf, vi, lane_offset, ref_length, count, i)
+    if vi[I_BEHAVIOUR, i] == BEHAVIOUR_EGO:
+        return acc_acceleration(
+            vf[F_V, i], vf[F_V_DESIRED, i], gap, v_leader, params.acc_max_accel, params.acc_comfort_brake,
+            params.acc_max_brake, params.acc_speed_gain, params.acc_time_gap, params.acc_min_gap,
+        )
+    return vehicle_idm(vf, vi, params, i, gap, v_leader)
+
+
+@hot_kernel
+def move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params, i):
+    """Apply vf[F_ACCEL, i] for one step: speed, arc length (wrapped), distance, lateral motion, refresh."""
+    v_new, distance = ballistic_update(vf[F_V, i], vf[F_ACCEL, i], params.dt)
+    ds_ref = distance / (1.0 - vf[F_KAPPA, i] * vf[F_D, i])
+    s = vf[F_S, i] + ds_ref
+    if s >= ref_length:
+        s -= ref_length
+    vf[F_S, i] = s
+    vf[F_V, i] = v_new
+    vf[F_TRAVELLED, i] += ds_ref
+    if vf[F_LC_COOLDOWN, i] > 0.0:
+        vf[F_LC_COOLDOWN, i] -= params.dt
+    if vf[F_LC_DURATION, i] > 0.0:
+        vf[F_LC_ELAPSED, i] += params.dt
+        if vf[F_LC_ELAPSED, i] >= vf[F_LC_DURATION, i] - 1e-9:
+            vi[I_LANE_FROM, i] = vi[I_LANE, i]
+            vf[F_LC_ELAPSED, i] = 0.0
+            vf[F_LC_DURATION, i] = 0.0
+    vf[F_D, i] = lateral_offset(vf, vi, lane_offset, i)
+    refresh_vehicle(vf, vi, ef, segs, zones, cells, ref_length, params.zone_lookahead_brake, i)
+
+
+@hot_kernel
+def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, params, decision_steps):
+    """Advance one environment by one step (no-op when its episode is done); ORs its EV_* bits into ei."""
+    if ei[EI_DONE] != 0:
+        return
+    count = ei[EI_COUNT]
+    step = ei[EI_STEP]
+    refresh_vehicle(vf, vi, ef, segs, zones, cells, ref_length, params.zone_lookahead_brake, EGO)
+    events = travel_assist_step(vf, vi, ef, ei, lane_offset, ref_length, params, count)
+
+    for i in range(1, count):
+        if (step + i) % decision_steps != 0:
+            continue
+        if vf[F_LC_DURATION, i] > 0.0 or vf[F_LC_COOLDOWN, i] > 0.0:
+            continue
+        target, duration = decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, step)
+        if target >= 0:
+            vi[I_LANE_FROM, i] = vi[I_LANE, i]
+            vi[I_LANE, i] = target
+            vf[F_LC_ELAPSED, i] = 0.0
+            vf[F_LC_DURATION, i] = duration
+            vf[F_LC_COOLDOWN, i] = params.lane_change_cooldown
+
+    for i in range(count):
+        vf[F_ACCEL, i] = vehicle_acceleration(vf, vi, lane_offset, ref_length, params, count, i)
+    for i in range(count):
+        move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params, i)
+    resort(vf, vi, count)
+
+    other, kind, new_traffic = detect_collisions(vf, vi, ref_length, count)
+    ei[EI_TRAFFIC_COLLISIONS] += new_traffic
+    step += 1
+    ei[EI_STEP] = step
+    if other >= 0:
+        events |= EV_COLLISION
+        ei[EI_COLLISION_WITH] = other
+        ei[EI_COLLISION_KIND] = kind
+        ei[EI_DONE] = 1
+        ei[EI_DONE_REASON] = DONE_COLLISION
+    elif vf[F_TRAVELLED, EGO] >= ref_length:
+        events |= EV_LAP
+        ei[EI_DONE] = 1
+        ei[EI_DONE_REASON] = DONE_LAP
+    elif step >= params.max_steps:
+        events |= EV_TIMEOUT
+        ei[EI_DONE] = 1
+        ei[EI_DONE_REASON] = DONE_TIMEOUT
+    ei[EI_EVENTS] |= events
+
+
+@njit(cache=True, nogil=True)
+def step_range(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length, params,
+               decision_steps, n_substeps, start, stop):
+    """Advance environments start..stop-1 by n_substeps steps.
+
+    The ego command is held over the substeps and `events` holds the OR of their bits; use n_substeps = 1
+    whenever each step is observed (collection, evaluation, recording).
+    """
+    for e in range(start, stop):
+        env_i[e, EI_EVENTS] = 0
+        for _ in range(n_substeps):
+            step_env(vehicle_f[e], vehicle_i[e], env_f[e], env_i[e], keys[e], segs, zones, cells, lane_offset,
+                     ref_length, params, decision_steps)

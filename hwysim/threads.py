@@ -1,0 +1,38 @@
+"""Run a nogil numba kernel over contiguous ranges of environments on a few threads.
+
+numba's `parallel=True` would more than double the cold compile time of the step kernel (measured: 24 s
+for the parfor version vs 2 s for a serial range kernel), so the batch is split here instead. Environments
+are independent, so results do not depend on the thread count. The count is numba's
+(`NUMBA_NUM_THREADS`, default: all cores).
+"""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import numba
+
+_pool: ThreadPoolExecutor | None = None
+
+
+def thread_count() -> int:
+    return max(1, int(numba.config.NUMBA_NUM_THREADS))
+
+
+def _executor() -> ThreadPoolExecutor:
+    global _pool
+    if _pool is None:
+        _pool = ThreadPoolExecutor(max_workers=thread_count(), thread_name_prefix="hwysim")
+    return _pool
+
+
+def run_ranges(kernel, n_items: int, *args) -> None:
+    """Call kernel(*args, start, stop) over [0, n_items) split into one contiguous range per thread."""
+    n_threads = min(thread_count(), n_items)
+    if n_threads <= 1:
+        kernel(*args, 0, n_items)
+        return
+    bounds = [n_items * t // n_threads for t in range(n_threads + 1)]
+    futures = [_executor().submit(kernel, *args, bounds[t], bounds[t + 1]) for t in range(1, n_threads)]
+    kernel(*args, bounds[0], bounds[1])  # the calling thread takes the first range
+    for future in futures:
+        future.result()
