@@ -1,0 +1,133 @@
+"""Training loss of the planner (paper eq. CE_LC, MSE_V, L_BZ, MSE_CN, total loss).
+
+    total = CE(lane change) + MSE(speed) [+ L_BZ + masked MSE(car network), aux variants only]
+
+Targets (dict of tensors, B samples):
+    lane_change       (B, 5) int64   class per future step: 0 keep, 1 left, 2 right, 3 transition
+    speed             (B, 5) float   future speeds, same normalisation as the model's speed output
+    future_points     (B, 5, 2) float ego positions at +0.5 ... +2.5 s in the ego frame at t
+    car_network       (B, 21, 21) float  pairwise distances (ego + 20 vehicles)
+    car_network_mask  (B, 21, 21) bool   True where both vehicles exist
+The last three are only read for aux variants (`uses_aux`).
+
+Bezier term. The quartic curve B(t) has C0 = (0, 0) (the ego now, t = 0) and the predicted C1..C4. The 5 future
+points at +0.5, +1.0, ..., +2.5 s are compared with B(t_i) at t_i = i / 5, i = 1..5 (uniform in time, the last
+point at t = 1). Each point is weighted by w_i = exp(1 / (K - i)) - 1 with i = 0..4 indexing the points and
+K = 5 (the number of points): w = (e^0.2 - 1, e^0.25 - 1, e^(1/3) - 1, e^0.5 - 1, e - 1)
+  ~= (0.221, 0.284, 0.396, 0.649, 1.718), finite and increasing, so farther points weigh more. The weights are
+not normalised. L_BZ = mean over samples, points and both coordinates of w_i * (B(t_i) - p_i)^2.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+from planner.model import uses_aux
+
+__all__ = [
+    "uses_aux", "bezier_times", "bezier_weights", "bezier_points", "lane_change_loss", "speed_loss",
+    "bezier_loss", "car_network_loss", "car_network_mask", "inverse_frequency_weights", "planner_loss",
+]
+
+BEZIER_K = 5  # K in w_i = exp(1 / (K - i)) - 1, i = 0..n-1: K = n = 5 points (bezier_weights' default)
+
+
+def bezier_times(n: int = 5) -> torch.Tensor:
+    """Curve parameters of the n future points: t_i = i / n for i = 1..n, shape (n,)."""
+    return torch.arange(1, n + 1, dtype=torch.float32) / n
+
+
+def bezier_weights(n: int = 5, K: float | None = None) -> torch.Tensor:
+    """Per-point weights w_i = exp(1 / (K - i)) - 1, i = 0..n-1, shape (n,); K defaults to n.
+
+    K must exceed n - 1 so that every weight is finite and positive; they then increase with i.
+    """
+    K = float(n if K is None else K)
+    if K <= n - 1:
+        raise ValueError(f"bezier_weights needs K > n - 1 = {n - 1} for finite weights, got K={K}")
+    i = torch.arange(n, dtype=torch.float64)
+    return (torch.exp(1.0 / (K - i)) - 1.0).float()
+
+
+def bezier_points(control: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """Evaluate the Bezier curve with C0 = origin and control = C1..Cd at parameters t (Bernstein form).
+
+    control: (B, d, 2) control points C1..Cd (d = 4: quartic); t: (n,) in [0, 1]. Returns (B, n, 2).
+    B(t) = sum_k comb(d, k) (1 - t)^(d - k) t^k C_k, k = 0..d.
+    """
+    B, d, _ = control.shape
+    t = t.to(dtype=control.dtype, device=control.device)
+    points = torch.cat([control.new_zeros(B, 1, 2), control], dim=1)  # (B, d+1, 2): C0..Cd
+    k = torch.arange(d + 1, dtype=control.dtype, device=control.device)  # (d+1,)
+    binom = torch.tensor([math.comb(d, j) for j in range(d + 1)], dtype=control.dtype, device=control.device)
+    basis = binom * t[:, None] ** k * (1 - t[:, None]) ** (d - k)  # (n, d+1) Bernstein polynomials
+    return torch.einsum("nk,bkc->bnc", basis, points)  # (B, n, 2)
+
+
+def lane_change_loss(logits: torch.Tensor, labels: torch.Tensor, class_weights: torch.Tensor | None = None) -> torch.Tensor:
+    """Cross-entropy over all future steps: logits (B, S, C), labels (B, S) int64 -> scalar.
+
+    Mean over B*S terms; with class_weights (C,), the weighted mean sum(w_y * ce) / sum(w_y) (PyTorch's).
+    """
+    C = logits.shape[-1]
+    weight = None if class_weights is None else class_weights.to(logits)
+    return F.cross_entropy(logits.reshape(-1, C), labels.reshape(-1).long(), weight=weight)
+
+
+def speed_loss(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """MSE over samples and future steps: (B, S), (B, S) -> scalar."""
+    return F.mse_loss(predicted, target.to(predicted))
+
+
+def bezier_loss(control: torch.Tensor, future_points: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
+    """L_BZ: control (B, 4, 2), future_points (B, n, 2) -> scalar (see module docstring)."""
+    n = future_points.shape[1]
+    weights = bezier_weights(n) if weights is None else weights  # K = n = 5
+    curve = bezier_points(control, bezier_times(n))  # (B, n, 2)
+    squared = (curve - future_points.to(curve)) ** 2  # (B, n, 2)
+    return (squared * weights.to(curve)[None, :, None]).mean()
+
+
+def car_network_loss(predicted: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Masked MSE: mean of (pred - target)^2 over entries with mask True; 0 when none is True.
+
+    predicted, target, mask: (B, 21, 21). Masked-out target entries are never read (they may be NaN).
+    """
+    mask = mask.bool()
+    diff = torch.where(mask, predicted - target.to(predicted), torch.zeros_like(predicted))  # (B, 21, 21)
+    return (diff ** 2).sum() / mask.sum().clamp(min=1)
+
+
+def car_network_mask(node_valid: torch.Tensor) -> torch.Tensor:
+    """(B, 21) bool node validity (ego and vehicles, in the target's order) -> (B, 21, 21) pair mask."""
+    node_valid = node_valid.bool()
+    return node_valid[:, :, None] & node_valid[:, None, :]
+
+
+def inverse_frequency_weights(counts) -> torch.Tensor:
+    """Class weights n_total / (C * n_c) from per-class sample counts (C,); empty classes get weight 0."""
+    counts = torch.as_tensor(counts, dtype=torch.float64)
+    C = counts.numel()
+    weights = torch.where(counts > 0, counts.sum() / (C * counts.clamp(min=1)), torch.zeros_like(counts))
+    return weights.float()
+
+
+def planner_loss(outputs: dict, targets: dict, variant: str, class_weights: torch.Tensor | None = None) -> dict:
+    """Loss pieces and their plain sum (the paper's total, all coefficients 1).
+
+    Returns {"lane_change", "speed", "total"} and, for aux variants only, also {"bezier", "car_network"};
+    for non-aux variants the aux outputs are not used at all (no gradient reaches the aux heads).
+    """
+    pieces = {
+        "lane_change": lane_change_loss(outputs["lane_change"], targets["lane_change"], class_weights),
+        "speed": speed_loss(outputs["speed"], targets["speed"]),
+    }
+    if uses_aux(variant):
+        pieces["bezier"] = bezier_loss(outputs["bezier"], targets["future_points"])
+        pieces["car_network"] = car_network_loss(outputs["car_network"], targets["car_network"],
+                                                 targets["car_network_mask"])
+    pieces["total"] = sum(pieces.values())
+    return pieces

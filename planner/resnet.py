@@ -1,0 +1,114 @@
+"""Image encoders for the lane-ID image stack (torchvision is not used; written here).
+
+Both encoders map a (B, C, H, W) image stack to one feature vector per sample, (B, out_dim):
+
+- `ResNet18`: He et al. 2016, the paper's choice. Same layout as torchvision's resnet18
+  (7x7/2 stem conv, 3x3/2 max-pool, four stages of two BasicBlocks with 64/128/256/512 channels,
+  global average pool) but with a configurable number of input channels (6 here: one channel per
+  history frame) and no classification layer. out_dim = 512. 11.19 M parameters with 6 channels.
+- `SmallCNN`: the CPU preset. A stack of 3x3 stride-2 conv + BatchNorm + ReLU layers followed by a
+  global average pool. out_dim = channels[-1]. With channels (16, 32, 64, 64) it has 61 k parameters.
+
+Any input size works (global average pooling); the real input is 100 x 50 (rows x columns).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+IMAGE_ENCODERS = ("resnet18", "small_cnn")
+
+
+def conv3x3(in_channels: int, out_channels: int, stride: int = 1) -> nn.Conv2d:
+    return nn.Conv2d(in_channels, out_channels, kernel_size=3, stride=stride, padding=1, bias=False)
+
+
+class BasicBlock(nn.Module):
+    """Two 3x3 convs with a residual connection (1x1 projection when the shape changes)."""
+
+    def __init__(self, in_channels: int, out_channels: int, stride: int = 1):
+        super().__init__()
+        self.conv1 = conv3x3(in_channels, out_channels, stride)
+        self.bn1 = nn.BatchNorm2d(out_channels)
+        self.conv2 = conv3x3(out_channels, out_channels)
+        self.bn2 = nn.BatchNorm2d(out_channels)
+        self.relu = nn.ReLU(inplace=True)
+        self.downsample: nn.Module | None = None
+        if stride != 1 or in_channels != out_channels:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(in_channels, out_channels, kernel_size=1, stride=stride, bias=False),
+                nn.BatchNorm2d(out_channels),
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C_in, H, W)
+        identity = x if self.downsample is None else self.downsample(x)  # (B, C_out, H', W')
+        out = self.relu(self.bn1(self.conv1(x)))  # (B, C_out, H', W')
+        out = self.bn2(self.conv2(out))  # (B, C_out, H', W')
+        return self.relu(out + identity)  # (B, C_out, H', W')
+
+
+class ResNet18(nn.Module):
+    """ResNet-18 feature extractor: (B, in_channels, H, W) -> (B, 512)."""
+
+    stage_channels = (64, 128, 256, 512)
+    blocks_per_stage = (2, 2, 2, 2)
+
+    def __init__(self, in_channels: int = 6):
+        super().__init__()
+        self.stem = nn.Sequential(
+            nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False),
+            nn.BatchNorm2d(64),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(kernel_size=3, stride=2, padding=1),
+        )
+        stages = []
+        channels = 64
+        for stage_index, (out_channels, n_blocks) in enumerate(zip(self.stage_channels, self.blocks_per_stage)):
+            stride = 1 if stage_index == 0 else 2
+            blocks = [BasicBlock(channels, out_channels, stride)]
+            blocks += [BasicBlock(out_channels, out_channels) for _ in range(n_blocks - 1)]
+            stages.append(nn.Sequential(*blocks))
+            channels = out_channels
+        self.stages = nn.Sequential(*stages)
+        self.pool = nn.AdaptiveAvgPool2d(1)
+        self.out_dim = channels
+        for module in self.modules():  # torchvision's initialisation
+            if isinstance(module, nn.Conv2d):
+                nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(module, nn.BatchNorm2d):
+                nn.init.ones_(module.weight)
+                nn.init.zeros_(module.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, H, W), e.g. (B, 6, 100, 50)
+        x = self.stem(x)  # (B, 64, H/4, W/4), e.g. (B, 64, 25, 13)
+        x = self.stages(x)  # (B, 512, H/32, W/32), e.g. (B, 512, 4, 2)
+        return self.pool(x).flatten(1)  # (B, 512)
+
+
+class SmallCNN(nn.Module):
+    """CPU-friendly encoder: len(channels) x [conv3x3 stride 2, BN, ReLU], global average pool."""
+
+    def __init__(self, in_channels: int = 6, channels: tuple[int, ...] = (16, 32, 64, 64)):
+        super().__init__()
+        layers = []
+        previous = in_channels
+        for out_channels in channels:
+            layers += [conv3x3(previous, out_channels, stride=2), nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True)]
+            previous = out_channels
+        self.layers = nn.Sequential(*layers)
+        self.pool = nn.AdaptiveAvgPool2d(1)
+        self.out_dim = previous
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, H, W)
+        x = self.layers(x)  # (B, channels[-1], H / 2^n, W / 2^n)
+        return self.pool(x).flatten(1)  # (B, channels[-1])
+
+
+def make_image_encoder(name: str, in_channels: int = 6, cnn_channels: tuple[int, ...] = (16, 32, 64, 64)) -> nn.Module:
+    """Build an encoder by name; the result has an `out_dim` attribute."""
+    if name == "resnet18":
+        return ResNet18(in_channels)
+    if name == "small_cnn":
+        return SmallCNN(in_channels, tuple(cnn_channels))
+    raise ValueError(f"unknown image encoder {name!r}; allowed: {', '.join(IMAGE_ENCODERS)}")
