@@ -1,0 +1,134 @@
+"""`hwysim bench`: the simulator's speed, compile times and traffic health, as one JSON object.
+
+Figures (medians over repeats after warm-up; this machine is shared and noisy):
+  sim_vehicle_updates_per_s   vehicles advanced per second, 256 envs x ~100 vehicles, 3 lanes, lane changes on,
+                              20 ms steps, one `BatchSim.step` call per step (Python dispatch included)
+  sim_env_steps_per_s         environment-steps per second in the same run
+  compile_cold_s              fresh process, empty numba cache: import + first reset/step/poses
+  compile_cached_s            fresh process, warm numba cache: the same
+  traffic_collisions_per_1e6_vehicle_steps   traffic-with-traffic collisions at 35 veh/km, cut-ins on
+"""
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from hwysim.params import SimParams
+from hwysim.sim import BatchSim
+from hwysim.threads import thread_count
+from hwysim.track import load_track
+
+BENCH_ENVS = 256
+BENCH_VEHICLES = 100  # per environment, ego included
+
+
+def _density_for(track, vehicles: int) -> float:
+    """Density [veh/km] that puts `vehicles` (ego included) on the track."""
+    return (vehicles - 1) / (track.ref_length_m / 1000.0)
+
+
+def _vehicle_steps(sim: BatchSim, steps_before: np.ndarray) -> int:
+    return int(((sim.episodes.step - steps_before) * sim.episodes.count).sum())
+
+
+def measure_step_rate(track_name: str = "train", n_envs: int = BENCH_ENVS, vehicles: int = BENCH_VEHICLES,
+                      steps: int = 200, repeats: int = 5, seed: int = 0) -> dict:
+    """Median vehicle-updates/s and env-steps/s over `repeats` runs of `steps` steps (after one warm-up run)."""
+    track = load_track(track_name)
+    density = _density_for(track, vehicles)
+    sim = BatchSim(track, n_envs, max_density_per_km=max(density, 35.0))
+    sim.reset(np.arange(n_envs), np.full(n_envs, density), seed=seed)
+    updates, env_steps = [], []
+    for rep in range(repeats + 1):
+        before = sim.episodes.step.copy()
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            sim.step()
+        elapsed = time.perf_counter() - t0
+        if rep == 0:
+            continue  # warm-up
+        updates.append(_vehicle_steps(sim, before) / elapsed)
+        env_steps.append(float((sim.episodes.step - before).sum()) / elapsed)
+    return {
+        "sim_vehicle_updates_per_s": statistics.median(updates),
+        "sim_env_steps_per_s": statistics.median(env_steps),
+        "vehicles_per_env": float(sim.episodes.count.mean()),
+    }
+
+
+def measure_traffic_collisions(track_name: str = "train", n_envs: int = 32, steps: int = 3000,
+                               density: float = 35.0, seed: int = 1) -> dict:
+    """Traffic-with-traffic collisions per 1e6 vehicle-steps at `density` with the default cut-in share."""
+    track = load_track(track_name)
+    params = SimParams()
+    sim = BatchSim(track, n_envs, max_density_per_km=density, params=params)
+    sim.reset(np.arange(n_envs), np.full(n_envs, density), seed=seed)
+    vehicle_steps = 0
+    collisions = 0
+    for _ in range(steps):
+        before = sim.episodes.step.copy()
+        sim.step()
+        vehicle_steps += _vehicle_steps(sim, before)
+        finished = np.flatnonzero(sim.episodes.done)
+        if finished.size:  # keep every environment running: fresh episodes where the ego's ended
+            collisions += int(sim.episodes.traffic_collisions[finished].sum())
+            sim.reset(sim.episodes.episode[finished] + n_envs, density, seed=seed, env_ids=finished)
+    collisions += int(sim.episodes.traffic_collisions.sum())
+    return {
+        "traffic_collisions_per_1e6_vehicle_steps": collisions / vehicle_steps * 1e6,
+        "traffic_collision_vehicle_steps": vehicle_steps,
+        "cut_in_share": params.cut_in_share,
+    }
+
+
+_COMPILE_PROBE = """
+import time
+t0 = time.perf_counter()
+import numpy as np
+from hwysim.sim import BatchSim
+from hwysim.track import load_track
+sim = BatchSim(load_track("train"), 2)
+sim.reset(np.arange(2), np.full(2, 20.0), seed=0)
+sim.step()
+sim.world_poses()
+print(time.perf_counter() - t0)
+"""
+
+
+def _probe_seconds(cache_dir: str) -> float:
+    env = {**os.environ, "NUMBA_CACHE_DIR": cache_dir}
+    out = subprocess.run([sys.executable, "-c", _COMPILE_PROBE], env=env, check=True, capture_output=True,
+                         text=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def measure_compile_times() -> dict:
+    """Cold (empty numba cache) and cached start of every simulator kernel, in fresh processes."""
+    with tempfile.TemporaryDirectory(prefix="hwysim-numba-cache-") as cache_dir:
+        cold = _probe_seconds(cache_dir)
+        cached = statistics.median(_probe_seconds(cache_dir) for _ in range(3))
+    return {"compile_cold_s": cold, "compile_cached_s": cached}
+
+
+def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
+    results = {"quick": quick, "threads": thread_count(), "track": track_name,
+               "envs": BENCH_ENVS}
+    results.update(measure_compile_times())
+    if quick:
+        results.update(measure_step_rate(track_name, steps=50, repeats=3))
+        results.update(measure_traffic_collisions(track_name, n_envs=16, steps=1000))
+    else:
+        results.update(measure_step_rate(track_name, steps=250, repeats=7))
+        results.update(measure_traffic_collisions(track_name, n_envs=64, steps=5000))
+    return results
+
+
+def format_results(results: dict) -> str:
+    return json.dumps(results, sort_keys=True)

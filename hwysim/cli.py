@@ -1,0 +1,47 @@
+"""The `hwysim` command line. Each subcommand lives in hwysim/commands/; heavy imports happen inside them."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from hwysim.errors import ConfigError
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse that reports a bad argument in one line (no usage dump) and exits 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from hwysim.commands import bench, simulate, track
+
+    parser = OneLineParser(prog="hwysim", description="Fast vectorised highway traffic simulator and learned "
+                                                      "tactical planner (the SwapTransformer pipeline).")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
+    for module in (simulate, bench, track):
+        module.register(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    from hwysim.track import TrackError
+
+    try:
+        return int(args.run(args) or 0)
+    except (ConfigError, TrackError) as error:
+        print(f"hwysim {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"hwysim {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
