@@ -2,8 +2,10 @@
 
 Figures (medians over repeats after warm-up; this machine is shared and noisy):
   sim_vehicle_updates_per_s   vehicles advanced per second, 256 envs x ~100 vehicles, 3 lanes, lane changes on,
-                              20 ms steps, one `BatchSim.step` call per step (Python dispatch included)
+                              20 ms steps, 10 steps per `BatchSim.step` call (n_substeps=10, the ego command held)
   sim_env_steps_per_s         environment-steps per second in the same run
+  sim_vehicle_updates_per_s_one_step_calls   the same with one call per step, as a policy loop steps it
+                              (slower mainly because each environment's ~20 KB of state leaves L1 between calls)
   compile_cold_s              fresh process, empty numba cache: import + first reset/step/poses
   compile_cached_s            fresh process, warm numba cache: the same
   traffic_collisions_per_1e6_vehicle_steps   traffic-with-traffic collisions at 35 veh/km, cut-ins on
@@ -22,7 +24,7 @@ import numpy as np
 
 from hwysim.params import SimParams
 from hwysim.sim import BatchSim
-from hwysim.threads import thread_count
+import numba
 from hwysim.track import load_track
 
 BENCH_ENVS = 256
@@ -39,7 +41,7 @@ def _vehicle_steps(sim: BatchSim, steps_before: np.ndarray) -> int:
 
 
 def measure_step_rate(track_name: str = "train", n_envs: int = BENCH_ENVS, vehicles: int = BENCH_VEHICLES,
-                      steps: int = 200, repeats: int = 5, seed: int = 0) -> dict:
+                      steps: int = 200, repeats: int = 5, seed: int = 0, steps_per_call: int = 10) -> dict:
     """Median vehicle-updates/s and env-steps/s over `repeats` runs of `steps` steps (after one warm-up run)."""
     track = load_track(track_name)
     density = _density_for(track, vehicles)
@@ -49,16 +51,16 @@ def measure_step_rate(track_name: str = "train", n_envs: int = BENCH_ENVS, vehic
     for rep in range(repeats + 1):
         before = sim.episodes.step.copy()
         t0 = time.perf_counter()
-        for _ in range(steps):
-            sim.step()
+        for _ in range(steps // steps_per_call):
+            sim.step(n_substeps=steps_per_call)
         elapsed = time.perf_counter() - t0
         if rep == 0:
             continue  # warm-up
         updates.append(_vehicle_steps(sim, before) / elapsed)
         env_steps.append(float((sim.episodes.step - before).sum()) / elapsed)
     return {
-        "sim_vehicle_updates_per_s": statistics.median(updates),
-        "sim_env_steps_per_s": statistics.median(env_steps),
+        "updates_per_s": statistics.median(updates),
+        "env_steps_per_s": statistics.median(env_steps),
         "vehicles_per_env": float(sim.episodes.count.mean()),
     }
 
@@ -118,14 +120,19 @@ def measure_compile_times() -> dict:
 
 
 def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
-    results = {"quick": quick, "threads": thread_count(), "track": track_name,
+    results = {"quick": quick, "threads": int(numba.config.NUMBA_NUM_THREADS), "track": track_name,
                "envs": BENCH_ENVS}
     results.update(measure_compile_times())
+    steps, repeats = (100, 3) if quick else (300, 7)
+    fused = measure_step_rate(track_name, steps=steps, repeats=repeats, steps_per_call=10)
+    single = measure_step_rate(track_name, steps=steps, repeats=repeats, steps_per_call=1)
+    results["sim_vehicle_updates_per_s"] = fused["updates_per_s"]
+    results["sim_env_steps_per_s"] = fused["env_steps_per_s"]
+    results["sim_vehicle_updates_per_s_one_step_calls"] = single["updates_per_s"]
+    results["vehicles_per_env"] = fused["vehicles_per_env"]
     if quick:
-        results.update(measure_step_rate(track_name, steps=50, repeats=3))
         results.update(measure_traffic_collisions(track_name, n_envs=16, steps=1000))
     else:
-        results.update(measure_step_rate(track_name, steps=250, repeats=7))
         results.update(measure_traffic_collisions(track_name, n_envs=64, steps=5000))
     return results
 

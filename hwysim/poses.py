@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from hwysim.geometry import frenet_to_world
 from hwysim.kinematics import lateral_speed
@@ -18,9 +18,9 @@ def vehicle_pose(vf, vi, track, i):
     return x, y, tangent + yaw
 
 
-@njit(cache=True, nogil=True)
-def vehicle_poses_range(vehicle_f, vehicle_i, env_i, track, xs, ys, hs, start, stop):
-    """Fill xs, ys, hs (E, N) [m, m, rad] for environments start..stop-1; unused slots stay 0."""
-    for e in range(start, stop):
+@njit(cache=True, parallel=True)
+def vehicle_poses(vehicle_f, vehicle_i, env_i, track, xs, ys, hs):
+    """Fill xs, ys, hs (E, N) [m, m, rad] for every environment; unused slots stay 0."""
+    for e in prange(env_i.shape[0]):
         for i in range(env_i[e, EI_COUNT]):
             xs[e, i], ys[e, i], hs[e, i] = vehicle_pose(vehicle_f[e], vehicle_i[e], track, i)

@@ -17,14 +17,13 @@ from hwysim.errors import ConfigError
 from hwysim.kinematics import refresh_vehicle
 from hwysim.neighbors import resort
 from hwysim.params import SimParams, validate_params
-from hwysim.poses import vehicle_poses_range
+from hwysim.poses import vehicle_poses
 from hwysim.road import road_tables
-from hwysim.spawn import spawn_range
+from hwysim.spawn import spawn_batch
 from hwysim.state import (
     BEHAVIOUR_EGO, BEHAVIOUR_NORMAL, DONE_RUNNING, allocate, ego_views, episode_views, vehicle_views,
 )
-from hwysim.step import step_range
-from hwysim.threads import run_ranges
+from hwysim.step import step_batch
 from hwysim.track import Track
 
 MAX_DENSITY_PER_KM = 60.0  # [veh/km] upper bound accepted anywhere
@@ -97,8 +96,8 @@ class BatchSim:
         mix = np.broadcast_to(mix, (n, 3)) if mix.ndim == 1 else mix
         for row in mix:
             check_behaviour_mix(row)
-        run_ranges(spawn_range, n, *self._kernel_args(), env_ids, np.uint64(seed), episodes, densities,
-                   np.ascontiguousarray(mix[:, 0]), np.ascontiguousarray(mix[:, 1]))
+        spawn_batch(*self._kernel_args(), env_ids, np.uint64(seed), episodes, densities,
+                    np.ascontiguousarray(mix[:, 0]), np.ascontiguousarray(mix[:, 1]))
 
     def step(self, cmd_lane=None, cmd_speed=None, n_substeps: int = 1):
         """Advance all running environments; cmd_lane (E,) CMD_*, cmd_speed (E,) [m/s] (None: keep as is)."""
@@ -106,7 +105,7 @@ class BatchSim:
             self.ego.cmd_lane[:] = cmd_lane
         if cmd_speed is not None:
             self.ego.cmd_speed[:] = cmd_speed
-        run_ranges(step_range, self.n_envs, *self._kernel_args(), self.decision_steps, np.int64(n_substeps))
+        step_batch(*self._kernel_args(), self.decision_steps, np.int64(n_substeps))
 
     # ------------------------------------------------------------------ views
     @property
@@ -118,8 +117,7 @@ class BatchSim:
         """x, y, heading of every slot, each (E, N) [m, m, rad]; unused slots are 0."""
         shape = (self.n_envs, self.capacity)
         xs, ys, hs = np.zeros(shape), np.zeros(shape), np.zeros(shape)
-        run_ranges(vehicle_poses_range, self.n_envs, self.state.vehicle_f, self.state.vehicle_i,
-                   self.state.env_i, self.arrays, xs, ys, hs)
+        vehicle_poses(self.state.vehicle_f, self.state.vehicle_i, self.state.env_i, self.arrays, xs, ys, hs)
         return xs, ys, hs
 
     def snapshot(self) -> dict[str, np.ndarray]:

@@ -8,7 +8,7 @@ where the gap to the leader is short so nobody starts inside its IDM safety gap.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from hwysim.kinematics import refresh_vehicle
 from hwysim.neighbors import find_leader, resort
@@ -197,11 +197,11 @@ def spawn_env(vf, vi, ef, ei, keys, e, segs, zones, cells, lane_offset, ref_leng
         vf[F_V, i] = max(0.0, min(vf[F_V_DESIRED, i], v_gap))
 
 
-@njit(cache=True, nogil=True)
-def spawn_range(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length, params,
-                env_ids, seed, episodes, densities, share_slow, share_normal, start, stop):
-    """Reset env_ids[start:stop] (env_ids (n,)) to episodes (n,) at densities (n,) [veh/km]."""
-    for q in range(start, stop):
+@njit(cache=True, parallel=True)
+def spawn_batch(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length, params,
+                env_ids, seed, episodes, densities, share_slow, share_normal):
+    """Reset the environments env_ids (n,) to episodes (n,) at densities (n,) [veh/km], in parallel."""
+    for q in prange(env_ids.shape[0]):
         e = env_ids[q]
         spawn_env(vehicle_f[e], vehicle_i[e], env_f[e], env_i[e], keys, e, segs, zones, cells, lane_offset,
                   ref_length, params, seed, episodes[q], densities[q], share_slow[q], share_normal[q])

@@ -7,13 +7,13 @@ Order inside an environment (all sequential, so the result never depends on thre
   3. accelerations of all vehicles from the state at the start of the step (leaders in occupied lanes)
   4. ballistic motion along the lane (ds_ref = ds_lane / (1 - kappa d)), lateral motion, refresh
   5. restore the s-order; collisions; lap and step budget
-Environments are independent; hwysim.threads runs contiguous ranges of them on parallel threads.
+Environments are independent and run in parallel (`prange`; NUMBA_NUM_THREADS threads).
 Per-environment kernels take the packed rows vf = vehicle_f[e] (NF, N), vi = vehicle_i[e] (NI, N),
 ef = env_f[e] (NEF,), ei = env_i[e] (NEI,), and the road tables of hwysim.road as plain arrays.
 """
 from __future__ import annotations
 
-from numba import njit
+from numba import njit, prange
 
 from hwysim.jit import hot_kernel
 from hwysim.collisions import detect_collisions
@@ -115,15 +115,15 @@ def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, p
     ei[EI_EVENTS] |= events
 
 
-@njit(cache=True, nogil=True)
-def step_range(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length, params,
-               decision_steps, n_substeps, start, stop):
-    """Advance environments start..stop-1 by n_substeps steps.
+@njit(cache=True, parallel=True)
+def step_batch(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length, params,
+               decision_steps, n_substeps):
+    """Advance every environment by n_substeps steps, environments in parallel (prange).
 
     The ego command is held over the substeps and `events` holds the OR of their bits; use n_substeps = 1
     whenever each step is observed (collection, evaluation, recording).
     """
-    for e in range(start, stop):
+    for e in prange(env_i.shape[0]):
         env_i[e, EI_EVENTS] = 0
         for _ in range(n_substeps):
             step_env(vehicle_f[e], vehicle_i[e], env_f[e], env_i[e], keys[e], segs, zones, cells, lane_offset,

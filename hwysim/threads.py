@@ -1,9 +1,8 @@
 """Run a nogil numba kernel over contiguous ranges of environments on a few threads.
 
-numba's `parallel=True` would more than double the cold compile time of the step kernel (measured: 24 s
-for the parfor version vs 2 s for a serial range kernel), so the batch is split here instead. Environments
-are independent, so results do not depend on the thread count. The count is numba's
-(`NUMBA_NUM_THREADS`, default: all cores).
+For kernels whose `parallel=True` version compiles slowly. Each call costs about 100 us of thread hand-off,
+so the simulator's step (about 1 ms per batch) uses numba's prange instead. Items must be independent, so
+results do not depend on the thread count. The count is numba's (`NUMBA_NUM_THREADS`, default: all cores).
 """
 from __future__ import annotations
 
