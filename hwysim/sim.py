@@ -39,7 +39,7 @@ def check_density(density: float, what: str = "density") -> float:
 
 def check_behaviour_mix(mix) -> tuple[float, float, float]:
     shares = tuple(float(x) for x in mix)
-    if len(shares) != 3 or min(shares) < 0.0 or abs(sum(shares) - 1.0) > 1e-6:
+    if len(shares) != 3 or not all(x >= 0.0 for x in shares) or not abs(sum(shares) - 1.0) <= 1e-6:  # NaN fails
         raise ConfigError(f"behaviour mix must be three non-negative shares (slow, normal, fast) summing to 1, "
                           f"got {tuple(mix)}")
     return shares
@@ -54,6 +54,10 @@ class BatchSim:
         self.track = track
         self.params = params if params is not None else SimParams()
         validate_params(self.params)
+        # numba types a NamedTuple by its field types: an int given for a float field (SimParams(cut_in_share=0))
+        # would compile a second copy of every kernel (~5 s each time), so the float fields are stored as floats.
+        self.params = SimParams(**{name: value if name == "max_steps" else float(value)
+                                   for name, value in self.params._asdict().items()})
         self.arrays = track.arrays
         self.road = road_tables(self.arrays)
         self.n_envs = int(n_envs)
@@ -92,12 +96,20 @@ class BatchSim:
             if d > self.max_density_per_km + 1e-9:
                 raise ConfigError(f"density {d:g} veh/km exceeds this simulator's max density "
                                   f"{self.max_density_per_km:g} (set max_density_per_km)")
-        mix = np.asarray(behaviour_mix, dtype=np.float64)
-        mix = np.broadcast_to(mix, (n, 3)) if mix.ndim == 1 else mix
+        try:
+            mix = np.asarray(behaviour_mix, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ConfigError(f"behaviour mix must be numbers (slow, normal, fast), got {behaviour_mix!r}") from None
+        if mix.ndim == 1:
+            check_behaviour_mix(behaviour_mix)  # before broadcasting: a wrong length is a ConfigError too
+            mix = np.broadcast_to(mix, (n, 3))
+        if mix.shape != (n, 3):  # the kernel reads one row per environment reset
+            raise ConfigError(f"behaviour mix must be one (slow, normal, fast) triple or an array of shape ({n}, 3), "
+                              f"got shape {mix.shape}")
         for row in mix:
             check_behaviour_mix(row)
         spawn_batch(*self._kernel_args(), env_ids, np.uint64(seed), episodes, densities,
-                    np.ascontiguousarray(mix[:, 0]), np.ascontiguousarray(mix[:, 1]))
+                    mix[:, 0].copy(), mix[:, 1].copy())  # writable copies: a read-only view (n = 1) recompiles
 
     def step(self, cmd_lane=None, cmd_speed=None, n_substeps: int = 1):
         """Advance all running environments; cmd_lane (E,) CMD_*, cmd_speed (E,) [m/s] (None: keep as is)."""
@@ -114,10 +126,12 @@ class BatchSim:
         return np.arange(self.capacity)[None, :] < self.episodes.count[:, None]
 
     def world_poses(self):
-        """x, y, heading of every slot, each (E, N) [m, m, rad]; unused slots are 0."""
+        """x, y, heading of every slot, each (E, N) [m, m, rad] (heading not wrapped); unused slots are 0."""
         shape = (self.n_envs, self.capacity)
         xs, ys, hs = np.zeros(shape), np.zeros(shape), np.zeros(shape)
-        vehicle_poses(self.state.vehicle_f, self.state.vehicle_i, self.state.env_i, self.arrays, xs, ys, hs)
+        r = self.road
+        vehicle_poses(self.state.vehicle_f, self.state.vehicle_i, self.state.env_i, r.segs, r.cells, r.lane_offset,
+                      r.ref_length, xs, ys, hs)
         return xs, ys, hs
 
     def snapshot(self) -> dict[str, np.ndarray]:

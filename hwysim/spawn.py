@@ -12,7 +12,7 @@ from numba import njit, prange
 
 from hwysim.kinematics import refresh_vehicle
 from hwysim.neighbors import find_leader, resort
-from hwysim.road import limit_ahead
+from hwysim.road import SEG_KAPPA, limit_ahead
 from hwysim.rng import PURPOSE_SPAWN, episode_key, normal01, uniform01
 from hwysim.state import (
     BEHAVIOUR_EGO, BEHAVIOUR_FAST, BEHAVIOUR_NORMAL, BEHAVIOUR_SLOW, CMD_KEEP, COLLISION_NONE, DONE_RUNNING,
@@ -62,7 +62,7 @@ def lane_min_scale(segs, lane_offset, k):
     """Smallest length scale 1 - kappa * offset_k of lane k over the loop."""
     smallest = 1.0
     for g in range(segs.shape[0]):
-        scale = 1.0 - segs[g, 1] * lane_offset[k]
+        scale = 1.0 - segs[g, SEG_KAPPA] * lane_offset[k]
         if scale < smallest:
             smallest = scale
     return smallest
