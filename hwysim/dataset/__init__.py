@@ -1,0 +1,1 @@
+"""The imitation dataset: raw per-step records of the expert, their processing, sharded columnar storage."""

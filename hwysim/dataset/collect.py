@@ -1,0 +1,238 @@
+"""Expert rollouts -> raw per-step records -> processed samples -> shards (SPEC section 4).
+
+Episodes are cut into work units of `episodes_per_shard`; unit u becomes shard u, written atomically, so a
+killed run loses at most the units in progress and `--resume` redoes exactly those. Machines split the work
+with shard_index / num_shards (unit u belongs to index u % num_shards). Every episode is a pure function of
+(seed, episode id): its density and behaviour mix are drawn from the pair, the simulator's streams too.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from hwysim.dataset.process import process_episode
+from hwysim.dataset.schema import EPISODE_COLUMNS, RAW_COLUMNS
+from hwysim.dataset.storage import (
+    DatasetError, completed_shards, read_manifest, shard_name, write_manifest, write_shard,
+)
+from hwysim.errors import ConfigError
+from hwysim.observe import Observer
+from hwysim.params import SimParams
+from hwysim.sim import MAX_DENSITY_PER_KM, BatchSim
+from hwysim.state import CMD_LEFT, CMD_RIGHT, DONE_COLLISION, EGO
+from hwysim.track import load_track
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    track: str = "train"
+    episodes: int = 64
+    steps_per_episode: int = 10_000
+    seed: int = 0
+    density_min: float = 5.0  # [veh/km]
+    density_max: float = 35.0  # [veh/km]
+    episodes_per_shard: int = 16
+
+    def validate(self) -> None:
+        if self.episodes < 1:
+            raise ConfigError(f"--episodes must be at least 1, got {self.episodes}")
+        if self.steps_per_episode < 200:
+            raise ConfigError(f"--steps-per-episode must be at least 200 (4 s), got {self.steps_per_episode}")
+        if self.seed < 0:
+            raise ConfigError(f"--seed must be non-negative, got {self.seed}")
+        for name in ("density_min", "density_max"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= MAX_DENSITY_PER_KM:
+                raise ConfigError(f"--{name.replace('_', '-')} must be between 0 and {MAX_DENSITY_PER_KM:g} "
+                                  f"vehicles/km, got {value:g}")
+        if self.density_min > self.density_max:
+            raise ConfigError(f"--density-min ({self.density_min:g}) must not exceed --density-max "
+                              f"({self.density_max:g})")
+        if self.episodes_per_shard < 1:
+            raise ConfigError(f"--episodes-per-shard must be at least 1, got {self.episodes_per_shard}")
+
+    @property
+    def n_units(self) -> int:
+        return -(-self.episodes // self.episodes_per_shard)
+
+    def unit_episodes(self, unit: int) -> range:
+        return range(unit * self.episodes_per_shard, min((unit + 1) * self.episodes_per_shard, self.episodes))
+
+
+def episode_scenario(seed: int, episode: int, density_min: float, density_max: float):
+    """(density [veh/km], (slow, normal, fast) shares) of an episode: a pure function of (seed, episode)."""
+    rng = np.random.default_rng([seed, episode, 0x5CE7A210])
+    density = float(rng.uniform(density_min, density_max))
+    slow = float(rng.uniform(0.1, 0.5))
+    fast = float(rng.uniform(0.1, 0.35))
+    return density, (slow, 1.0 - slow - fast, fast)
+
+
+class EpisodeRecorder:
+    """Raw columns of every environment's current episode: (E, max_steps, ...) buffers filled step by step."""
+
+    def __init__(self, n_envs: int, max_steps: int):
+        self.buffers = {name: np.zeros((n_envs, max_steps) + shape, dtype)
+                        for name, (dtype, shape, _) in RAW_COLUMNS.items()}
+
+    def record(self, envs: np.ndarray, steps: np.ndarray, values: dict) -> None:
+        for name, value in values.items():
+            self.buffers[name][envs, steps] = value
+
+    def episode(self, env: int, n_steps: int) -> dict[str, np.ndarray]:
+        return {name: buffer[env, :n_steps] for name, buffer in self.buffers.items()}
+
+
+def prepare_output(out: Path, config: CollectConfig, resume: bool) -> list[str]:
+    """Create or check the output directory; returns the shards already complete."""
+    config_dict = asdict(config)
+    if (out / "manifest.json").exists():
+        manifest = read_manifest(out)
+        if manifest["config"] != config_dict:
+            differing = sorted(k for k in config_dict if manifest["config"].get(k) != config_dict[k])
+            raise DatasetError(f"{out} holds a different dataset (differs in: {', '.join(differing)}); "
+                               f"choose another --out")
+        done = completed_shards(out)
+        if done and not resume:
+            raise DatasetError(f"{out} already holds {len(done)} shard(s) of this dataset; pass --resume to "
+                               f"continue it")
+        return done
+    if out.exists() and any(out.iterdir()):
+        raise DatasetError(f"{out} is not empty and holds no hwysim dataset; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    write_manifest(out, config_dict)
+    return []
+
+
+def collect(out, config: CollectConfig, n_envs: int = 64, shard_index: int = 0, num_shards: int = 1,
+            resume: bool = False, progress: bool = True, params: SimParams | None = None) -> dict:
+    """Run the collection (this machine's share of it) and return a summary."""
+    from expert.rule_based import ExpertPolicy  # hwysim core never imports expert at module level
+
+    config.validate()
+    if n_envs < 1:
+        raise ConfigError(f"--envs must be at least 1, got {n_envs}")
+    if not (num_shards >= 1 and 0 <= shard_index < num_shards):
+        raise ConfigError(f"--shard-index must be in [0, --num-shards - 1], got {shard_index} of {num_shards}")
+    track = load_track(config.track)
+    out = Path(out)
+    done = set(prepare_output(out, config, resume))
+    units = [u for u in range(config.n_units) if u % num_shards == shard_index and shard_name(u) not in done]
+    queue = [(u, ep) for u in units for ep in config.unit_episodes(u)]
+    pending = {u: len(config.unit_episodes(u)) for u in units}
+    finished: dict[int, list] = {u: [] for u in units}
+    summary = {"out": str(out), "units_skipped": len(done), "units_written": 0, "samples": 0, "raw_steps": 0}
+    if not queue:
+        write_manifest(out, asdict(config))
+        return summary
+
+    params = (params or SimParams())._replace(max_steps=config.steps_per_episode)
+    n_envs = min(n_envs, len(queue))
+    sim = BatchSim(track, n_envs, max_density_per_km=max(config.density_max, 1.0), params=params)
+    observer = Observer(sim)
+    expert = ExpertPolicy(sim)
+    recorder = EpisodeRecorder(n_envs, config.steps_per_episode)
+    env_task: list = [None] * n_envs
+    scenario: list = [None] * n_envs
+    next_task = 0
+
+    def start(envs: list[int]) -> None:
+        nonlocal next_task
+        started = []
+        for e in envs:
+            if next_task < len(queue):
+                env_task[e] = queue[next_task]
+                next_task += 1
+                started.append(e)
+            else:
+                env_task[e] = None
+        if not started:
+            return
+        ids = np.array(started)
+        episodes = np.array([env_task[e][1] for e in started])
+        scen = [episode_scenario(config.seed, int(ep), config.density_min, config.density_max) for ep in episodes]
+        for e, sc in zip(started, scen):
+            scenario[e] = sc
+        sim.reset(episodes, [sc[0] for sc in scen], seed=config.seed, env_ids=ids,
+                  behaviour_mix=np.array([sc[1] for sc in scen]))
+        expert.reset(ids)
+
+    start(list(range(n_envs)))
+    bar = _progress_bar(progress, len(queue))
+    t0 = time.perf_counter()
+    vehicles = sim.vehicles
+    while any(task is not None for task in env_task):
+        running = np.flatnonzero(sim.episodes.done == 0)
+        obs = observer.observe()
+        cmd_lane, cmd_speed = expert.act(obs)
+        steps = sim.episodes.step[running].copy()
+        recorder.record(running, steps, {
+            "episode": sim.episodes.episode[running], "step": steps, "ego_speed": obs.ego_speed[running],
+            "speed_limit": obs.speed_limit[running], "lane_id": obs.lane_id[running],
+            "left_available": obs.left_available[running], "right_available": obs.right_available[running],
+            "ta_state": obs.ta_state[running], "ta_dir": obs.ta_dir[running],
+            "ego_moving_laterally": vehicles.lc_duration[running, EGO] > 0.0,
+            "ego_x": obs.ego_x[running], "ego_y": obs.ego_y[running], "ego_heading": obs.ego_heading[running],
+            "command": cmd_lane[running], "set_speed": cmd_speed[running],
+            "obj_speed": obs.obj_speed[running], "obj_x": obs.obj_x[running], "obj_y": obs.obj_y[running],
+            "obj_lane_id": obs.obj_lane_id[running], "obj_length": obs.obj_length[running],
+        })
+        sim.step(cmd_lane, cmd_speed)
+        recorder.buffers["events"][running, steps] = sim.episodes.events[running]
+        ended = [int(e) for e in running if sim.episodes.done[e]]
+        for e in ended:
+            unit, episode = env_task[e]
+            n_raw = int(sim.episodes.step[e])
+            raw = recorder.episode(e, n_raw)
+            collided = bool(sim.episodes.done_reason[e] == DONE_COLLISION)
+            samples = process_episode(raw, collided)
+            density, mix = scenario[e]
+            info = {"episode": episode, "density": density, "share_slow": mix[0], "share_normal": mix[1],
+                    "share_fast": mix[2], "samples": samples["step"].shape[0], "raw_steps": n_raw,
+                    "raw_left_commands": int((raw["command"] == CMD_LEFT).sum()),
+                    "raw_right_commands": int((raw["command"] == CMD_RIGHT).sum()),
+                    "done_reason": int(sim.episodes.done_reason[e]),
+                    "collision_kind": int(sim.episodes.collision_kind[e])}
+            finished[unit].append((info, samples))
+            summary["samples"] += info["samples"]
+            summary["raw_steps"] += n_raw
+            pending[unit] -= 1
+            if pending[unit] == 0:
+                _write_unit(out, unit, finished.pop(unit))
+                write_manifest(out, asdict(config))
+                summary["units_written"] += 1
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(samples_per_s=f"{summary['samples'] / (time.perf_counter() - t0):,.0f}")
+        if ended:
+            start(ended)
+    if bar is not None:
+        bar.close()
+    summary["seconds"] = time.perf_counter() - t0
+    summary["samples_per_s"] = summary["samples"] / summary["seconds"]
+    return summary
+
+
+def _write_unit(out: Path, unit: int, episodes: list) -> None:
+    episodes.sort(key=lambda item: item[0]["episode"])  # deterministic order whatever finished first
+    columns = {name: np.concatenate([samples[name] for _, samples in episodes]) for name in episodes[0][1]}
+    table = {name: np.zeros(len(episodes), dtype) for name, dtype in EPISODE_COLUMNS.items()}
+    row = 0
+    for k, (info, _) in enumerate(episodes):
+        for name in EPISODE_COLUMNS:
+            if name != "start_row":
+                table[name][k] = info[name]
+        table["start_row"][k] = row
+        row += info["samples"]
+    write_shard(out, unit, columns, table)
+
+
+def _progress_bar(enabled: bool, total: int):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="episode", desc="collect", dynamic_ncols=True)

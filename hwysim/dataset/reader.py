@@ -1,0 +1,131 @@
+"""Reading a dataset (numpy only): samples, episodes, 6-frame histories, images and car networks on demand.
+
+    ds = Dataset("data/")                      # checks the manifest and schema version
+    ds.column("ego_speed")                     # (n,) all samples, shards concatenated
+    rows, valid = ds.history_rows(idx)         # (B, 6): t, t-1 s, ... t-5 s, newest first, same episode only
+    images = ds.images(idx, track)             # (B, 6, 100, 50) uint8, rendered now
+    dist, mask = ds.car_network(idx)           # (B, 21, 21) ego + 20 objects, Euclidean, masked
+
+Sample rows are global: shards in manifest order, samples of one episode contiguous in step order.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from hwysim.dataset.schema import COLUMNS, EPISODE_COLUMNS, N_OBJECTS
+from hwysim.dataset.storage import SHARDS, DatasetError, read_manifest, read_shard_meta, verify_shard
+
+HISTORY_FRAMES = 6
+HISTORY_SPACING_STEPS = 50  # 1 s at 50 Hz
+
+
+class Dataset:
+    def __init__(self, root, verify: bool = False):
+        self.root = Path(root)
+        self.manifest = read_manifest(self.root)
+        self.config = self.manifest["config"]
+        self.shard_names = [s["name"] for s in self.manifest["shards"]]
+        if not self.shard_names:
+            raise DatasetError(f"{self.root}: the dataset has no completed shards yet")
+        if verify:
+            for name in self.shard_names:
+                verify_shard(self.root, name)
+        self._columns: dict[str, list[np.ndarray]] = {}
+        self.shard_samples = np.array([read_shard_meta(self.root, n)["samples"] for n in self.shard_names])
+        self.shard_start = np.concatenate([[0], np.cumsum(self.shard_samples)[:-1]]).astype(np.int64)
+        self.episodes = self._episode_table()
+        # (n,) global row of the first sample of each sample's episode
+        self.episode_start_of_row = np.repeat(self.episodes["start_row"], self.episodes["samples"])
+
+    def __len__(self) -> int:
+        return int(self.shard_samples.sum())
+
+    # ------------------------------------------------------------------ columns
+    def _load(self, shard: str, file_name: str) -> np.ndarray:
+        path = self.root / SHARDS / shard / file_name
+        try:
+            return np.load(path, mmap_mode="r", allow_pickle=False)
+        except (OSError, ValueError) as error:
+            raise DatasetError(f"shard {shard}: cannot read {file_name} ({error.__class__.__name__})") from None
+
+    def shard_column(self, name: str) -> list[np.ndarray]:
+        """One memory-mapped array per shard (no copy)."""
+        if name not in COLUMNS:
+            raise DatasetError(f"unknown column {name!r}; columns: {', '.join(COLUMNS)}")
+        if name not in self._columns:
+            self._columns[name] = [self._load(s, f"{name}.npy") for s in self.shard_names]
+        return self._columns[name]
+
+    def column(self, name: str) -> np.ndarray:
+        """All samples of a column, shards concatenated (a copy in memory)."""
+        parts = self.shard_column(name)
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+    def take(self, name: str, rows: np.ndarray) -> np.ndarray:
+        """column[rows] for global rows of any shape, without loading whole columns."""
+        rows = np.asarray(rows, dtype=np.int64)
+        flat = rows.ravel()
+        parts = self.shard_column(name)
+        dtype, shape, _ = COLUMNS[name]
+        out = np.empty((flat.shape[0],) + shape, dtype)
+        shard_of = np.searchsorted(self.shard_start, flat, side="right") - 1
+        for k in np.unique(shard_of):
+            sel = shard_of == k
+            out[sel] = parts[k][flat[sel] - self.shard_start[k]]
+        return out.reshape(rows.shape + shape)
+
+    def _episode_table(self) -> dict[str, np.ndarray]:
+        table = {name: [] for name in EPISODE_COLUMNS}
+        for k, shard in enumerate(self.shard_names):
+            for name in EPISODE_COLUMNS:
+                values = np.asarray(self._load(shard, f"episodes.{name}.npy"))
+                table[name].append(values + self.shard_start[k] if name == "start_row" else values)
+        return {name: np.concatenate(parts) for name, parts in table.items()}
+
+    # ------------------------------------------------------------------ derived inputs
+    def history_rows(self, rows) -> tuple[np.ndarray, np.ndarray]:
+        """(B, 6) rows of t, t-1 s, ... t-5 s (newest first) and (B, 6) validity (inside the same episode).
+
+        Invalid frames point at the episode's first sample (a real row, to be masked by the caller).
+        """
+        rows = np.asarray(rows, dtype=np.int64)
+        offsets = HISTORY_SPACING_STEPS * np.arange(HISTORY_FRAMES)  # (6,)
+        history = rows[:, None] - offsets[None, :]  # (B, 6)
+        start = self.episode_start_of_row[rows][:, None]  # (B, 1)
+        valid = history >= start
+        return np.where(valid, history, start), valid
+
+    def car_network(self, rows) -> tuple[np.ndarray, np.ndarray]:
+        """(B, 21, 21) float32 distances [m] between the ego (node 0, at the origin) and the 20 objects, and the
+        (B, 21, 21) bool mask of pairs whose both nodes exist."""
+        rows = np.asarray(rows, dtype=np.int64)
+        x = np.zeros((rows.shape[0], N_OBJECTS + 1), np.float32)
+        y = np.zeros_like(x)
+        present = np.ones((rows.shape[0], N_OBJECTS + 1), bool)
+        x[:, 1:] = self.take("obj_x", rows)
+        y[:, 1:] = self.take("obj_y", rows)
+        present[:, 1:] = self.take("obj_lane_id", rows) > 0
+        dist = np.hypot(x[:, :, None] - x[:, None, :], y[:, :, None] - y[:, None, :])
+        mask = present[:, :, None] & present[:, None, :]
+        return np.where(mask, dist, 0.0).astype(np.float32), mask
+
+    def images(self, rows, track, out=None) -> np.ndarray:
+        """(B, 6, 100, 50) uint8 lane-ID images of the 6 history frames, rendered from the stored poses and
+        object lists (frames before the episode start are all zero)."""
+        from hwysim.raster import IMAGE_COLS, IMAGE_ROWS, render_lane_images
+
+        history, valid = self.history_rows(rows)
+        flat = history.ravel()
+        images = render_lane_images(
+            track, self.take("ego_x", flat).astype(np.float64), self.take("ego_y", flat).astype(np.float64),
+            self.take("ego_heading", flat).astype(np.float64), self.take("obj_x", flat).astype(np.float64),
+            self.take("obj_y", flat).astype(np.float64), self.take("obj_length", flat).astype(np.float64),
+            self.take("obj_lane_id", flat) > 0, threads=1,
+        ).reshape(history.shape + (IMAGE_ROWS, IMAGE_COLS))
+        images[~valid] = 0
+        if out is not None:
+            out[...] = images
+            return out
+        return images

@@ -1,0 +1,139 @@
+"""On-disk layout of a dataset directory; every write goes to a temporary name and is renamed.
+
+    DIR/manifest.json                  schema version, the collection config, the completed shards, totals
+    DIR/shards/shard-00007/            one work unit of episodes, written whole or not at all
+        shard.json                     samples, episodes and, per file, bytes and sha256
+        <column>.npy                   one memory-mappable array per sample column (rows = samples)
+        episodes.<column>.npy          the per-episode table (rows = episodes)
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from hwysim.dataset.schema import SCHEMA_VERSION
+from hwysim.errors import ConfigError
+
+MANIFEST = "manifest.json"
+SHARDS = "shards"
+SHARD_META = "shard.json"
+DATASET_KIND = "hwysim-dataset"
+
+
+class DatasetError(ConfigError):
+    """A dataset directory is missing, of another schema, or corrupt (the message names the file)."""
+
+
+def shard_name(unit: int) -> str:
+    return f"shard-{unit:05d}"
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "w") as handle:
+        json.dump(data, handle, indent=1, sort_keys=True)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def write_shard(root: Path, unit: int, columns: dict[str, np.ndarray], episodes: dict[str, np.ndarray]) -> dict:
+    """Write one shard atomically (a temporary folder renamed into place); returns its metadata."""
+    shards = root / SHARDS
+    shards.mkdir(parents=True, exist_ok=True)
+    name = shard_name(unit)
+    tmp = shards / f".{name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    files = {}
+    arrays = {**columns, **{f"episodes.{k}": v for k, v in episodes.items()}}
+    for key, array in arrays.items():
+        path = tmp / f"{key}.npy"
+        np.save(path, np.ascontiguousarray(array), allow_pickle=False)
+        files[f"{key}.npy"] = {"bytes": path.stat().st_size, "sha256": file_sha256(path),
+                               "dtype": str(array.dtype), "shape": list(array.shape)}
+    samples = int(next(iter(columns.values())).shape[0]) if columns else 0
+    meta = {"schema_version": SCHEMA_VERSION, "name": name, "unit": unit, "samples": samples,
+            "episodes": int(len(next(iter(episodes.values())))), "files": files}
+    write_json_atomic(tmp / SHARD_META, meta)
+    final = shards / name
+    if final.exists():  # another process finished the same unit first; identical by determinism
+        shutil.rmtree(tmp)
+    else:
+        os.rename(tmp, final)
+    return meta
+
+
+def completed_shards(root: Path) -> list[str]:
+    """Names of the shard folders that were renamed into place (complete by construction)."""
+    shards = root / SHARDS
+    if not shards.is_dir():
+        return []
+    return sorted(p.name for p in shards.iterdir() if p.name.startswith("shard-") and (p / SHARD_META).exists())
+
+
+def read_shard_meta(root: Path, name: str) -> dict:
+    path = root / SHARDS / name / SHARD_META
+    try:
+        with open(path) as handle:
+            return json.load(handle)
+    except (OSError, json.JSONDecodeError) as error:
+        raise DatasetError(f"{path}: unreadable shard metadata ({error.__class__.__name__})") from None
+
+
+def verify_shard(root: Path, name: str) -> None:
+    """Check every file of a shard against its size and sha256; DatasetError names the first bad file."""
+    meta = read_shard_meta(root, name)
+    for file_name, info in meta["files"].items():
+        path = root / SHARDS / name / file_name
+        if not path.exists():
+            raise DatasetError(f"shard {name}: file {file_name} is missing")
+        if path.stat().st_size != info["bytes"] or file_sha256(path) != info["sha256"]:
+            raise DatasetError(f"shard {name}: file {file_name} is corrupt (checksum mismatch)")
+
+
+def read_manifest(root: Path) -> dict:
+    path = root / MANIFEST
+    if not path.exists():
+        raise DatasetError(f"{root}: not a hwysim dataset (no {MANIFEST})")
+    try:
+        with open(path) as handle:
+            manifest = json.load(handle)
+    except (OSError, json.JSONDecodeError) as error:
+        raise DatasetError(f"{path}: unreadable manifest ({error.__class__.__name__})") from None
+    if manifest.get("kind") != DATASET_KIND:
+        raise DatasetError(f"{path}: not a hwysim dataset manifest")
+    version = manifest.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise DatasetError(f"{root}: dataset schema version {version}, this hwysim reads version {SCHEMA_VERSION}")
+    return manifest
+
+
+def write_manifest(root: Path, config: dict) -> dict:
+    """(Re)write the manifest from the config and the shards completed so far; returns it."""
+    shards = completed_shards(root)
+    metas = [read_shard_meta(root, name) for name in shards]
+    manifest = {
+        "kind": DATASET_KIND, "schema_version": SCHEMA_VERSION, "config": config,
+        "shards": [{"name": m["name"], "unit": m["unit"], "samples": m["samples"], "episodes": m["episodes"],
+                    "bytes": sum(f["bytes"] for f in m["files"].values())} for m in metas],
+        "totals": {"shards": len(metas), "samples": sum(m["samples"] for m in metas),
+                   "episodes": sum(m["episodes"] for m in metas),
+                   "bytes": sum(f["bytes"] for m in metas for f in m["files"].values())},
+    }
+    write_json_atomic(root / MANIFEST, manifest)
+    return manifest
