@@ -9,6 +9,10 @@ Figures (medians over repeats after warm-up; this machine is shared and noisy):
   compile_cold_s              fresh process, empty numba cache: import + first reset/step/poses
   compile_cached_s            fresh process, warm numba cache: the same
   traffic_collisions_per_1e6_vehicle_steps   traffic-with-traffic collisions at 35 veh/km, cut-ins on
+  collect_samples_per_s       `hwysim collect` end to end (expert, records, processing, shards), after compile
+  dataset_bytes_per_sample    bytes on disk per processed sample
+  raster_images_per_s_per_core   lane-ID images rendered per second on one thread (hwysim.bench_raster)
+  expert_*                    the expert's closed-loop quality on `train` at 5-35 veh/km (expert.quality)
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -119,6 +124,24 @@ def measure_compile_times() -> dict:
     return {"compile_cold_s": cold, "compile_cached_s": cached}
 
 
+def measure_collect(track_name: str = "train", episodes: int = 128, steps_per_episode: int = 2000,
+                    n_envs: int = 64) -> dict:
+    """collect_samples_per_s and dataset_bytes_per_sample of a collection into a temporary directory."""
+    from hwysim.dataset.collect import CollectConfig, collect
+    from hwysim.dataset.storage import read_manifest
+
+    with tempfile.TemporaryDirectory(prefix="hwysim-bench-collect-") as tmp:
+        collect(f"{tmp}/warm", CollectConfig(track=track_name, episodes=2, steps_per_episode=300),
+                n_envs=2, progress=False)  # compile outside the timing
+        config = CollectConfig(track=track_name, episodes=episodes, steps_per_episode=steps_per_episode,
+                               episodes_per_shard=max(1, episodes // 4))
+        summary = collect(f"{tmp}/data", config, n_envs=n_envs, progress=False)
+        totals = read_manifest(Path(tmp) / "data")["totals"]
+    return {"collect_samples_per_s": summary["samples_per_s"],
+            "dataset_bytes_per_sample": totals["bytes"] / max(totals["samples"], 1),
+            "collect_samples": summary["samples"]}
+
+
 def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
     results = {"quick": quick, "threads": int(numba.config.NUMBA_NUM_THREADS), "track": track_name,
                "envs": BENCH_ENVS}
@@ -130,10 +153,19 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
     results["sim_env_steps_per_s"] = fused["env_steps_per_s"]
     results["sim_vehicle_updates_per_s_one_step_calls"] = single["updates_per_s"]
     results["vehicles_per_env"] = fused["vehicles_per_env"]
+    from expert.quality import expert_quality
+    from hwysim.bench_raster import measure_raster_images_per_s
+
     if quick:
         results.update(measure_traffic_collisions(track_name, n_envs=16, steps=1000))
+        results.update(measure_collect(track_name, episodes=32, steps_per_episode=1000, n_envs=32))
+        results["raster_images_per_s_per_core"] = measure_raster_images_per_s(n_images=1024, repeats=3)
+        results.update(expert_quality(load_track(track_name), n_episodes=16, n_envs=16, max_steps=2000))
     else:
         results.update(measure_traffic_collisions(track_name, n_envs=64, steps=5000))
+        results.update(measure_collect(track_name))
+        results["raster_images_per_s_per_core"] = measure_raster_images_per_s(n_images=4096, repeats=7)
+        results.update(expert_quality(load_track(track_name), n_episodes=100, n_envs=50, max_steps=10_000))
     return results
 
 

@@ -1,6 +1,6 @@
 """Benchmark of the lane-ID image renderer (hwysim.raster), single thread.
 
-    python benchmarks/bench_raster.py [--images 4096] [--repeats 7]
+    python -m hwysim.bench_raster [--images 4096] [--repeats 7]     (also part of `hwysim bench`)
 
 prints one JSON line {"raster_images_per_s_per_core": ..., ...}. The batch holds realistic scenes: half on the
 `train`, half on the `eval` track, ego at a uniform random s in a random lane (lateral jitter sd 0.3 m, 10 %
@@ -9,18 +9,12 @@ vehicles at random lanes within +-100 m along the road (lengths 4-5 m, 10 % truc
 ego frame as the observation's object list is. The figure is the median over `repeats` timed renders after
 one warm-up (which also compiles).
 
-Importable: ``from benchmarks.bench_raster import measure_raster_images_per_s`` (repository root on sys.path).
 """
 from __future__ import annotations
 
 import argparse
 import json
-import os
-import sys
 import time
-
-if __package__ in (None, ""):
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import numpy as np
 
