@@ -1,0 +1,87 @@
+"""CLI smoke tests: every command runs, and bad input gives one error line, exit 2, no traceback."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def hwysim(*args, timeout=300):
+    return subprocess.run([sys.executable, "-m", "hwysim.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def assert_one_line_error(result, *fragments):
+    assert result.returncode == 2, (result.returncode, result.stdout, result.stderr)
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert "Traceback" not in result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
+
+
+def test_help_lists_the_commands():
+    result = hwysim("--help")
+    assert result.returncode == 0
+    for command in ("collect", "stats", "simulate", "bench", "track"):
+        assert command in result.stdout
+
+
+def test_track_summary_of_builtins():
+    for name in ("train", "eval"):
+        result = hwysim("track", name)
+        assert result.returncode == 0, result.stderr
+        assert "reference lap" in result.stdout and "zones" in result.stdout
+
+
+def test_simulate_json_summary():
+    result = hwysim("simulate", "--envs", "2", "--density", "20", "--steps", "200", "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert summary["envs"] == 2 and summary["steps"] == 200
+    assert summary["traffic_collisions"] == 0
+    assert summary["vehicles_per_env"] > 50
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("name = 'x'\nlanes = [\n", "TOML"),  # syntax error
+    ("name = 'x'\nlanes = 3\nlane_width_m = 3.75\n[[segment]]\nkind = 'straight'\nlength_m = 100.0\n"
+     "[[zone]]\nstart_m = 0.0\nlimit_kmh = 80\n", "clos"),  # a single straight does not close
+    ("name = 'x'\nlanes = 0\n", "lanes"),
+])
+def test_bad_track_toml_is_one_error_line(tmp_path, text, fragment):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    result = hwysim("track", str(path))
+    assert_one_line_error(result, str(path.name))
+    assert fragment.lower() in result.stderr.lower()
+
+
+def test_unknown_track():
+    assert_one_line_error(hwysim("simulate", "--track", "nowhere", "--steps", "1"), "nowhere")
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (("--density", "70"), "density"),
+    (("--density", "-1"), "density"),
+    (("--envs", "0"), "envs"),
+    (("--steps", "0"), "steps"),
+    (("--envs", "two"), "envs"),
+])
+def test_simulate_bad_arguments(args, fragment):
+    assert_one_line_error(hwysim("simulate", *args), fragment)
+
+
+@pytest.mark.slow
+def test_bench_quick_json_has_the_keys():
+    result = hwysim("bench", "--quick", "--json", timeout=600)
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    for key in ("sim_vehicle_updates_per_s", "sim_env_steps_per_s", "compile_cold_s", "compile_cached_s",
+                "traffic_collisions_per_1e6_vehicle_steps", "collect_samples_per_s", "dataset_bytes_per_sample",
+                "raster_images_per_s_per_core", "expert_ego_fault_collisions_per_episode",
+                "expert_collisions_per_episode", "expert_overtakes_per_episode", "expert_rightmost_lane_share",
+                "expert_mean_abs_speed_diff_mps"):
+        assert key in figures and figures[key] >= 0.0, key
