@@ -93,8 +93,8 @@ def lane_under(lane_offset, lane_width, d):
 @hot_kernel
 def observe_env(vf, vi, ef, ei, segs, zones, cells, lane_offset, lane_width, ref_length, range_m,
                 ego_row, obj_rows, obj_int_rows, obj_valid, e):
-    """Fill observation row e. ego_row: (8,) float scratch results; obj_rows (4, K) float: speed, x, y,
-    length; obj_int_rows (2, K) int: lane id, slot; obj_valid (K,) bool. Distances are kept sorted."""
+    """Fill observation row e. ego_row: (8,) float scratch results; obj_rows (5, K) float: speed, x, y,
+    length, distance; obj_int_rows (2, K) int: lane id, slot; obj_valid (K,) bool. Distances ascend."""
     n_objects = obj_valid.shape[0]
     count = ei[EI_COUNT]
     ex, ey, eh = vehicle_pose(vf, vi, segs, cells, lane_offset, ref_length, EGO)

@@ -1,0 +1,242 @@
+"""The rule-based expert (SPEC section 3, expert.rule_based) on scripted scenarios and in closed loop.
+
+Scenarios sit on the southern straight of the train track (s 0..750, lane 0 rightmost, 80 km/h zone from
+s = 0 to 700) with cut-ins off. Every "keep" case has a twin that differs in one quantity and requests the
+change, so that the keep is due to the rule under test and not to something else in the scene.
+"""
+
+import numpy as np
+import pytest
+
+from expert.rule_based import ExpertParams, ExpertPolicy
+from hwysim import geometry
+from hwysim.params import SimParams
+from hwysim.sim import BatchSim
+from hwysim.state import (
+    CMD_KEEP, CMD_LEFT, CMD_RIGHT, COLLISION_NONE, DONE_COLLISION, EGO_FAULT_KINDS, EV_LC_REQUESTED, EV_LC_SUCCESS,
+    TA_INSTANTIATED, TA_NONE,
+)
+
+NO_CUT_INS = SimParams(cut_in_share=0.0)
+S0 = 200.0  # [m] ego position on the straight
+LIMIT = 80 / 3.6  # [m/s] limit there
+HALF = 0.5 * (4.7 + 4.5)  # [m] half the sum of the ego's and a car's length: centre distance - bumper gap
+
+
+def scenes(track, rows):
+    """One env per row; row = (s, lane, v) arrays with the ego first. Returns the BatchSim."""
+    sim = BatchSim(track, len(rows), params=NO_CUT_INS)
+    for e, (s, lane, v) in enumerate(rows):
+        sim.set_vehicles(e, s=s, lane=lane, v=v)
+    return sim
+
+
+def decide(track, rows, params=None):
+    """Commands and set speeds of a fresh expert on the scenes."""
+    sim = scenes(track, rows)
+    cmd, speed = ExpertPolicy(sim, params).act()
+    return cmd.copy(), speed.copy(), sim
+
+
+# slow leader 30 m ahead (centres) in lane 0 at 8 m/s; the ego at 10 m/s behind it
+SLOW_AHEAD = ([S0, S0 + 30.0], [0, 0], [10.0, 8.0])
+
+
+def with_car(scene, s, lane, v):
+    s0, l0, v0 = scene
+    return (list(s0) + [s], list(l0) + [lane], list(v0) + [v])
+
+
+# ---------------------------------------------------------------- going left
+
+def test_slow_leader_and_free_left_lane_goes_left(train_track):
+    cmd, speed, _ = decide(train_track, [SLOW_AHEAD])
+    assert cmd[0] == CMD_LEFT
+    assert speed[0] == pytest.approx(LIMIT)
+
+
+def test_no_speed_gain_keeps(train_track):
+    """A leader that is not slow (at the limit) or far away (beyond the look-ahead) gives no reason to go left."""
+    rows = [([S0, S0 + 30.0], [0, 0], [10.0, LIMIT]),
+            ([S0, S0 + 90.0], [0, 0], [10.0, 8.0]),
+            ([S0], [0], [10.0])]
+    cmd, _, _ = decide(train_track, rows)
+    np.testing.assert_array_equal(cmd, [CMD_KEEP] * 3)
+
+
+@pytest.mark.parametrize("what,car,expected", [
+    ("alongside", (S0, 1, 10.0), CMD_KEEP),
+    ("alongside, slightly behind", (S0 - 3.0, 1, 10.0), CMD_KEEP),
+    ("closing fast from behind, TTC 1.8 s", (S0 - 40.0, 1, 30.0), CMD_KEEP),
+    ("same car slower, TTC 7 s", (S0 - 40.0, 1, 15.0), CMD_LEFT),
+    ("just ahead, bumper gap 5 m < 8 m", (S0 + HALF + 5.0, 1, 20.0), CMD_KEEP),
+    ("just ahead, bumper gap 12 m", (S0 + HALF + 12.0, 1, 20.0), CMD_LEFT),
+    ("just behind, bumper gap 4 m < 6 m, slower", (S0 - HALF - 4.0, 1, 9.0), CMD_KEEP),
+    ("behind, bumper gap 8 m, slower", (S0 - HALF - 8.0, 1, 9.0), CMD_LEFT),
+    ("ahead in the left lane, as slow as the leader", (S0 + 40.0, 1, 8.5), CMD_KEEP),
+    ("far ahead in the left lane, out of the look-ahead", (S0 + 90.0, 1, 8.0), CMD_LEFT),
+])
+def test_left_lane_conditions(train_track, what, car, expected):
+    cmd, _, _ = decide(train_track, [with_car(SLOW_AHEAD, *car)])
+    assert cmd[0] == expected, what
+
+
+def test_closing_on_the_current_leader_too_fast_keeps(train_track):
+    """Safety also covers the current lane: TTC to the own leader under 3 s -> no change."""
+    rows = [([S0, S0 + 30.0], [0, 0], [20.0, 8.0]),  # gap 25.4 m, closing 12 m/s: TTC 2.1 s
+            ([S0, S0 + 30.0], [0, 0], [14.0, 8.0])]  # closing 6 m/s: TTC 4.2 s
+    cmd, _, _ = decide(train_track, rows)
+    np.testing.assert_array_equal(cmd, [CMD_KEEP, CMD_LEFT])
+
+
+def test_no_left_lane_keeps(train_track):
+    """Ego in the leftmost lane behind a slow car with the right lane blocked alongside: nothing to do."""
+    rows = [([S0, S0 + 30.0, S0], [2, 2, 1], [10.0, 8.0, 10.0])]
+    cmd, _, _ = decide(train_track, rows)
+    assert cmd[0] == CMD_KEEP
+
+
+# ---------------------------------------------------------------- going right
+
+# ego in lane 1 at 20 m/s, having passed the slow car (now 30 m behind in lane 0)
+PASSED = ([S0, S0 - 30.0], [1, 0], [20.0, 8.0])
+
+
+def test_passed_the_slow_car_goes_back_right(train_track):
+    cmd, speed, _ = decide(train_track, [PASSED])
+    assert cmd[0] == CMD_RIGHT
+    assert speed[0] == pytest.approx(LIMIT)
+
+
+@pytest.mark.parametrize("what,car,expected", [
+    ("right lane occupied alongside", (S0 + 1.0, 0, 20.0), CMD_KEEP),
+    ("slow car ahead in the right lane", (S0 + 40.0, 0, 10.0), CMD_KEEP),
+    ("car far ahead in the right lane, at the ego's speed", (S0 + 80.0, 0, 20.0), CMD_RIGHT),
+    ("fast car closing from behind in the right lane", (S0 - 20.0, 0, 30.0), CMD_KEEP),
+])
+def test_right_lane_conditions(train_track, what, car, expected):
+    cmd, _, _ = decide(train_track, [with_car(PASSED, *car)])
+    assert cmd[0] == expected, what
+
+
+def test_right_lane_as_fast_as_the_current_one_goes_right(train_track):
+    """Keep right: a right lane that is as fast (within the tolerance) as the current one is taken."""
+    # ego in the middle lane behind a 15 m/s car; the left lane is no faster (a 15 m/s car ahead there too)
+    rows = [([S0, S0 + 40.0, S0 + 45.0, S0 + 45.0], [1, 1, 2, 0], [15.0, 15.0, 15.0, 14.8]),  # right 0.2 m/s slower
+            ([S0, S0 + 40.0, S0 + 45.0, S0 + 45.0], [1, 1, 2, 0], [15.0, 15.0, 15.0, 13.0])]  # right 2 m/s slower
+    cmd, _, _ = decide(train_track, rows)
+    np.testing.assert_array_equal(cmd, [CMD_RIGHT, CMD_KEEP])
+
+
+def test_left_before_right(train_track):
+    """Middle lane behind a slow car, both sides free: the left lane is faster and is taken first."""
+    rows = [([S0, S0 + 30.0], [1, 1], [10.0, 8.0]),
+            # the same with the left lane blocked alongside: then right (as fast as the limit)
+            ([S0, S0 + 30.0, S0], [1, 1, 2], [10.0, 8.0, 10.0])]
+    cmd, _, _ = decide(train_track, rows)
+    np.testing.assert_array_equal(cmd, [CMD_LEFT, CMD_RIGHT])
+
+
+# ---------------------------------------------------------------- gating: speed, timer, controller state
+
+@pytest.mark.parametrize("v_ego,expected", [(2.5, CMD_KEEP), (3.5, CMD_LEFT)])
+def test_minimum_speed(train_track, v_ego, expected):
+    cmd, _, _ = decide(train_track, [([S0, S0 + 30.0], [0, 0], [v_ego, 1.0])])
+    assert cmd[0] == expected
+
+
+def test_minimum_time_between_requests(train_track):
+    sim = scenes(train_track, [SLOW_AHEAD, SLOW_AHEAD])
+    policy = ExpertPolicy(sim)
+    cmd, _ = policy.act()
+    np.testing.assert_array_equal(cmd, [CMD_LEFT, CMD_LEFT])  # a fresh expert may request at once
+    # the scene is unchanged (the sim is not stepped) and the Travel Assist still in None: only the timer blocks
+    first_left = None
+    for call in range(1, 600):
+        cmd, _ = policy.act()
+        if cmd[0] == CMD_LEFT:
+            first_left = call
+            break
+        assert cmd[1] == CMD_KEEP
+    min_calls = ExpertParams().min_time_between_changes / sim.params.dt  # 500 calls of 20 ms
+    assert first_left is not None and min_calls <= first_left <= min_calls + 2
+    # reset() forgets the timing of an environment
+    policy.reset(np.array([1]))
+    cmd, _ = policy.act()
+    np.testing.assert_array_equal(cmd, [CMD_KEEP, CMD_LEFT])
+
+
+def test_request_then_step_keeps_while_the_travel_assist_is_busy(train_track):
+    sim = scenes(train_track, [SLOW_AHEAD])
+    policy = ExpertPolicy(sim)
+    cmd, speed = policy.act()
+    assert cmd[0] == CMD_LEFT
+    sim.step(cmd, speed)
+    assert sim.ego.ta_state[0] == TA_INSTANTIATED
+    # a fresh expert (timer allows) still keeps: the Travel Assist is not in None
+    cmd, _ = ExpertPolicy(sim).act()
+    assert cmd[0] == CMD_KEEP
+    # ... and through the whole lane change until the Travel Assist is back in None
+    fresh_cmds, states = [], []
+    for _ in range(400):
+        sim.step(np.array([CMD_KEEP]), speed)
+        states.append(int(sim.ego.ta_state[0]))
+        fresh_cmds.append(int(ExpertPolicy(sim).act()[0][0]))
+    states, fresh_cmds = np.array(states), np.array(fresh_cmds)
+    busy = states != TA_NONE
+    assert np.all(fresh_cmds[busy] == CMD_KEEP)
+    assert busy.sum() > 200 and not busy[-1]  # it went through a whole change and came back to None
+    assert sim.vehicles.lane[0, 0] == 1  # the change happened
+
+
+def test_set_speed_is_the_local_limit(train_track):
+    ss = [200.0, 720.0, 1200.0, 2200.0, 2350.0, 2450.0]  # 80, 70, 50, 40, 30, 60 km/h zones
+    rows = [([s], [1], [15.0]) for s in ss]
+    # one env keeps because of the minimum speed, one because of a car alongside: the set speed is still the limit
+    rows.append(([700.0], [0], [1.0]))
+    rows.append(([300.0, 300.0], [1, 0], [15.0, 15.0]))
+    cmd, speed, sim = decide(train_track, rows)
+    limits = [geometry.speed_limit_at(sim.arrays, sim.vehicles.s[e, 0]) for e in range(sim.n_envs)]
+    np.testing.assert_array_equal(speed, limits)
+    np.testing.assert_allclose(speed[:6], np.array([80, 70, 50, 40, 30, 60]) / 3.6)
+    assert cmd[6] == CMD_KEEP and cmd[7] == CMD_KEEP
+
+
+# ---------------------------------------------------------------- closed loop
+
+def closed_loop(track, n_steps=3000, n_envs=8, seed=7):
+    sim = BatchSim(track, n_envs)
+    sim.reset(np.arange(n_envs), np.linspace(5.0, 35.0, n_envs), seed=seed)
+    policy = ExpertPolicy(sim)
+    lefts = rights = requests = 0
+    trace = np.empty((n_steps, n_envs, 3))
+    for t in range(n_steps):
+        cmd, speed = policy.act()
+        sim.step(cmd, speed)
+        ev = sim.episodes.events
+        success = (ev & EV_LC_SUCCESS) != 0
+        lefts += int(np.sum(success & (sim.ego.ta_dir == CMD_LEFT)))
+        rights += int(np.sum(success & (sim.ego.ta_dir == CMD_RIGHT)))
+        requests += int(np.sum((ev & EV_LC_REQUESTED) != 0))
+        trace[t, :, 0] = sim.vehicles.s[:, 0]
+        trace[t, :, 1] = sim.vehicles.d[:, 0]
+        trace[t, :, 2] = cmd
+    return sim, lefts, rights, requests, trace
+
+
+def test_closed_loop_expert_drives_safely_and_deterministically(train_track):
+    sim, lefts, rights, requests, trace = closed_loop(train_track)
+    kinds = sim.episodes.collision_kind
+    collided = sim.episodes.done_reason == DONE_COLLISION
+    assert not np.any(np.isin(kinds[collided], EGO_FAULT_KINDS)), kinds
+    assert np.all(kinds[~collided] == COLLISION_NONE)
+    assert lefts >= 1 and rights >= 1, (lefts, rights)
+    assert requests >= lefts + rights
+    # the egos actually drove (speed set-point followed) and traffic did not collide
+    assert np.all(sim.vehicles.travelled[:, 0] > 0.5 * 3000 * sim.params.dt * 8.0)
+    assert np.all(sim.episodes.traffic_collisions == 0)
+    sim2, lefts2, rights2, requests2, trace2 = closed_loop(train_track)
+    assert (lefts2, rights2, requests2) == (lefts, rights, requests)
+    np.testing.assert_array_equal(trace2, trace)
+    for name, array in sim.snapshot().items():
+        np.testing.assert_array_equal(sim2.snapshot()[name], array, err_msg=name)
