@@ -11,24 +11,28 @@ from hwysim.jit import hot_kernel
 NO_LEADER_GAP = 1.0e6  # [m] gap used when there is no leader
 MIN_GAP_FOR_DIVISION = 0.01  # [m] gaps below this are treated as this (overlap -> maximal braking)
 STOPPED_DESIRED_SPEED = 0.01  # [m/s] a desired speed below this means "stand still"
+OVERSPEED_RAMP = 0.05  # [-] relative excess over the desired speed at which braking reaches comfort_brake
 
 
 @hot_kernel
 def idm_acceleration(v, v_desired, gap, v_leader, accel_max, comfort_brake, time_gap, min_gap, max_brake):
     """IDM acceleration [m/s2] of a follower at speed v [m/s] behind a leader at v_leader.
 
-    The free-road term a(1 - (v/v0)^4) is floored at -comfort_brake so a vehicle entering a lower speed
-    zone slows comfortably instead of by several g. A desired speed below STOPPED_DESIRED_SPEED holds the
+    Below the desired speed the free-road term is IDM's a(1 - (v/v0)^4). Above it, IDM's term would brake by
+    several g after a drop of the limit, and a floored version lags ~15 % behind a falling desired speed
+    (it only reaches 1 m/s2 at v = 1.17 v0); instead the vehicle brakes proportionally to the excess,
+    reaching -comfort_brake at OVERSPEED_RAMP (5 %) over v0, so it tracks a falling limit within ~2.5 %. A desired speed below STOPPED_DESIRED_SPEED holds the
     vehicle still (a broken-down car). The result is clipped to [-max_brake, accel_max].
     """
     if v_desired < STOPPED_DESIRED_SPEED:
         free = -comfort_brake if v > 0.0 else 0.0
-    else:
+    elif v <= v_desired:
         ratio = v / v_desired
         ratio2 = ratio * ratio
         free = accel_max * (1.0 - ratio2 * ratio2)
-        if free < -comfort_brake:
-            free = -comfort_brake
+    else:  # over the desired speed: brake proportionally, -comfort_brake from OVERSPEED_RAMP over
+        over = (v / v_desired - 1.0) / OVERSPEED_RAMP
+        free = -comfort_brake * (over if over < 1.0 else 1.0)
     interaction = 0.0
     if gap < NO_LEADER_GAP:
         closing = v - v_leader

@@ -11,6 +11,9 @@ from hwysim.state import (
 )
 
 
+ZONE_MARGIN_M = 20.0  # [m] a lower zone limit is planned to be reached this far before the zone start
+
+
 @hot_kernel
 def smoothstep5(p):
     """Quintic smoothstep 10p^3 - 15p^4 + 6p^5: zero lateral speed and acceleration at both ends.
@@ -37,11 +40,13 @@ def smoothstep5_rate(p):
 def limit_with_lookahead(zones, cells, ref_length, lookahead_brake, s):
     """Local speed limit [m/s], lowered ahead of a lower-limit zone so it is met at the zone start.
 
-    v_allowed = min(limit here, sqrt(limit_next^2 + 2 b d)) with b = lookahead_brake [m/s2] and d the
-    reference distance to the next zone start.
+    v_allowed = min(limit here, sqrt(limit_next^2 + 2 b (d - margin))) with b = lookahead_brake [m/s2], d the
+    reference distance to the next zone start and margin = ZONE_MARGIN_M, so the lower speed is reached a
+    little before the sign.
     """
     limit_here, distance, limit_next = limit_ahead(zones, cells, ref_length, s)
     if limit_next < limit_here:
+        distance = distance - ZONE_MARGIN_M if distance > ZONE_MARGIN_M else 0.0
         allowed = np.sqrt(limit_next * limit_next + 2.0 * lookahead_brake * distance)
         if allowed < limit_here:
             return allowed

@@ -87,10 +87,11 @@ class BatchSim:
             raise ConfigError(f"env_ids must lie in [0, {self.n_envs - 1}]")
         if isinstance(seed, bool) or int(seed) != seed or seed < 0:
             raise ConfigError(f"seed must be a non-negative integer, got {seed}")
-        episodes = np.broadcast_to(np.asarray(episodes, dtype=np.int64), (n,)).copy()
-        if n and episodes.min() < 0:
-            raise ConfigError("episode ids must be non-negative")
-        densities = np.broadcast_to(np.asarray(densities, dtype=np.float64), (n,)).copy()
+        episodes = self._per_env(episodes, n, "episodes")
+        if not np.all(np.isfinite(episodes) & (episodes == np.floor(episodes)) & (episodes >= 0)):
+            raise ConfigError("episode ids must be non-negative integers")
+        episodes = episodes.astype(np.int64)
+        densities = self._per_env(densities, n, "densities")
         for d in densities:
             check_density(d)
             if d > self.max_density_per_km + 1e-9:
@@ -110,6 +111,20 @@ class BatchSim:
             check_behaviour_mix(row)
         spawn_batch(*self._kernel_args(), env_ids, np.uint64(seed), episodes, densities,
                     mix[:, 0].copy(), mix[:, 1].copy())  # writable copies: a read-only view (n = 1) recompiles
+
+    @staticmethod
+    def _per_env(values, n: int, what: str) -> np.ndarray:
+        """values as a float64 (n,) array: a scalar is repeated; another length is a ConfigError."""
+        try:
+            array = np.asarray(values, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{what} must be numbers, got {values!r}") from None
+        if array.ndim == 0:
+            return np.full(n, float(array))
+        if array.shape != (n,):
+            raise ConfigError(f"{what} must be a number or {n} numbers (one per reset environment), "
+                              f"got shape {array.shape}")
+        return array.copy()
 
     def step(self, cmd_lane=None, cmd_speed=None, n_substeps: int = 1):
         """Advance all running environments; cmd_lane (E,) CMD_*, cmd_speed (E,) [m/s] (None: keep as is)."""

@@ -17,7 +17,7 @@ from numba import njit, prange
 
 from hwysim.jit import hot_kernel
 from hwysim.collisions import detect_collisions
-from hwysim.idm import acc_acceleration, ballistic_update
+from hwysim.idm import STOPPED_DESIRED_SPEED, acc_acceleration, ballistic_update
 from hwysim.kinematics import lateral_offset, refresh_vehicle
 from hwysim.mobil import decide_lane_change, vehicle_idm
 from hwysim.neighbors import leader_in_occupied_lanes, resort
@@ -79,6 +79,8 @@ def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, p
         if (step + i) % decision_steps != 0:
             continue
         if vf[F_LC_DURATION, i] > 0.0 or vf[F_LC_COOLDOWN, i] > 0.0:
+            continue
+        if vf[F_V_DESIRED, i] < STOPPED_DESIRED_SPEED:  # a broken-down car stays in its lane
             continue
         target, duration = decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, step)
         if target >= 0:

@@ -1,0 +1,150 @@
+"""Determinism (SPEC section 1): the same (seed, episode) gives bit-identical trajectories whatever the thread
+count and whatever other environments share the batch; different seeds give different episodes."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hwysim.sim import BatchSim
+from hwysim.state import CMD_KEEP, CMD_LEFT, CMD_RIGHT, EI_EVENTS, EI_STEP
+
+REPO = Path(__file__).resolve().parents[1]
+STEPS = 300
+
+
+def commands(t, n_envs, offset=0):
+    """A fixed, varied command schedule: lane requests now and then, set speeds that change over time."""
+    envs = np.arange(n_envs) + offset
+    lane = np.full(n_envs, CMD_KEEP)
+    lane[(t + 7 * envs) % 97 == 0] = CMD_LEFT
+    lane[(t + 11 * envs) % 131 == 0] = CMD_RIGHT
+    speed = 12.0 + 2.0 * (envs % 7) + 4.0 * np.sin(0.01 * t + envs)
+    return lane, speed
+
+
+def rollout(sim, steps, offset=0):
+    for t in range(steps):
+        sim.step(*commands(t, sim.n_envs, offset))
+
+
+def assert_same(a, b, what=""):
+    assert a.keys() == b.keys()
+    for name in a:
+        assert a[name].dtype == b[name].dtype and np.array_equal(a[name], b[name]), f"{what}: {name} differs"
+
+
+ROLLOUT_SCRIPT = """
+import sys
+import numba
+import numpy as np
+sys.path.insert(0, {tests!r})
+from test_sim_determinism import rollout
+from hwysim.sim import BatchSim
+from hwysim.track import load_track
+
+sim = BatchSim(load_track("train"), 16)
+sim.reset(np.arange(16), np.linspace(5.0, 35.0, 16), seed=9)
+rollout(sim, {steps})
+np.savez({out!r}, threads=numba.config.NUMBA_NUM_THREADS, **sim.snapshot())
+"""
+
+
+def test_identical_for_1_and_2_threads(tmp_path):
+    results = {}
+    for threads in (1, 2):
+        out = tmp_path / f"threads{threads}.npz"
+        script = ROLLOUT_SCRIPT.format(tests=str(REPO / "tests"), steps=STEPS, out=str(out))
+        env = {**os.environ, "NUMBA_NUM_THREADS": str(threads)}
+        done = subprocess.run([sys.executable, "-c", script], env=env, cwd=REPO, capture_output=True, text=True,
+                              timeout=300)
+        assert done.returncode == 0, done.stderr[-3000:]
+        with np.load(out) as data:
+            results[threads] = {name: data[name] for name in data.files}
+        assert int(results[threads].pop("threads")) == threads
+    assert_same(results[1], results[2], "1 vs 2 threads")
+    assert results[1]["env_i"][:, EI_STEP].min() == STEPS  # every environment really ran
+
+
+def test_an_episode_alone_equals_the_same_episode_inside_a_batch(train_track):
+    episode, density, seed, slot = 5, 25.0, 3, 37
+    alone = BatchSim(train_track, 1)
+    alone.reset([episode], [density], seed=seed)
+    rng = np.random.default_rng(0)
+    n = 64
+    batch = BatchSim(train_track, n)
+    batch.reset(100 + np.arange(n), rng.uniform(0.0, 35.0, n), seed=seed,
+                behaviour_mix=rng.dirichlet(np.ones(3), n))
+    rollout(batch, 50)  # the batch has been running for a while when the episode starts in `slot`
+    batch.reset([episode], [density], seed=seed, env_ids=[slot])
+    a = alone.snapshot()
+    b = batch.snapshot()
+    for name in a:
+        assert np.array_equal(a[name][0], b[name][slot]), name
+    ta_states = set()
+    for t in range(STEPS):
+        lane, speed = commands(t, 1)
+        others_lane, others_speed = commands(t + 50, n)
+        others_lane[slot], others_speed[slot] = lane[0], speed[0]
+        alone.step(lane, speed)
+        batch.step(others_lane, others_speed)
+        ta_states.add(int(alone.ego.ta_state[0]))
+    a = alone.snapshot()
+    b = batch.snapshot()
+    for name in a:
+        assert np.array_equal(a[name][0], b[name][slot]), name
+    assert alone.episodes.step[0] == STEPS and not alone.episodes.done[0]
+    assert len(ta_states) >= 3  # the episode saw Travel Assist activity, not just cruising
+
+
+def test_same_seed_and_episode_twice_is_identical_other_seeds_differ(train_track):
+    def run(seed, episodes):
+        sim = BatchSim(train_track, 4)
+        sim.reset(episodes, [5.0, 15.0, 25.0, 35.0], seed=seed)
+        start = sim.snapshot()
+        rollout(sim, 200)
+        return start, sim.snapshot()
+
+    first = run(1, [0, 1, 2, 3])
+    again = run(1, [0, 1, 2, 3])
+    assert_same(first[0], again[0], "reset")
+    assert_same(first[1], again[1], "rollout")
+    other_seed = run(2, [0, 1, 2, 3])
+    other_episodes = run(1, [4, 5, 6, 7])
+    for other in (other_seed, other_episodes):
+        for e in range(4):
+            assert not np.array_equal(first[0]["vehicle_f"][e], other[0]["vehicle_f"][e])  # other spawn
+            assert not np.array_equal(first[1]["vehicle_f"][e], other[1]["vehicle_f"][e])
+            assert first[0]["key"][e] != other[0]["key"][e]
+
+
+def test_reset_overwrites_everything_of_the_previous_episode(train_track):
+    fresh = BatchSim(train_track, 2)
+    fresh.reset([3, 4], [20.0, 30.0], seed=5)
+    used = BatchSim(train_track, 2)
+    used.reset([0, 1], [35.0, 10.0], seed=6)
+    rollout(used, 200)
+    used.reset([3, 4], [20.0, 30.0], seed=5)
+    assert_same(fresh.snapshot(), used.snapshot(), "reset after use")
+
+
+@pytest.mark.parametrize("n_substeps", [1, 10])
+def test_substeps_equal_single_steps(train_track, n_substeps):
+    a = BatchSim(train_track, 3)
+    b = BatchSim(train_track, 3)
+    for sim in (a, b):
+        sim.reset(np.arange(3), 20.0, seed=8)
+    lane = np.array([CMD_LEFT, CMD_KEEP, CMD_RIGHT])
+    speed = np.array([15.0, 20.0, 25.0])
+    for _ in range(40 // n_substeps):
+        a.step(lane, speed, n_substeps=n_substeps)
+    for _ in range(40):
+        b.step(lane, speed)
+    sa, sb = a.snapshot(), b.snapshot()
+    for name in ("vehicle_f", "vehicle_i", "env_f", "key"):
+        assert np.array_equal(sa[name], sb[name]), name
+    events = int(EI_EVENTS)  # the OR over the substeps vs the last step's bits
+    assert np.array_equal(np.delete(sa["env_i"], events, axis=1), np.delete(sb["env_i"], events, axis=1))
