@@ -86,8 +86,13 @@ class EpisodeRecorder:
         return {name: buffer[env, :n_steps] for name, buffer in self.buffers.items()}
 
 
-def prepare_output(out: Path, config: CollectConfig, resume: bool) -> list[str]:
-    """Create or check the output directory; returns the shards already complete."""
+def prepare_output(out: Path, config: CollectConfig, resume: bool, shard_index: int = 0,
+                   num_shards: int = 1) -> list[str]:
+    """Create or check the output directory; returns the shards already complete.
+
+    Without resume, refuse only when this machine's share (units u % num_shards == shard_index) already has
+    shards: the other machines' shards in a shared --out are no reason to ask for --resume.
+    """
     config_dict = asdict(config)
     if (out / "manifest.json").exists():
         manifest = read_manifest(out)
@@ -96,9 +101,11 @@ def prepare_output(out: Path, config: CollectConfig, resume: bool) -> list[str]:
             raise DatasetError(f"{out} holds a different dataset (differs in: {', '.join(differing)}); "
                                f"choose another --out")
         done = completed_shards(out)
-        if done and not resume:
-            raise DatasetError(f"{out} already holds {len(done)} shard(s) of this dataset; pass --resume to "
-                               f"continue it")
+        mine = {shard_name(u) for u in range(config.n_units) if u % num_shards == shard_index}
+        own_done = [name for name in done if name in mine]
+        if own_done and not resume:
+            raise DatasetError(f"{out} already holds {len(own_done)} shard(s) of this dataset; pass --resume "
+                               f"to continue it")
         return done
     if out.exists() and any(out.iterdir()):
         raise DatasetError(f"{out} is not empty and holds no hwysim dataset; choose another --out")
@@ -119,7 +126,7 @@ def collect(out, config: CollectConfig, n_envs: int = 64, shard_index: int = 0, 
         raise ConfigError(f"--shard-index must be in [0, --num-shards - 1], got {shard_index} of {num_shards}")
     track = load_track(config.track)
     out = Path(out)
-    done = set(prepare_output(out, config, resume))
+    done = set(prepare_output(out, config, resume, shard_index, num_shards))
     units = [u for u in range(config.n_units) if u % num_shards == shard_index and shard_name(u) not in done]
     queue = [(u, ep) for u in units for ep in config.unit_episodes(u)]
     pending = {u: len(config.unit_episodes(u)) for u in units}

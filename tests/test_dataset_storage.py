@@ -1,0 +1,298 @@
+"""Dataset storage (SPEC section 4): deterministic, atomically written shards; resume after an interruption;
+checksums that name the bad shard; refusal of a wrong --out; splitting across machines (shard index/count).
+
+All runs go through the `hwysim collect` command line in subprocesses, on one small dataset definition
+(4 episodes of 400 steps, one episode per shard), compared with one clean reference run.
+"""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hwysim.dataset.reader import Dataset
+from hwysim.dataset.schema import COLUMNS, EPISODE_COLUMNS
+from hwysim.dataset.storage import DatasetError, verify_shard
+
+REPO = Path(__file__).resolve().parents[1]
+DATASET = ["--episodes", "4", "--steps-per-episode", "400", "--seed", "21", "--episodes-per-shard", "1"]
+N_SHARDS = 4
+SHARD_NAMES = [f"shard-{u:05d}" for u in range(N_SHARDS)]
+FILES_PER_SHARD = len(COLUMNS) + len(EPISODE_COLUMNS) + 1  # columns, episode table, shard.json
+
+
+def hwysim(*args, threads=1, timeout=120):
+    env = {**os.environ, "NUMBA_NUM_THREADS": str(threads)}
+    return subprocess.run([sys.executable, "-m", "hwysim.cli", *map(str, args)], env=env, cwd=REPO,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def collect(out, *extra, envs=2, threads=1, dataset=DATASET):
+    return hwysim("collect", "--out", out, *dataset, "--envs", envs, "--no-progress", "--json", *extra,
+                  threads=threads)
+
+
+def collected(out, *extra, **kw):
+    done = collect(out, *extra, **kw)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout)
+
+
+def one_line_error(done, *needles):
+    """Exit 2, exactly one line on stderr (no traceback) that contains every needle."""
+    assert done.returncode == 2, (done.returncode, done.stdout, done.stderr)
+    assert "Traceback" not in done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1, done.stderr
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    return lines[0]
+
+
+def dataset_files(root):
+    """{relative path: bytes} of the manifest and every file of every complete shard folder."""
+    root = Path(root)
+    files = {"manifest.json": (root / "manifest.json").read_bytes()}
+    for folder in sorted((root / "shards").glob("shard-*")):
+        for path in sorted(folder.iterdir()):
+            files[str(path.relative_to(root))] = path.read_bytes()
+    return files
+
+
+def assert_same_dataset(a, b):
+    fa, fb = dataset_files(a), dataset_files(b)
+    assert sorted(fa) == sorted(fb)
+    differing = [name for name in fa if fa[name] != fb[name]]
+    assert not differing, f"files differ: {differing[:10]}"
+
+
+def stat_of(root):
+    return {str(p.relative_to(root)): (p.stat().st_mtime_ns, p.stat().st_ino, p.stat().st_size)
+            for p in sorted(Path(root).rglob("*"))}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The clean, uninterrupted run: NUMBA_NUM_THREADS=1, 2 environments."""
+    out = tmp_path_factory.mktemp("storage") / "reference"
+    summary = collected(out)
+    assert summary["units_written"] == N_SHARDS and summary["units_skipped"] == 0
+    assert sorted(p.name for p in (out / "shards").iterdir()) == SHARD_NAMES  # no temporary folders left
+    files = dataset_files(out)
+    assert len(files) == 1 + N_SHARDS * FILES_PER_SHARD
+    assert sum(name.endswith(".npy") for name in files) == N_SHARDS * (FILES_PER_SHARD - 1)
+    ds = Dataset(out, verify=True)
+    assert ds.shard_names == SHARD_NAMES and len(ds) == summary["samples"] > 0
+    assert ds.manifest["totals"]["episodes"] == 4
+    return out
+
+
+def copy_of(reference, tmp_path, name="copy"):
+    out = tmp_path / name
+    shutil.copytree(reference, out)  # copy2: sizes, bytes and modification times kept
+    return out
+
+
+# --------------------------------------------------------------------------- determinism
+def test_same_seed_same_bytes_for_1_and_2_threads(reference, tmp_path):
+    out = tmp_path / "threads2"
+    summary = collected(out, threads=2, envs=3)  # other thread count, other batch
+    assert summary["units_written"] == N_SHARDS
+    assert_same_dataset(reference, out)
+
+
+def test_another_seed_gives_other_data(reference, tmp_path):
+    other = [*DATASET]
+    other[other.index("--seed") + 1] = "22"
+    other[other.index("--episodes") + 1] = "1"
+    out = tmp_path / "seed22"
+    collected(out, dataset=other)
+    a = (reference / "shards" / "shard-00000" / "ego_x.npy").read_bytes()
+    b = (out / "shards" / "shard-00000" / "ego_x.npy").read_bytes()
+    assert a != b
+
+
+# --------------------------------------------------------------------------- resume
+def test_resume_after_a_lost_unit_equals_the_clean_run(reference, tmp_path):
+    """A kill before unit 2 was renamed into place leaves no shard-00002 (or only a temporary folder): the
+    shard is written whole in a temporary folder and renamed, and every unit is a pure function of
+    (seed, episodes), so deleting a completed shard is the same state as a kill before it completed."""
+    out = copy_of(reference, tmp_path)
+    before = stat_of(out)
+    shutil.rmtree(out / "shards" / "shard-00002")
+    # a unit of a killed process, written up to its shard.json but not renamed into place
+    leftover = out / "shards" / ".shard-00002.tmp-123"
+    shutil.copytree(reference / "shards" / "shard-00002", leftover)
+    (leftover / "ego_x.npy").write_bytes(b"\x93NUMPY half")
+    # without --resume the existing dataset is refused
+    one_line_error(collect(out), "--resume")
+    summary = collected(out, "--resume", envs=3)
+    assert summary["units_written"] == 1 and summary["units_skipped"] == N_SHARDS - 1
+    assert_same_dataset(reference, out)
+    # the other shards were not rewritten
+    after = stat_of(out)
+    for name, info in before.items():
+        if name.startswith("shards/shard-") and not name.startswith("shards/shard-00002"):
+            assert after[name] == info, name
+    ds = Dataset(out, verify=True)  # the leftover temporary folder is no shard
+    assert ds.shard_names == SHARD_NAMES
+
+
+def test_resume_after_a_real_kill_equals_the_clean_run(reference, tmp_path):
+    """SIGKILL the collection as soon as its first shard appears (one environment: units finish one after
+    another), then --resume."""
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "hwysim.cli", "collect", "--out", str(out), *DATASET, "--envs", "1",
+           "--no-progress"]
+    proc = subprocess.Popen(cmd, cwd=REPO, env={**os.environ, "NUMBA_NUM_THREADS": "1"},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    try:
+        while not (out / "shards" / "shard-00000").exists() and proc.poll() is None:
+            assert time.monotonic() < deadline, "no shard appeared"
+            time.sleep(0.002)
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    interrupted = proc.returncode == -signal.SIGKILL
+    complete = sorted(p.name for p in (out / "shards").glob("shard-*"))
+    assert complete and complete[0] == "shard-00000", proc.stderr.read()
+    # what is on disk is consistent: every complete shard verifies, the manifest lists only complete shards
+    for name in complete:
+        verify_shard(out, name)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert {s["name"] for s in manifest["shards"]} <= set(complete)
+    if manifest["shards"]:
+        Dataset(out, verify=True)
+    else:  # killed between the rename of shard 0 and the manifest update
+        with pytest.raises(DatasetError, match="no completed shards"):
+            Dataset(out)
+    summary = collected(out, "--resume")
+    assert summary["units_skipped"] == len(complete)
+    assert summary["units_written"] == N_SHARDS - len(complete)
+    assert_same_dataset(reference, out)
+    if not interrupted or len(complete) == N_SHARDS:
+        pytest.skip("the run finished before it could be killed; the resumed dataset was still checked")
+
+
+def test_resume_of_a_complete_dataset_writes_nothing(reference, tmp_path):
+    out = copy_of(reference, tmp_path)
+    before = stat_of(out)
+    summary = collected(out, "--resume")
+    assert summary["units_written"] == 0 and summary["units_skipped"] == N_SHARDS and summary["samples"] == 0
+    after = stat_of(out)
+    shard_files = {k: v for k, v in before.items() if k != "manifest.json"}
+    assert {k: v for k, v in after.items() if k != "manifest.json"} == shard_files
+    assert_same_dataset(reference, out)  # the manifest has the same bytes too
+
+
+# --------------------------------------------------------------------------- corruption
+def test_flipped_byte_is_reported_with_the_shard(reference, tmp_path):
+    out = copy_of(reference, tmp_path)
+    path = out / "shards" / "shard-00001" / "ego_speed.npy"
+    data = bytearray(path.read_bytes())
+    data[-3] ^= 0x01  # inside the array data, the size is unchanged
+    path.write_bytes(bytes(data))
+    Dataset(out)  # opening without verification does not read every byte
+    with pytest.raises(DatasetError, match="shard-00001.*ego_speed.npy"):
+        Dataset(out, verify=True)
+    one_line_error(hwysim("stats", out, "--verify"), "shard-00001", "ego_speed.npy")
+    # the other shards are fine
+    for name in ("shard-00000", "shard-00002", "shard-00003"):
+        verify_shard(out, name)
+
+
+def test_truncated_file_is_reported_with_the_shard(reference, tmp_path):
+    out = copy_of(reference, tmp_path)
+    path = out / "shards" / "shard-00002" / "ego_speed.npy"
+    path.write_bytes(path.read_bytes()[:-100])
+    with pytest.raises(DatasetError, match="shard-00002.*ego_speed.npy"):
+        Dataset(out, verify=True)
+    one_line_error(hwysim("stats", out, "--verify"), "shard-00002", "ego_speed.npy")
+    # without --verify, reading the column fails just as clearly (stats reads ego_speed)
+    with pytest.raises(DatasetError, match="shard-00002.*ego_speed.npy"):
+        Dataset(out).column("ego_speed")
+    one_line_error(hwysim("stats", out), "shard-00002", "ego_speed.npy")
+
+
+def test_missing_files_are_reported_with_the_shard(reference, tmp_path):
+    out = copy_of(reference, tmp_path)
+    (out / "shards" / "shard-00003" / "future_xy.npy").unlink()
+    with pytest.raises(DatasetError, match="shard-00003.*future_xy.npy.*missing"):
+        Dataset(out, verify=True)
+    one_line_error(hwysim("stats", out, "--verify"), "shard-00003", "future_xy.npy")
+    with pytest.raises(DatasetError, match="shard-00003.*future_xy.npy"):
+        Dataset(out).column("future_xy")
+    (out / "shards" / "shard-00001" / "shard.json").unlink()
+    with pytest.raises(DatasetError, match="shard-00001"):
+        Dataset(out)
+    one_line_error(hwysim("stats", out), "shard-00001", "shard.json")
+
+
+def test_manifest_of_another_schema_version_is_refused(reference, tmp_path):
+    out = copy_of(reference, tmp_path)
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["schema_version"] = 99
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DatasetError, match="schema version 99.*version 1"):
+        Dataset(out)
+    one_line_error(hwysim("stats", out), "schema version 99")
+    one_line_error(collect(out, "--resume"), "schema version 99")
+
+
+# --------------------------------------------------------------------------- --out
+def test_out_with_another_dataset_is_refused(reference, tmp_path):
+    out = copy_of(reference, tmp_path)
+    before = stat_of(out)
+    other = [*DATASET]
+    other[other.index("--seed") + 1] = "5"
+    line = one_line_error(collect(out, "--resume", dataset=other), "different dataset", "seed")
+    assert "episodes" not in line.split("differs in:")[1]
+    one_line_error(collect(out, "--steps-per-episode", "500"), "different dataset", "steps_per_episode")
+    assert stat_of(out) == before  # nothing written
+
+
+def test_non_dataset_directory_is_refused(tmp_path):
+    out = tmp_path / "notes"
+    out.mkdir()
+    (out / "todo.txt").write_text("not a dataset\n")
+    one_line_error(collect(out), "not empty", "no hwysim dataset")
+    one_line_error(collect(out, "--resume"), "not empty")
+    assert sorted(p.name for p in out.iterdir()) == ["todo.txt"]
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "manifest.json").write_text("{not json")
+    one_line_error(collect(bad, "--resume"), "manifest")
+    one_line_error(hwysim("stats", tmp_path / "nothing-here"), "not a hwysim dataset")
+
+
+def test_rerun_without_resume_is_refused(reference, tmp_path):
+    out = copy_of(reference, tmp_path)
+    before = stat_of(out)
+    one_line_error(collect(out), "already holds 4 shard(s)", "--resume")
+    assert stat_of(out) == before
+
+
+# --------------------------------------------------------------------------- splitting across machines
+def test_two_machines_make_the_same_dataset(reference, tmp_path):
+    out = tmp_path / "split"
+    first = collected(out, "--num-shards", "2", "--shard-index", "0")
+    assert first["units_written"] == 2
+    assert sorted(p.name for p in (out / "shards").iterdir()) == ["shard-00000", "shard-00002"]
+    assert [s["name"] for s in Dataset(out, verify=True).manifest["shards"]] == ["shard-00000", "shard-00002"]
+    # the second machine starts after the first finished; other machines' shards need no --resume
+    second = collected(out, "--num-shards", "2", "--shard-index", "1", envs=1)
+    assert second["units_written"] == 2 and second["units_skipped"] == 2
+    assert first["samples"] + second["samples"] == len(Dataset(reference))
+    assert_same_dataset(reference, out)
+    # a machine whose own shards are there is refused without --resume, and has nothing to do with it
+    one_line_error(collect(out, "--num-shards", "2", "--shard-index", "1"), "--resume")
+    again = collected(out, "--num-shards", "2", "--shard-index", "0", "--resume")
+    assert again["units_written"] == 0
+    assert_same_dataset(reference, out)
