@@ -16,8 +16,8 @@ from numba import njit, prange
 
 from hwysim.jit import hot_kernel
 from hwysim.poses import vehicle_pose
-from hwysim.road import limit_ahead
-from hwysim.state import EF_TA_TIME, EGO, EI_COUNT, EI_TA_DIR, EI_TA_STATE, F_D, F_LENGTH, F_V
+from hwysim.road import limit_ahead, road_position
+from hwysim.state import EF_TA_TIME, EGO, EI_COUNT, EI_TA_DIR, EI_TA_STATE, F_D, F_LENGTH, F_S, F_V
 
 N_OBJECTS = 20
 OBJECT_RANGE_M = 100.0  # [m]
@@ -109,7 +109,7 @@ def observe_env(vf, vi, ef, ei, segs, zones, cells, lane_offset, lane_width, ref
     n_found = 0
     distances = obj_rows[4]
     for i in range(1, count):
-        x, y, _ = vehicle_pose(vf, vi, segs, cells, lane_offset, ref_length, i)
+        x, y = road_position(segs, cells, ref_length, vf[F_S, i], vf[F_D, i])
         dx = x - ex
         dy = y - ey
         dist = np.sqrt(dx * dx + dy * dy)

@@ -17,7 +17,7 @@ from hwysim.geometry import CELL_M
 from hwysim.track import TrackArrays
 
 # columns of RoadTables.segs / .zones / .cells
-SEG_S0, SEG_KAPPA, SEG_X0, SEG_Y0, SEG_HEADING0 = 0, 1, 2, 3, 4
+SEG_S0, SEG_KAPPA, SEG_X0, SEG_Y0, SEG_HEADING0, SEG_COS0, SEG_SIN0, SEG_CX, SEG_CY = 0, 1, 2, 3, 4, 5, 6, 7, 8
 ZONE_S0, ZONE_LIMIT = 0, 1
 CELL_SEGMENT, CELL_ZONE = 0, 1
 
@@ -25,8 +25,9 @@ CELL_SEGMENT, CELL_ZONE = 0, 1
 class RoadTables(NamedTuple):
     """What the step kernel knows of the road; kernels receive the members as separate arguments.
 
-    segs:        (S, 5) float64  [segment start s [m], signed curvature [1/m], start x [m], start y [m],
-                                  start heading [rad]]
+    segs:        (S, 9) float64  [segment start s [m], signed curvature [1/m], start x [m], start y [m],
+                                  start heading [rad], its cos, its sin, arc centre x [m], arc centre y [m]
+                                  (the centre columns are 0 on straights)]
     zones:       (Z, 2) float64  [zone start s [m], speed limit [m/s]]
     cells:       (C, 2) int64    [segment, zone] containing s = c * CELL_M
     lane_offset: (L,) float64 [m] lateral offset of each lane centre
@@ -41,9 +42,16 @@ class RoadTables(NamedTuple):
 
 
 def road_tables(arrays: TrackArrays) -> RoadTables:
+    kappa = arrays.seg_curvature
+    cos0, sin0 = np.cos(arrays.seg_heading0), np.sin(arrays.seg_heading0)
+    arc = kappa != 0.0
+    radius = np.divide(1.0, kappa, out=np.zeros_like(kappa), where=arc)  # signed [m]
+    centre_x = np.where(arc, arrays.seg_x0 - radius * sin0, 0.0)
+    centre_y = np.where(arc, arrays.seg_y0 + radius * cos0, 0.0)
     return RoadTables(
-        segs=np.ascontiguousarray(np.stack([arrays.seg_s0, arrays.seg_curvature, arrays.seg_x0, arrays.seg_y0,
-                                            arrays.seg_heading0], axis=1), np.float64),
+        segs=np.ascontiguousarray(np.stack([arrays.seg_s0, kappa, arrays.seg_x0, arrays.seg_y0,
+                                            arrays.seg_heading0, cos0, sin0, centre_x, centre_y], axis=1),
+                                  np.float64),
         zones=np.ascontiguousarray(np.stack([arrays.zone_s0, arrays.zone_limit], axis=1), np.float64),
         cells=np.ascontiguousarray(np.stack([arrays.cell_segment, arrays.cell_zone], axis=1), np.int64),
         lane_offset=np.ascontiguousarray(arrays.lane_offset, np.float64),
@@ -91,15 +99,24 @@ def limit_ahead(zones, cells, ref_length, s):
 def road_pose(segs, cells, ref_length, s, d):
     """(x [m], y [m], tangent heading [rad], unwrapped) of the point at arc length s, offset d.
 
-    Same chord form as hwysim.geometry (exact on straights and arcs, finite as kappa -> 0).
+    Straight: p0 + u t0 + d n0 with the stored cos/sin of the start heading (no trigonometry). Arc of signed
+    radius R = 1/kappa about its centre c: heading h = h0 + kappa u, p = c + (R - d) (sin h, -cos h).
+    Equal to hwysim.geometry.frenet_to_world (tests compare them).
     """
     g = segment_index(segs, cells, ref_length, s)
     u = s - segs[g, SEG_S0]
-    phi = segs[g, SEG_KAPPA] * u
-    half = 0.5 * phi
-    chord = u * (math.sin(half) / half if abs(half) > 1e-9 else 1.0 - half * half / 6.0)
-    h0 = segs[g, SEG_HEADING0]
-    heading = h0 + phi
-    x = segs[g, SEG_X0] + chord * math.cos(h0 + half) - d * math.sin(heading)
-    y = segs[g, SEG_Y0] + chord * math.sin(h0 + half) + d * math.cos(heading)
-    return x, y, heading
+    kappa = segs[g, SEG_KAPPA]
+    if kappa == 0.0:
+        c0 = segs[g, SEG_COS0]
+        s0 = segs[g, SEG_SIN0]
+        return segs[g, SEG_X0] + u * c0 - d * s0, segs[g, SEG_Y0] + u * s0 + d * c0, segs[g, SEG_HEADING0]
+    heading = segs[g, SEG_HEADING0] + kappa * u
+    arm = 1.0 / kappa - d
+    return segs[g, SEG_CX] + arm * math.sin(heading), segs[g, SEG_CY] - arm * math.cos(heading), heading
+
+
+@hot_kernel
+def road_position(segs, cells, ref_length, s, d):
+    """(x [m], y [m]) of road_pose."""
+    x, y, _ = road_pose(segs, cells, ref_length, s, d)
+    return x, y

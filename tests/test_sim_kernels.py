@@ -474,3 +474,19 @@ def test_detect_collisions_matches_brute_force(train_track):
         assert (new_traffic > 0) == bool(overlapping)
         hits += len(overlapping) > 0
     assert hits > 5
+
+
+def test_road_pose_matches_geometry(train_track, eval_track):
+    """road.road_pose (plain arrays, centre form on arcs) equals geometry.frenet_to_world on random points."""
+    from hwysim.geometry import frenet_to_world
+    from hwysim.road import road_pose, road_tables
+
+    rng = np.random.default_rng(7)
+    for track in (train_track, eval_track):
+        a = track.arrays
+        r = road_tables(a)
+        for s, d in zip(rng.uniform(0.0, a.ref_length, 400), rng.uniform(-2.0, 9.5, 400)):
+            x, y, h = road_pose(r.segs, r.cells, r.ref_length, s, d)
+            gx, gy, gh = frenet_to_world(a, s, d)
+            assert (x, y) == pytest.approx((gx, gy), abs=1e-7)
+            assert math.remainder(h - gh, 2.0 * math.pi) == pytest.approx(0.0, abs=1e-9)
