@@ -20,6 +20,7 @@ from hwysim.dataset.storage import (
 )
 from hwysim.errors import ConfigError
 from hwysim.observe import Observer
+from hwysim.rollout import EpisodeSpec, Sink, run_episodes
 from hwysim.params import SimParams
 from hwysim.sim import MAX_DENSITY_PER_KM, BatchSim
 from hwysim.state import CMD_LEFT, CMD_RIGHT, DONE_COLLISION, EGO
@@ -130,7 +131,6 @@ def collect(out, config: CollectConfig, n_envs: int = 64, shard_index: int = 0, 
     units = [u for u in range(config.n_units) if u % num_shards == shard_index and shard_name(u) not in done]
     queue = [(u, ep) for u in units for ep in config.unit_episodes(u)]
     pending = {u: len(config.unit_episodes(u)) for u in units}
-    finished: dict[int, list] = {u: [] for u in units}
     summary = {"out": str(out), "units_skipped": len(done), "units_written": 0, "samples": 0, "raw_steps": 0}
     if not queue:
         write_manifest(out, asdict(config))
@@ -139,88 +139,70 @@ def collect(out, config: CollectConfig, n_envs: int = 64, shard_index: int = 0, 
     params = (params or SimParams())._replace(max_steps=config.steps_per_episode)
     n_envs = min(n_envs, len(queue))
     sim = BatchSim(track, n_envs, max_density_per_km=max(config.density_max, 1.0), params=params)
-    observer = Observer(sim)
-    expert = ExpertPolicy(sim)
-    recorder = EpisodeRecorder(n_envs, config.steps_per_episode)
-    env_task: list = [None] * n_envs
-    scenario: list = [None] * n_envs
-    next_task = 0
+    specs = []
+    for unit, episode in queue:
+        density, mix = episode_scenario(config.seed, episode, config.density_min, config.density_max)
+        specs.append(EpisodeSpec(episode=episode, density=density, behaviour_mix=mix, tag=unit))
+    sink = DatasetSink(out, config, n_envs, pending, summary, _progress_bar(progress, len(queue)))
+    run_episodes(sim, Observer(sim), ExpertPolicy(sim), specs, config.seed, [sink])
+    sink.close()
+    return summary
 
-    def start(envs: list[int]) -> None:
-        nonlocal next_task
-        started = []
-        for e in envs:
-            if next_task < len(queue):
-                env_task[e] = queue[next_task]
-                next_task += 1
-                started.append(e)
-            else:
-                env_task[e] = None
-        if not started:
-            return
-        ids = np.array(started)
-        episodes = np.array([env_task[e][1] for e in started])
-        scen = [episode_scenario(config.seed, int(ep), config.density_min, config.density_max) for ep in episodes]
-        for e, sc in zip(started, scen):
-            scenario[e] = sc
-        sim.reset(episodes, [sc[0] for sc in scen], seed=config.seed, env_ids=ids,
-                  behaviour_mix=np.array([sc[1] for sc in scen]))
-        expert.reset(ids)
 
-    start(list(range(n_envs)))
-    bar = _progress_bar(progress, len(queue))
-    t0 = time.perf_counter()
-    vehicles = sim.vehicles
-    while any(task is not None for task in env_task):
-        running = np.flatnonzero(sim.episodes.done == 0)
-        obs = observer.observe()
-        cmd_lane, cmd_speed = expert.act(obs)
-        steps = sim.episodes.step[running].copy()
-        recorder.record(running, steps, {
+class DatasetSink(Sink):
+    """Records the raw columns of every step, processes each finished episode, writes complete units."""
+
+    def __init__(self, out: Path, config: CollectConfig, n_envs: int, pending: dict, summary: dict, bar):
+        self.out, self.config, self.pending, self.summary, self.bar = out, config, pending, summary, bar
+        self.recorder = EpisodeRecorder(n_envs, config.steps_per_episode)
+        self.finished: dict[int, list] = {unit: [] for unit in pending}
+        self.t0 = time.perf_counter()
+
+    def before_step(self, sim, obs, cmd_lane, cmd_speed, running, steps) -> None:
+        self.recorder.record(running, steps, {
             "episode": sim.episodes.episode[running], "step": steps, "ego_speed": obs.ego_speed[running],
             "speed_limit": obs.speed_limit[running], "lane_id": obs.lane_id[running],
             "left_available": obs.left_available[running], "right_available": obs.right_available[running],
             "ta_state": obs.ta_state[running], "ta_dir": obs.ta_dir[running],
-            "ego_moving_laterally": vehicles.lc_duration[running, EGO] > 0.0,
+            "ego_moving_laterally": sim.vehicles.lc_duration[running, EGO] > 0.0,
             "ego_x": obs.ego_x[running], "ego_y": obs.ego_y[running], "ego_heading": obs.ego_heading[running],
             "command": cmd_lane[running], "set_speed": cmd_speed[running],
             "obj_speed": obs.obj_speed[running], "obj_x": obs.obj_x[running], "obj_y": obs.obj_y[running],
             "obj_lane_id": obs.obj_lane_id[running], "obj_length": obs.obj_length[running],
         })
-        sim.step(cmd_lane, cmd_speed)
-        recorder.buffers["events"][running, steps] = sim.episodes.events[running]
-        ended = [int(e) for e in running if sim.episodes.done[e]]
-        for e in ended:
-            unit, episode = env_task[e]
-            n_raw = int(sim.episodes.step[e])
-            raw = recorder.episode(e, n_raw)
-            collided = bool(sim.episodes.done_reason[e] == DONE_COLLISION)
-            samples = process_episode(raw, collided)
-            density, mix = scenario[e]
-            info = {"episode": episode, "density": density, "share_slow": mix[0], "share_normal": mix[1],
-                    "share_fast": mix[2], "samples": samples["step"].shape[0], "raw_steps": n_raw,
-                    "raw_left_commands": int((raw["command"] == CMD_LEFT).sum()),
-                    "raw_right_commands": int((raw["command"] == CMD_RIGHT).sum()),
-                    "done_reason": int(sim.episodes.done_reason[e]),
-                    "collision_kind": int(sim.episodes.collision_kind[e])}
-            finished[unit].append((info, samples))
-            summary["samples"] += info["samples"]
-            summary["raw_steps"] += n_raw
-            pending[unit] -= 1
-            if pending[unit] == 0:
-                _write_unit(out, unit, finished.pop(unit))
-                write_manifest(out, asdict(config))
-                summary["units_written"] += 1
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(samples_per_s=f"{summary['samples'] / (time.perf_counter() - t0):,.0f}")
-        if ended:
-            start(ended)
-    if bar is not None:
-        bar.close()
-    summary["seconds"] = time.perf_counter() - t0
-    summary["samples_per_s"] = summary["samples"] / summary["seconds"]
-    return summary
+
+    def after_step(self, sim, running, steps) -> None:
+        self.recorder.buffers["events"][running, steps] = sim.episodes.events[running]
+
+    def episode_ended(self, sim, env, spec) -> None:
+        n_raw = int(sim.episodes.step[env])
+        raw = self.recorder.episode(env, n_raw)
+        samples = process_episode(raw, bool(sim.episodes.done_reason[env] == DONE_COLLISION))
+        mix = spec.behaviour_mix
+        info = {"episode": spec.episode, "density": spec.density, "share_slow": mix[0], "share_normal": mix[1],
+                "share_fast": mix[2], "samples": samples["step"].shape[0], "raw_steps": n_raw,
+                "raw_left_commands": int((raw["command"] == CMD_LEFT).sum()),
+                "raw_right_commands": int((raw["command"] == CMD_RIGHT).sum()),
+                "done_reason": int(sim.episodes.done_reason[env]),
+                "collision_kind": int(sim.episodes.collision_kind[env])}
+        unit = spec.tag
+        self.finished[unit].append((info, samples))
+        self.summary["samples"] += info["samples"]
+        self.summary["raw_steps"] += n_raw
+        self.pending[unit] -= 1
+        if self.pending[unit] == 0:
+            _write_unit(self.out, unit, self.finished.pop(unit))
+            write_manifest(self.out, asdict(self.config))
+            self.summary["units_written"] += 1
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(samples_per_s=f"{self.summary['samples'] / (time.perf_counter() - self.t0):,.0f}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        self.summary["seconds"] = time.perf_counter() - self.t0
+        self.summary["samples_per_s"] = self.summary["samples"] / self.summary["seconds"]
 
 
 def _write_unit(out: Path, unit: int, episodes: list) -> None:
