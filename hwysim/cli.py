@@ -15,12 +15,12 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hwysim.commands import bench, collect, simulate, stats, track
+    from hwysim.commands import bench, collect, eval as eval_command, simulate, stats, track, train
 
     parser = OneLineParser(prog="hwysim", description="Fast vectorised highway traffic simulator and learned "
                                                       "tactical planner (the SwapTransformer pipeline).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
-    for module in (collect, stats, simulate, bench, track):
+    for module in (collect, stats, train, eval_command, simulate, bench, track):
         module.register(sub)
     return parser
 

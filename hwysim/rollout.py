@@ -62,7 +62,6 @@ def run_episodes(sim: BatchSim, observer: Observer, policy: Policy, specs: list[
     queue.reverse()  # pop() from the end takes them in order
 
     def start(envs) -> None:
-        started = [e for e in envs if queue]
         for e in envs:
             env_spec[e] = queue.pop() if queue else None
         started = [e for e in envs if env_spec[e] is not None]

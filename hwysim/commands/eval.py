@@ -1,0 +1,94 @@
+"""`hwysim eval`: closed-loop evaluation on the unseen track, the paper's Table 2 (SPEC section 7)."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("eval", help="closed-loop evaluation of policies (the paper's Table 2)")
+    p.add_argument("--checkpoint", action="append", default=[], help="a trained model (repeatable: one row each)")
+    p.add_argument("--policy", action="append", default=[], choices=["expert"],
+                   help="a built-in policy as a reference row (default when no --checkpoint: expert)")
+    p.add_argument("--densities", default="5,15,25", help="comma-separated vehicles/km, 0-60 (default: 5,15,25)")
+    p.add_argument("--episodes", type=int, default=50, help="episodes per density (default: 50)")
+    p.add_argument("--seed", type=int, default=0, help="seed; every policy drives the same episodes (default: 0)")
+    p.add_argument("--track", default="eval", help="built-in track name or TOML file (default: eval)")
+    p.add_argument("--max-steps", type=int, default=20_000, help="step budget per episode (default: 20000)")
+    p.add_argument("--envs", type=int, default=50, help="parallel environments (default: 50)")
+    p.add_argument("--decision-period", type=float, default=0.1, help="model decision period, s (default: 0.1)")
+    p.add_argument("--device", default="cpu", help="torch device for models (default: cpu)")
+    p.add_argument("--out", default="eval-results", help="directory for table.md and results.json")
+    p.add_argument("--rrd", type=int, default=0, metavar="N",
+                   help="also record the first N episodes of every policy and density as .rrd files")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(run=run)
+
+
+def parse_densities(text: str) -> list[float]:
+    from hwysim.errors import ConfigError
+    from hwysim.sim import check_density
+
+    try:
+        values = [float(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise ConfigError(f"--densities must be comma-separated numbers, got {text!r}") from None
+    if not values:
+        raise ConfigError("--densities needs at least one value")
+    return [check_density(v, "--densities") for v in values]
+
+
+def prepare_out(path: str) -> Path:
+    from hwysim.errors import ConfigError
+
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as error:
+        raise ConfigError(f"--out {path} is not writable ({error.strerror})") from None
+    return out
+
+
+def write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def run(args) -> int:
+    from hwysim.errors import ConfigError
+    from hwysim.evaluate import evaluate_policies
+    from hwysim.track import load_track
+
+    densities = parse_densities(args.densities)
+    if args.episodes < 1:
+        raise ConfigError(f"--episodes must be at least 1, got {args.episodes}")
+    if args.envs < 1:
+        raise ConfigError(f"--envs must be at least 1, got {args.envs}")
+    if args.max_steps < 1:
+        raise ConfigError(f"--max-steps must be at least 1, got {args.max_steps}")
+    if args.seed < 0:
+        raise ConfigError(f"--seed must be non-negative, got {args.seed}")
+    if args.rrd < 0:
+        raise ConfigError(f"--rrd must be non-negative, got {args.rrd}")
+    track = load_track(args.track)
+    policies = list(args.policy) + list(args.checkpoint)
+    if not policies:
+        policies = ["expert"]
+    for name in args.checkpoint:
+        if not Path(name).is_file():
+            raise ConfigError(f"--checkpoint {name}: no such file")
+    out = prepare_out(args.out)
+    result = evaluate_policies(track, policies, densities, args.episodes, args.seed, args.max_steps, args.envs,
+                               decision_period=args.decision_period, device=args.device,
+                               rrd_dir=out / "recordings" if args.rrd else None, rrd_episodes=args.rrd,
+                               progress=not args.no_progress)
+    write_atomic(out / "results.json", json.dumps(result["json"], indent=1, sort_keys=True))
+    write_atomic(out / "table.md", result["table"] + "\n")
+    print(result["table"])
+    print(f"\nper-episode figures: {out / 'results.json'}; table: {out / 'table.md'}")
+    return 0

@@ -1,0 +1,142 @@
+"""Evaluation metrics on scripted runs with known answers, and the `hwysim eval` protocol end to end."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from hwysim.evaluation import MetricsSink, summarise
+from hwysim.observe import Observer
+from hwysim.params import SimParams
+from hwysim.rollout import EpisodeSpec
+from hwysim.sim import BatchSim
+from hwysim.state import CMD_KEEP
+
+SPEC = EpisodeSpec(episode=0, density=0.0, behaviour_mix=(0.3, 0.5, 0.2))
+
+
+def scripted_run(track, steps, params=None, **vehicles):
+    """Drive one scripted environment for `steps` steps (ego keeps its lane and set speed); episode metrics."""
+    sim = BatchSim(track, 1, max_density_per_km=5.0, params=params or SimParams(cut_in_share=0.0))
+    sim.set_vehicles(0, **vehicles)
+    observer = Observer(sim)
+    sink = MetricsSink(sim, "scripted")
+    sink.episode_started(sim, 0, SPEC)
+    running = np.array([0])
+    for _ in range(steps):
+        if sim.episodes.done[0]:
+            break
+        obs = observer.observe()
+        cmd_lane, cmd_speed = np.array([CMD_KEEP]), sim.ego.cmd_speed.copy()
+        sink.before_step(sim, obs, cmd_lane, cmd_speed, running, sim.episodes.step[running].copy())
+        sim.step(cmd_lane, cmd_speed)
+        sink.after_step(sim, running, sim.episodes.step[running] - 1)
+    sink.episode_ended(sim, 0, SPEC)
+    return sink.episodes[0], sim
+
+
+def test_speed_difference_is_mean_abs_difference_to_the_limit(train_track):
+    # zone 0 of the train track: 0-700 m at 80 km/h; 20 s at 15 m/s stays inside it
+    row, _ = scripted_run(train_track, 1000, s=[10.0], lane=[0], v=[15.0])
+    assert row["speed_diff_mps"] == pytest.approx(80 / 3.6 - 15.0, abs=1e-6)
+    assert not row["completed"] and row["time_to_finish_s"] is None
+
+
+def test_lap_time_of_a_lone_ego(train_track):
+    v = 12.0
+    row, sim = scripted_run(train_track, 40_000, s=[0.0], lane=[0], v=[v])
+    assert row["completed"]
+    assert row["time_to_finish_s"] == pytest.approx(train_track.lane_lengths_m[0] / v, rel=0.005)
+    assert row["left_overtakes"] == 0 and row["collision"] is False
+
+
+def test_scripted_left_overtake_is_counted_once(train_track):
+    # ego in the middle lane passes a stopped car in the right lane
+    row, _ = scripted_run(train_track, 600, s=[100.0, 150.0], lane=[1, 0], v=[15.0, 0.0],
+                          speed_factor=[1.0, 0.0])
+    assert row["left_overtakes"] == 1
+    assert row["right_passes"] == 0
+    assert row["left_overtake_ratio"] == pytest.approx(1.0)  # one traffic vehicle on the track
+
+
+def test_pass_on_the_right_counts_as_right(train_track):
+    row, _ = scripted_run(train_track, 600, s=[100.0, 150.0], lane=[0, 1], v=[15.0, 0.0],
+                          speed_factor=[1.0, 0.0])
+    assert row["right_passes"] == 1
+    assert row["left_overtakes"] == 0
+
+
+def test_being_overtaken_is_not_a_pass(train_track):
+    # a fast car from behind in the left lane overtakes the slow ego
+    row, _ = scripted_run(train_track, 600, s=[150.0, 100.0], lane=[0, 1], v=[8.0, 20.0],
+                          speed_factor=[1.0, 1.0], ego_set_speed=8.0)
+    assert row["left_overtakes"] == 0 and row["right_passes"] == 0
+
+
+def test_rear_end_collision_is_the_egos_fault(train_track):
+    row, _ = scripted_run(train_track, 600, s=[100.0, 140.0], lane=[0, 0], v=[20.0, 0.0],
+                          speed_factor=[1.0, 0.0], ego_set_speed=20.0,
+                          params=SimParams(cut_in_share=0.0, acc_max_brake=0.5))
+    assert row["collision"] and row["ego_fault"]
+    assert row["collision_kind"] == "ego_rear_end"
+
+
+def test_being_rear_ended_is_not_the_egos_fault(train_track):
+    row, _ = scripted_run(train_track, 300, s=[100.0, 93.0], lane=[0, 0], v=[0.0, 30.0],
+                          speed_factor=[1.0, 1.5], ego_set_speed=0.0,
+                          params=SimParams(cut_in_share=0.0, max_brake=1.0))
+    assert row["collision"] and not row["ego_fault"]
+    assert row["collision_kind"] == "rear_ended"
+
+
+def test_summary_means_and_time_over_completed_only():
+    rows = [{"policy": "p", "density": 5.0, "speed_diff_mps": 1.0, "time_to_finish_s": 100.0, "completed": True,
+             "left_overtake_ratio": 0.5, "left_lane_changes": 2, "right_lane_changes": 1, "collision": False,
+             "ego_fault": False, "ta_failures": 0},
+            {"policy": "p", "density": 5.0, "speed_diff_mps": 3.0, "time_to_finish_s": None, "completed": False,
+             "left_overtake_ratio": 0.0, "left_lane_changes": 0, "right_lane_changes": 1, "collision": True,
+             "ego_fault": True, "ta_failures": 2}]
+    (entry,) = summarise(rows)
+    assert entry["speed_diff_mps"]["mean"] == pytest.approx(2.0)
+    assert entry["speed_diff_mps"]["std"] == pytest.approx(1.0)
+    assert entry["time_to_finish_s"] == {"mean": 100.0, "std": 0.0, "n": 1}
+    assert entry["completed"]["mean"] == pytest.approx(0.5)
+    assert entry["collision"]["mean"] == pytest.approx(0.5)
+
+
+def hwysim(*args):
+    return subprocess.run([sys.executable, "-m", "hwysim.cli", *args], capture_output=True, text=True, timeout=600)
+
+
+def test_eval_expert_protocol_is_reproducible(tmp_path):
+    figures = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        result = hwysim("eval", "--policy", "expert", "--episodes", "2", "--max-steps", "1500", "--out", str(out),
+                        "--no-progress")
+        assert result.returncode == 0, result.stderr
+        assert "| expert | 5 |" in result.stdout and "| expert | 25 |" in result.stdout
+        assert (out / "table.md").read_text().startswith("| Policy |")
+        data = json.loads((out / "results.json").read_text())
+        assert len(data["episodes"]) == 6 and data["config"]["track"] == "eval"
+        figures.append([{k: v for k, v in row.items()} for row in data["episodes"]])
+    assert figures[0] == figures[1]
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (("--densities", "5,70"), "densities"),
+    (("--densities", "a,b"), "densities"),
+    (("--track", "nowhere"), "nowhere"),
+    (("--episodes", "0"), "episodes"),
+    (("--checkpoint", "/nonexistent/model.pt"), "checkpoint"),
+    (("--out", "/proc/hwysim-cannot-write"), "not writable"),
+])
+def test_eval_bad_input_is_one_line(args, fragment):
+    result = hwysim("eval", *args, "--no-progress")
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in result.stderr
+    assert fragment in lines[0]
