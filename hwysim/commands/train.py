@@ -1,0 +1,55 @@
+"""`hwysim train`: train a planner variant on a collected dataset (planner/train.py has the details).
+
+torch is imported only inside run(), so `hwysim --help` and the other subcommands never load it.
+Under DDP: python -m torch.distributed.run --nproc_per_node N -m hwysim.cli train ... (same flags).
+"""
+from __future__ import annotations
+
+VARIANTS = ("mlp", "transformer", "transformer_aux", "transformer_swap", "swap_aux")  # = planner.model.VARIANTS
+PRESETS = ("paper", "small")  # = planner.model.PRESETS
+
+
+def register(sub) -> None:
+    p = sub.add_parser("train", help="train the SwapTransformer or a baseline on a dataset (needs torch)")
+    p.add_argument("--data", required=True, help="dataset directory (from hwysim collect)")
+    p.add_argument("--out", required=True, help="run directory: checkpoint.pt, metrics.jsonl, training.rrd")
+    p.add_argument("--model", required=True, choices=VARIANTS, help="variant: " + ", ".join(VARIANTS))
+    p.add_argument("--preset", choices=PRESETS, default=None,
+                   help="model size: small (CPU) or paper (default: small; on --resume the checkpoint's)")
+    p.add_argument("--epochs", type=int, default=10, help="total epochs of the run (default: 10)")
+    p.add_argument("--batch-size", type=int, default=None, help="samples per batch and process (default: 256)")
+    p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: 1e-4)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the model init and batch order (default: 0)")
+    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default: 0)")
+    p.add_argument("--val-fraction", type=float, default=None,
+                   help="share of EPISODES held out for validation (default: 0.1)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps in total")
+    p.add_argument("--resume", nargs="?", const="auto", default=None, metavar="CHECKPOINT",
+                   help="continue a run (default checkpoint: OUT/checkpoint.pt)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default: auto")
+    p.add_argument("--limit-train-batches", type=int, default=None, help="at most N batches per epoch and process")
+    p.add_argument("--limit-val-batches", type=int, default=None, help="at most N validation batches per process")
+    p.add_argument("--log-every", type=int, default=10, help="steps between points of the loss curves (default 10)")
+    p.add_argument("--verify", action="store_true", help="check every dataset file's checksum first")
+    p.add_argument("--no-rerun", action="store_true", help="do not write training.rrd")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(run=run)
+
+
+def run(args) -> int:
+    from hwysim.errors import ConfigError
+
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is None:
+        raise ConfigError("hwysim train needs torch: pip install -e '.[planner]'")
+    from planner.train import TrainOptions, train
+
+    options = TrainOptions(
+        data=args.data, out=args.out, model=args.model, preset=args.preset, epochs=args.epochs,
+        batch_size=args.batch_size, lr=args.lr, seed=args.seed, workers=args.workers, max_steps=args.max_steps,
+        val_fraction=args.val_fraction, resume=args.resume, device=args.device,
+        limit_train_batches=args.limit_train_batches, limit_val_batches=args.limit_val_batches,
+        log_every=args.log_every, progress=not args.no_progress, verify=args.verify, rerun=not args.no_rerun)
+    train(options)
+    return 0

@@ -1,0 +1,254 @@
+"""`hwysim train`: determinism, exact resume, checkpoints, DDP under torchrun, and bad input."""
+
+import hashlib
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from hwysim.cli import main
+from hwysim.dataset.collect import CollectConfig, collect
+from planner.checkpoint import load_checkpoint, load_planner
+from planner.data import PlannerData, split_episodes
+from planner.model import VARIANTS, ModelConfig
+
+TINY = CollectConfig(episodes=4, steps_per_episode=600, seed=0, episodes_per_shard=2)
+# 2 epochs of 2 batches of 4 samples: 4 optimiser steps; validation on 2 batches
+COMMON = ["--batch-size", "4", "--epochs", "2", "--limit-train-batches", "2", "--limit-val-batches", "2",
+          "--log-every", "1", "--val-fraction", "0.25", "--no-progress"]
+LOSS_KEYS = ("train_loss_total", "train_loss_lane_change", "train_loss_speed", "train_loss_bezier",
+             "train_loss_car_network", "val_loss_total", "val_lc_accuracy", "val_ade")
+
+
+def tiny_dataset_dir(tmp_path_factory):
+    """Same data set as tests/test_planner_data.py (built once per session at the same path)."""
+    root = tmp_path_factory.getbasetemp() / "planner_tiny_dataset"
+    if not (root / "manifest.json").exists():
+        collect(root, TINY, n_envs=4, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return tiny_dataset_dir(tmp_path_factory)
+
+
+def train_cli(*args) -> int:
+    return main(["train", *[str(a) for a in args]])
+
+
+@pytest.fixture(scope="module")
+def runs(data_dir, tmp_path_factory):
+    """An uninterrupted swap_aux run, and the same run stopped by --max-steps 3 (mid epoch 2) and resumed."""
+    base = tmp_path_factory.mktemp("runs")
+    full, interrupted = base / "full", base / "interrupted"
+    assert train_cli("--data", data_dir, "--out", full, "--model", "swap_aux", "--seed", "7", *COMMON) == 0
+    assert train_cli("--data", data_dir, "--out", interrupted, "--model", "swap_aux", "--seed", "7", *COMMON,
+                     "--max-steps", "3") == 0
+    stopped = load_checkpoint(interrupted / "checkpoint.pt")
+    assert train_cli("--data", data_dir, "--out", interrupted, "--model", "swap_aux", *COMMON, "--resume") == 0
+    return full, interrupted, stopped
+
+
+def complete(history):
+    return [r for r in history if not r["partial"]]
+
+
+def test_same_seed_same_first_epoch_losses(runs):
+    full, _, stopped = runs
+    a = complete(load_checkpoint(full / "checkpoint.pt")["history"])[0]
+    b = complete(stopped["history"])[0]  # the second run's first epoch, computed independently
+    for key in LOSS_KEYS:
+        assert a[key] == b[key], key
+    assert stopped["global_step"] == 3 and stopped["epoch"] == 1 and stopped["batch_in_epoch"] == 1
+    assert stopped["history"][-1]["partial"] is True
+
+
+def test_interrupted_and_resumed_run_matches_uninterrupted(runs):
+    full, interrupted, _ = runs
+    a, b = load_checkpoint(full / "checkpoint.pt"), load_checkpoint(interrupted / "checkpoint.pt")
+    assert a["global_step"] == b["global_step"] == 4 and a["epoch"] == b["epoch"] == 2
+    assert a["model_state"].keys() == b["model_state"].keys()
+    for key in a["model_state"]:
+        assert torch.equal(a["model_state"][key], b["model_state"][key]), key
+    for x, y in zip(complete(a["history"]), complete(b["history"]), strict=True):
+        for key in LOSS_KEYS:
+            assert x[key] == y[key], key
+    assert torch.equal(a["curves"]["total"], b["curves"]["total"])
+    assert torch.equal(a["optimizer_state"]["state"][0]["exp_avg"], b["optimizer_state"]["state"][0]["exp_avg"])
+
+
+def test_checkpoint_loads_weights_only_and_carries_everything(runs, data_dir):
+    full = runs[0]
+    raw = torch.load(full / "checkpoint.pt", weights_only=True)
+    config = ModelConfig.from_dict(raw["model_config"])
+    assert config.variant == "swap_aux" and config.image_encoder == "small_cnn" and raw["preset"] == "small"
+    norm = raw["normalisation"]
+    assert len(norm["object_mean"]) == 106 and len(norm["image_lut"]) == 256 and norm["speed_std"] > 0
+    assert len(raw["class_weights"]) == 4 and torch.all(torch.isfinite(raw["class_weights"]))
+    assert raw["dataset"]["schema_version"] == 1 and raw["dataset"]["totals"]["episodes"] == 4
+    assert len(raw["split"]["val_episodes"]) == 1
+    assert [r["epoch"] for r in raw["history"]] == [1, 2]
+    assert raw["history"][-1]["val_lc_accuracy"] is not None and raw["history"][-1]["val_ade"] > 0
+    assert raw["train_config"]["seed"] == 7 and raw["train_config"]["lr"] == 1e-4
+    lines = [json.loads(line) for line in (full / "metrics.jsonl").read_text().splitlines()]
+    assert [line["epoch"] for line in lines] == [1, 2]
+    assert lines[-1]["train_loss_total"] == raw["history"][-1]["train_loss_total"]
+    assert (full / "training.rrd").read_bytes()[:4] == b"RRF2"  # a Rerun recording
+    assert sorted(p.name for p in full.iterdir()) == ["checkpoint.pt", "metrics.jsonl", "training.rrd"]
+    # inference: the checkpoint alone rebuilds the model and its normalisation
+    model, normaliser, _ = load_planner(full / "checkpoint.pt")
+    from hwysim.dataset.reader import Dataset
+    from hwysim.track import load_track
+
+    ds = Dataset(data_dir)
+    data = PlannerData(ds, split_episodes(ds, 0.25).val_rows, normaliser, load_track("train"))
+    batch = data[[0, 1]]
+    with torch.no_grad():
+        out = model(batch["objects"], batch["frame_mask"], batch["object_mask"], batch["images"])
+    assert tuple(out["lane_change"].shape) == (2, 5, 4)
+
+
+def test_torchrun_two_processes_write_one_checkpoint(data_dir, tmp_path):
+    out = tmp_path / "ddp"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           "-m", "hwysim.cli", "train", "--data", str(data_dir), "--out", str(out), "--model", "transformer",
+           *COMMON]
+    # own process group, so a hang cannot leave the two workers behind
+    process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                               start_new_session=True)
+    try:
+        stdout, stderr = process.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.communicate()
+        pytest.fail("torchrun did not finish in 240 s")
+    done = subprocess.CompletedProcess(cmd, process.returncode, stdout, stderr)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt", "metrics.jsonl", "training.rrd"]
+    checkpoint = load_checkpoint(out / "checkpoint.pt")
+    assert checkpoint["train_config"]["world_size"] == 2 and checkpoint["global_step"] == 4
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == 2
+    assert done.stdout.count("class weights") == 1  # only rank 0 prints
+
+
+# ---------------------------------------------------------------------------------------------- bad input
+def snapshot(folder: Path) -> dict:
+    if not folder.exists():
+        return {}
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
+
+
+@pytest.fixture(scope="module")
+def bad_inputs(runs, data_dir, tmp_path_factory):
+    """Broken copies of the dataset and the run."""
+    base = tmp_path_factory.mktemp("bad")
+    corrupt = base / "corrupt"
+    shutil.copytree(data_dir, corrupt)
+    column = corrupt / "shards" / "shard-00001" / "obj_x.npy"
+    column.write_bytes(column.read_bytes()[: column.stat().st_size // 2])
+    garbage = base / "garbage"
+    shutil.copytree(data_dir, garbage)
+    (garbage / "manifest.json").write_text("{ not json")
+    schema = base / "schema"
+    shutil.copytree(data_dir, schema)
+    manifest = json.loads((schema / "manifest.json").read_text())
+    manifest["schema_version"] = 99
+    (schema / "manifest.json").write_text(json.dumps(manifest))
+    truncated_run = base / "truncated_run"
+    shutil.copytree(runs[0], truncated_run)
+    ckpt = truncated_run / "checkpoint.pt"
+    ckpt.write_bytes(ckpt.read_bytes()[: ckpt.stat().st_size // 2])
+    old_schema_run = base / "old_schema_run"
+    shutil.copytree(runs[0], old_schema_run)
+    payload = torch.load(old_schema_run / "checkpoint.pt", weights_only=True)
+    payload["dataset"]["schema_version"] = 0
+    torch.save(payload, old_schema_run / "checkpoint.pt")
+    return {"corrupt": corrupt, "garbage": garbage, "schema": schema, "truncated_run": truncated_run,
+            "old_schema_run": old_schema_run, "missing": base / "no-such-dataset"}
+
+
+CASES = {
+    # name: (args builder(data, run, bad) -> argv, fragment of the error line)
+    "missing data dir": (lambda d, r, b: ["--data", b["missing"], "--out", r, "--model", "swap_aux", "--resume"],
+                         "no such dataset directory"),
+    "corrupt column file": (lambda d, r, b: ["--data", b["corrupt"], "--out", r, "--model", "swap_aux", "--resume"],
+                            "obj_x.npy"),
+    "garbage manifest": (lambda d, r, b: ["--data", b["garbage"], "--out", r, "--model", "swap_aux", "--resume"],
+                         "unreadable manifest"),
+    "other schema version": (lambda d, r, b: ["--data", b["schema"], "--out", r, "--model", "swap_aux", "--resume"],
+                             "schema version 99"),
+    "unknown model": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_transformer", "--resume"],
+                      "invalid choice"),
+    "resume other variant": (lambda d, r, b: ["--data", d, "--out", r, "--model", "mlp", "--resume"],
+                             "checkpoint of model 'swap_aux'"),
+    "truncated checkpoint": (lambda d, r, b: ["--data", d, "--out", b["truncated_run"], "--model", "swap_aux",
+                                              "--resume"], "unreadable or truncated checkpoint"),
+    "checkpoint of another schema": (lambda d, r, b: ["--data", d, "--out", b["old_schema_run"], "--model",
+                                                      "swap_aux", "--resume"], "schema version 0"),
+    "existing run without resume": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux"],
+                                    "already holds a training run"),
+    "resume with another seed": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux", "--resume",
+                                                  "--seed", "8"], "--seed 7"),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_bad_input_one_error_line_exit_2_nothing_touched(case, runs, data_dir, bad_inputs, capsys):
+    build, fragment = CASES[case]
+    argv = [str(a) for a in build(data_dir, runs[0], bad_inputs)] + COMMON
+    out = Path(argv[argv.index("--out") + 1])
+    before = snapshot(out)
+    try:
+        code = main(["train", *argv])
+    except SystemExit as exit_:  # argparse
+        code = exit_.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1 and err[0].startswith("hwysim train: error:") and fragment in err[0], err
+    assert snapshot(out) == before
+
+
+def test_bad_input_in_a_real_process_no_traceback_nothing_created(bad_inputs, tmp_path):
+    out = tmp_path / "never-created"
+    for data in (bad_inputs["missing"], bad_inputs["corrupt"]):
+        done = subprocess.run([sys.executable, "-m", "hwysim.cli", "train", "--data", str(data), "--out", str(out),
+                               "--model", "mlp"], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 2
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("hwysim train: error:"), done.stderr
+        assert not out.exists()
+
+
+def test_cli_stays_torch_free_and_lists_every_variant():
+    from hwysim.commands import train as command
+
+    assert command.VARIANTS == VARIANTS
+    code = "import sys, hwysim.cli; hwysim.cli.build_parser(); print('torch' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.stdout.strip() == "False", done.stderr
+
+
+def test_rng_states_survive_a_weights_only_round_trip(tmp_path):
+    import random
+
+    import numpy as np
+
+    from planner.checkpoint import rng_state, save_checkpoint, set_rng_state
+
+    torch.manual_seed(3)
+    np.random.seed(3)
+    random.seed(3)
+    save_checkpoint(tmp_path / "rng.pt", {"rng": rng_state()})
+    first = (torch.rand(3), np.random.rand(3), random.random())
+    set_rng_state(torch.load(tmp_path / "rng.pt", weights_only=True)["rng"])
+    again = (torch.rand(3), np.random.rand(3), random.random())
+    assert torch.equal(first[0], again[0]) and np.array_equal(first[1], again[1]) and first[2] == again[2]
+    assert [p.name for p in tmp_path.iterdir()] == ["rng.pt"]  # no temporary file left
