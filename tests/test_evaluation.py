@@ -140,3 +140,26 @@ def test_eval_bad_input_is_one_line(args, fragment):
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in result.stderr
     assert fragment in lines[0]
+
+
+@pytest.mark.slow
+def test_eval_of_a_trained_checkpoint_beside_the_expert(tmp_path):
+    """A tiny trained model drives closed loop through the same protocol as the expert (rows for both)."""
+    from hwysim.dataset.collect import CollectConfig, collect
+
+    data = tmp_path / "data"
+    collect(data, CollectConfig(episodes=2, steps_per_episode=600, episodes_per_shard=2), n_envs=2,
+            progress=False)
+    run = tmp_path / "run"
+    trained = subprocess.run([sys.executable, "-m", "hwysim.cli", "train", "--data", str(data), "--out", str(run),
+                              "--model", "swap_aux", "--preset", "small", "--epochs", "1", "--max-steps", "3",
+                              "--batch-size", "16", "--val-fraction", "0.5", "--no-progress", "--no-rerun"],
+                             capture_output=True, text=True, timeout=600)
+    assert trained.returncode == 0, trained.stderr
+    out = tmp_path / "eval"
+    result = hwysim("eval", "--checkpoint", str(run / "checkpoint.pt"), "--policy", "expert", "--episodes", "1",
+                    "--densities", "15", "--max-steps", "400", "--out", str(out), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    rows = json.loads((out / "results.json").read_text())["episodes"]
+    assert sorted(r["policy"].split(" ")[0] for r in rows) == ["expert", "swap_aux"]
+    assert all(r["steps"] > 0 for r in rows)

@@ -1,0 +1,110 @@
+"""The learned planner behind the rollout's policy interface (SPEC section 5, inference).
+
+Every step the policy stores the observation of every environment in a ring buffer of the last 5 s
+(251 steps at 50 Hz). Every `decision_period` seconds (counted from the episode start) it builds, for the
+environments due, the same inputs the model was trained on: the object-list history (6 frames at t, t-1 s,
+... t-5 s, newest first, zero and masked before the episode start) and the 6 lane-ID images rendered from
+the stored poses and object lists; then:
+    lane command = argmax of the lane-change logits at future step 0 (transition -> keep), sent once per
+                   decision (keep in between, so a busy Travel Assist is not flooded with requests)
+    set speed    = predicted speed at future step 0 in m/s, clamped to >= 0, held until the next decision
+    predictions  = the 5 future points of the predicted Bezier curve [m, ego frame] (for recordings)
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from hwysim.raster import IMAGE_COLS, IMAGE_ROWS, render_lane_images
+from hwysim.state import CMD_KEEP
+from planner.checkpoint import load_planner
+from planner.losses import bezier_points, bezier_times
+from planner.normalise import OBJECT_COLUMNS, cell_validity, object_features
+
+N_FRAMES = 6
+FRAME_STEPS = 50  # 1 s at 50 Hz
+RING = (N_FRAMES - 1) * FRAME_STEPS + 1  # steps of history kept
+POSE_COLUMNS = ("ego_x", "ego_y", "ego_heading")
+LABEL_TO_COMMAND = np.array([0, 1, 2, 0])  # keep, left, right, transition -> keep
+
+
+class ModelPolicy:
+    def __init__(self, model, normaliser, sim, decision_period: float = 0.1, device: str = "cpu",
+                 label: str = "model"):
+        self.model = model.to(device)
+        self.model.eval()
+        self.normaliser = normaliser
+        self.sim = sim
+        self.device = torch.device(device)
+        self.label = label
+        self.decision_steps = max(1, int(round(decision_period / sim.params.dt)))
+        e = sim.n_envs
+        self.ring = {}
+        self.steps_seen = np.zeros(e, np.int64)
+        self.cmd_lane = np.zeros(e, np.int64)
+        self.cmd_speed = np.zeros(e)
+        self.predictions = np.zeros((e, 5, 2))  # [m] ego frame, from the last decision
+        self._times = bezier_times(5).to(self.device)
+
+    @classmethod
+    def from_checkpoint(cls, path, sim, decision_period: float = 0.1, device: str = "cpu") -> "ModelPolicy":
+        model, normaliser, data = load_planner(path, map_location=device)
+        variant = data["model_config"].get("variant", "model")
+        return cls(model, normaliser, sim, decision_period, device, label=f"{variant} ({Path(path).stem})")
+
+    def reset(self, env_ids) -> None:
+        self.steps_seen[env_ids] = 0
+        self.cmd_lane[env_ids] = CMD_KEEP
+        self.cmd_speed[env_ids] = self.sim.ego.cmd_speed[env_ids]
+        self.predictions[env_ids] = 0.0
+
+    def _store(self, obs) -> None:
+        e = self.sim.n_envs
+        values = {name: getattr(obs, name) for name in OBJECT_COLUMNS + POSE_COLUMNS}
+        if not self.ring:
+            self.ring = {name: np.zeros((e, RING) + v.shape[1:], v.dtype) for name, v in values.items()}
+        slot = self.steps_seen % RING
+        envs = np.arange(e)
+        for name, value in values.items():
+            self.ring[name][envs, slot] = value
+
+    @torch.no_grad()
+    def act(self, obs):
+        self._store(obs)
+        running = self.sim.episodes.done == 0
+        due = np.flatnonzero(running & (self.steps_seen % self.decision_steps == 0))
+        self.cmd_lane[:] = CMD_KEEP
+        if due.size:
+            self._decide(due)
+        self.steps_seen[running] += 1
+        return self.cmd_lane, self.cmd_speed
+
+    def _decide(self, envs: np.ndarray) -> None:
+        t = self.steps_seen[envs]  # (B,) steps since the episode start
+        back = FRAME_STEPS * np.arange(N_FRAMES)  # (6,)
+        frame_valid = t[:, None] - back[None, :] >= 0  # (B, 6)
+        slots = np.where(frame_valid, (t[:, None] - back[None, :]) % RING, t[:, None] % RING)  # (B, 6)
+        columns = {name: self.ring[name][envs[:, None], slots] for name in self.ring}  # (B, 6[, 20])
+        features, present = object_features(columns)  # (B, 6, 106), (B, 6, 20)
+        objects = self.normaliser.objects(features, cell_validity(frame_valid, present))
+        flat = lambda name: columns[name].reshape((-1,) + columns[name].shape[2:]).astype(np.float64)  # noqa: E731
+        images = render_lane_images(
+            self.sim.track, flat("ego_x"), flat("ego_y"), flat("ego_heading"), flat("obj_x"), flat("obj_y"),
+            flat("obj_length"), (columns["obj_lane_id"] > 0).reshape(-1, 20), threads=1,
+        ).reshape(envs.size, N_FRAMES, IMAGE_ROWS, IMAGE_COLS)
+        images[~frame_valid] = 0
+        batch = {
+            "objects": torch.from_numpy(objects).to(self.device),
+            "frame_mask": torch.from_numpy(frame_valid).to(self.device),
+            "object_mask": torch.from_numpy(present & frame_valid[:, :, None]).to(self.device),
+            "images": torch.from_numpy(self.normaliser.images(images)).to(self.device),
+        }
+        out = self.model(**batch)
+        label = out["lane_change"][:, 0, :].argmax(dim=-1).cpu().numpy()  # (B,)
+        self.cmd_lane[envs] = LABEL_TO_COMMAND[label]
+        speed = self.normaliser.speed_to_ms(out["speed"][:, 0]).cpu().numpy()
+        self.cmd_speed[envs] = np.maximum(speed, 0.0)
+        points = bezier_points(self.normaliser.points_to_m(out["bezier"]), self._times)  # (B, 5, 2) [m]
+        self.predictions[envs] = points.cpu().numpy()
