@@ -13,6 +13,11 @@ Figures (medians over repeats after warm-up; this machine is shared and noisy):
   dataset_bytes_per_sample    bytes on disk per processed sample
   raster_images_per_s_per_core   lane-ID images rendered per second on one thread (hwysim.bench_raster)
   expert_*                    the expert's closed-loop quality on `train` at 5-35 veh/km (expert.quality)
+  loader_samples_per_s_per_worker   planner batches (6-frame history + 6 rendered images per sample), one worker
+  train_samples_per_s_small_cpu / _paper_cpu   optimiser steps of swap_aux, batch 64, on this CPU
+  eval_policy_decisions_per_s_small  small swap_aux decisions (history, 6 images, forward) per second, batched
+  eval_episodes_per_min_expert       full expert episodes on the eval track at 15 veh/km per minute
+  rrd_logging_overhead_fraction      share of rollout time spent recording .rrd files (viz)
 """
 from __future__ import annotations
 
@@ -142,6 +147,67 @@ def measure_collect(track_name: str = "train", episodes: int = 128, steps_per_ep
             "collect_samples": summary["samples"]}
 
 
+def measure_planner(quick: bool) -> dict:
+    """Loader, training and decision throughput of the planner on a small temporary dataset (needs torch)."""
+    import torch
+
+    from hwysim.dataset.collect import CollectConfig, collect
+    from hwysim.dataset.reader import Dataset
+    from planner.model import Planner, make_config
+    from planner.normalise import Normaliser
+    from planner.policy import ModelPolicy
+    from planner.train import measure_loader_samples_per_s_per_worker, measure_train_samples_per_s
+
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="hwysim-bench-planner-") as tmp:
+        data = Path(tmp) / "data"
+        collect(data, CollectConfig(episodes=4, steps_per_episode=1500, episodes_per_shard=2), n_envs=4,
+                progress=False)
+        results["loader_samples_per_s_per_worker"] = measure_loader_samples_per_s_per_worker(
+            data, batch_size=256, batches=3 if quick else 10)
+        results["train_samples_per_s_small_cpu"] = measure_train_samples_per_s(
+            data, "small", batch_size=64, steps=3 if quick else 5)
+        results["train_samples_per_s_paper_cpu"] = measure_train_samples_per_s(
+            data, "paper", batch_size=64, steps=2 if quick else 3, warmup=1)
+        ds = Dataset(data)
+        normaliser = Normaliser.fit(ds, np.arange(len(ds)))
+    torch.manual_seed(0)
+    model = Planner(make_config("swap_aux", "small"))
+    n_envs = 50
+    sim = BatchSim(load_track("eval"), n_envs, max_density_per_km=15.0)
+    sim.reset(np.arange(n_envs), 15.0)
+    from hwysim.observe import Observer
+
+    observer = Observer(sim)
+    policy = ModelPolicy(model, normaliser, sim, decision_period=sim.params.dt)  # decide every step
+    policy.reset(np.arange(n_envs))
+    timings = []
+    for step in range(12 if quick else 40):
+        obs = observer.observe()
+        t0 = time.perf_counter()
+        cmd_lane, cmd_speed = policy.act(obs)
+        if step >= 2:
+            timings.append(time.perf_counter() - t0)
+        sim.step(cmd_lane, cmd_speed)
+    results["eval_policy_decisions_per_s_small"] = n_envs / statistics.median(timings)
+    return results
+
+
+def measure_expert_episodes_per_min(n_episodes: int = 50, density: float = 15.0) -> dict:
+    """Full expert episodes (one lap or 20,000 steps) on the eval track per minute, after compile."""
+    from expert.rule_based import ExpertPolicy
+    from hwysim.observe import Observer
+    from hwysim.rollout import EpisodeSpec, run_episodes
+    from hwysim.sim import DEFAULT_BEHAVIOUR_MIX
+
+    track = load_track("eval")
+    specs = [EpisodeSpec(episode=e, density=density, behaviour_mix=DEFAULT_BEHAVIOUR_MIX) for e in range(n_episodes)]
+    sim = BatchSim(track, n_episodes, max_density_per_km=density)
+    t0 = time.perf_counter()
+    run_episodes(sim, Observer(sim), ExpertPolicy(sim), specs, 0, [])
+    return {"eval_episodes_per_min_expert": n_episodes / (time.perf_counter() - t0) * 60.0}
+
+
 def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
     results = {"quick": quick, "threads": int(numba.config.NUMBA_NUM_THREADS), "track": track_name,
                "envs": BENCH_ENVS}
@@ -161,11 +227,15 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results.update(measure_collect(track_name, episodes=32, steps_per_episode=1000, n_envs=32))
         results["raster_images_per_s_per_core"] = measure_raster_images_per_s(n_images=1024, repeats=3)
         results.update(expert_quality(load_track(track_name), n_episodes=16, n_envs=16, max_steps=2000))
+        results.update(measure_expert_episodes_per_min(n_episodes=10))
+        results.update(measure_planner(quick=True))
     else:
         results.update(measure_traffic_collisions(track_name, n_envs=64, steps=5000))
         results.update(measure_collect(track_name))
         results["raster_images_per_s_per_core"] = measure_raster_images_per_s(n_images=4096, repeats=7)
         results.update(expert_quality(load_track(track_name), n_episodes=100, n_envs=50, max_steps=10_000))
+        results.update(measure_expert_episodes_per_min(n_episodes=50))
+        results.update(measure_planner(quick=False))
     return results
 
 

@@ -30,6 +30,20 @@ def make_policy(name: str, sim, decision_period: float, device: str):
     return policy, policy.label
 
 
+def _file_label(label: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in label).strip("_")
+
+
+class _PredictionFeed(Sink):
+    """Hands a model policy's predicted future points to the recorder before each step."""
+
+    def __init__(self, policy, recorder):
+        self.policy, self.recorder = policy, recorder
+
+    def before_step(self, sim, obs, cmd_lane, cmd_speed, running, steps) -> None:
+        self.recorder.set_predictions(self.policy.predictions)
+
+
 class _Progress(Sink):
     def __init__(self, bar):
         self.bar = bar
@@ -58,8 +72,13 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
         if rrd_dir is not None and rrd_episodes > 0:
             from viz.recording import RerunSink
 
-            recorded = {s.episode for k in range(len(densities)) for s in specs[k * episodes:k * episodes + rrd_episodes]}
-            sinks.append(RerunSink(sim, rrd_dir / label.replace("/", "_"), episodes=recorded, policy=policy))
+            recorded = [s.episode for k in range(len(densities))
+                        for s in specs[k * episodes:k * episodes + rrd_episodes]]
+            recorder = RerunSink(rrd_dir / _file_label(label), max_episodes=None, episodes=recorded,
+                                 meta={"policy": label, "seed": seed, "track": track.name})
+            if hasattr(policy, "predictions"):
+                sinks.append(_PredictionFeed(policy, recorder))
+            sinks.append(recorder)
         if bar is not None:
             sinks.append(_Progress(bar))
         t0 = time.perf_counter()

@@ -70,7 +70,7 @@ class ModelPolicy:
         for name, value in values.items():
             self.ring[name][envs, slot] = value
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs):
         self._store(obs)
         running = self.sim.episodes.done == 0

@@ -74,7 +74,7 @@ def test_paper_preset_numbers():
     assert make_config("transformer", "paper").block_axes == ("time",) * 5
     assert make_config("mlp", "paper").block_axes == ()
     small = make_config("swap_aux", "small")
-    assert (small.image_encoder, small.d_model, small.n_heads) == ("small_cnn", 32, 4)
+    assert (small.image_encoder, small.d_model, small.n_heads) == ("small_cnn", 32, 2)
     assert 2 <= small.n_blocks <= 4
 
 
