@@ -69,6 +69,7 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
         policy, label = make_policy(name, sim, decision_period, device)
         metrics = MetricsSink(sim, label)
         sinks: list[Sink] = [metrics]
+        recorder = None
         if rrd_dir is not None and rrd_episodes > 0:
             from viz.recording import RerunSink
 
@@ -83,6 +84,8 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
             sinks.append(_Progress(bar))
         t0 = time.perf_counter()
         run_episodes(sim, Observer(sim), policy, specs, seed, sinks)
+        if recorder is not None:
+            recorder.close()  # waits for the files still being written
         timings[label] = time.perf_counter() - t0
         rows += metrics.episodes
     if bar is not None:

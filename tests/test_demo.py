@@ -1,0 +1,28 @@
+"""`hwysim demo --quick`: the README's main job end to end (collect -> train -> eval -> .rrd)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+@pytest.mark.slow
+def test_demo_quick_runs_end_to_end(tmp_path):
+    out = tmp_path / "demo"
+    result = subprocess.run([sys.executable, "-m", "hwysim.cli", "demo", "--quick", "--out", str(out)],
+                            capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "| Policy |" in result.stdout and "Everything is in" in result.stdout
+    assert (out / "data" / "manifest.json").is_file()
+    assert (out / "run" / "checkpoint.pt").is_file()
+    table = (out / "eval" / "table.md").read_text()
+    assert "expert" in table and "swap_aux" in table
+    rows = json.loads((out / "eval" / "results.json").read_text())["episodes"]
+    assert len(rows) == 6  # 2 policies x 3 densities x 1 episode
+    assert len(list((out / "eval" / "recordings").rglob("*.rrd"))) == 6
+
+    again = subprocess.run([sys.executable, "-m", "hwysim.cli", "demo", "--quick", "--out", str(out)],
+                           capture_output=True, text=True, timeout=60)
+    assert again.returncode == 2 and "--overwrite" in again.stderr
