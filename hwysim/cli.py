@@ -15,12 +15,14 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hwysim.commands import bench, collect, eval as eval_command, simulate, stats, track, train
+    from hwysim.commands import (
+        bench, collect, demo, eval as eval_command, record, simulate, stats, track, train, view,
+    )
 
     parser = OneLineParser(prog="hwysim", description="Fast vectorised highway traffic simulator and learned "
                                                       "tactical planner (the SwapTransformer pipeline).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
-    for module in (collect, stats, train, eval_command, simulate, bench, track):
+    for module in (demo, collect, stats, train, eval_command, record, view, simulate, bench, track):
         module.register(sub)
     return parser
 

@@ -10,6 +10,7 @@ from hwysim.rollout import EpisodeSpec, Sink, run_episodes
 from hwysim.sim import DEFAULT_BEHAVIOUR_MIX, BatchSim
 
 POLICY_EXPERT = "expert"
+RRD_LOG_EVERY = 5  # top-down scene at 10 Hz in recordings (time series every step), as `hwysim record`
 
 
 def evaluation_specs(densities, episodes: int) -> list[EpisodeSpec]:
@@ -32,16 +33,6 @@ def make_policy(name: str, sim, decision_period: float, device: str):
 
 def _file_label(label: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in label).strip("_")
-
-
-class _PredictionFeed(Sink):
-    """Hands a model policy's predicted future points to the recorder before each step."""
-
-    def __init__(self, policy, recorder):
-        self.policy, self.recorder = policy, recorder
-
-    def before_step(self, sim, obs, cmd_lane, cmd_speed, running, steps) -> None:
-        self.recorder.set_predictions(self.policy.predictions)
 
 
 class _Progress(Sink):
@@ -71,14 +62,14 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
         sinks: list[Sink] = [metrics]
         recorder = None
         if rrd_dir is not None and rrd_episodes > 0:
-            from viz.recording import RerunSink
+            from viz.recording import PredictionFeed, RerunSink
 
             recorded = [s.episode for k in range(len(densities))
                         for s in specs[k * episodes:k * episodes + rrd_episodes]]
-            recorder = RerunSink(rrd_dir / _file_label(label), max_episodes=None, episodes=recorded,
-                                 meta={"policy": label, "seed": seed, "track": track.name})
-            if hasattr(policy, "predictions"):
-                sinks.append(_PredictionFeed(policy, recorder))
+            recorder = RerunSink(rrd_dir / _file_label(label), log_every=RRD_LOG_EVERY, max_episodes=None,
+                                 episodes=recorded, meta={"policy": label, "seed": seed, "track": track.name})
+            if hasattr(policy, "last_future_xy"):
+                sinks.append(PredictionFeed(policy, recorder))
             sinks.append(recorder)
         if bar is not None:
             sinks.append(_Progress(bar))

@@ -8,7 +8,7 @@ the stored poses and object lists; then:
     lane command = argmax of the lane-change logits at future step 0 (transition -> keep), sent once per
                    decision (keep in between, so a busy Travel Assist is not flooded with requests)
     set speed    = predicted speed at future step 0 in m/s, clamped to >= 0, held until the next decision
-    predictions  = the 5 future points of the predicted Bezier curve [m, ego frame] (for recordings)
+    last_future_xy = the 5 future points of the predicted Bezier curve [m, ego frame] (for recordings)
 """
 from __future__ import annotations
 
@@ -45,7 +45,7 @@ class ModelPolicy:
         self.steps_seen = np.zeros(e, np.int64)
         self.cmd_lane = np.zeros(e, np.int64)
         self.cmd_speed = np.zeros(e)
-        self.predictions = np.zeros((e, 5, 2))  # [m] ego frame, from the last decision
+        self.last_future_xy = np.zeros((e, 5, 2))  # [m] ego frame, from the last decision
         self._times = bezier_times(5).to(self.device)
 
     @classmethod
@@ -58,7 +58,7 @@ class ModelPolicy:
         self.steps_seen[env_ids] = 0
         self.cmd_lane[env_ids] = CMD_KEEP
         self.cmd_speed[env_ids] = self.sim.ego.cmd_speed[env_ids]
-        self.predictions[env_ids] = 0.0
+        self.last_future_xy[env_ids] = 0.0
 
     def _store(self, obs) -> None:
         e = self.sim.n_envs
@@ -107,4 +107,4 @@ class ModelPolicy:
         speed = self.normaliser.speed_to_ms(out["speed"][:, 0]).cpu().numpy()
         self.cmd_speed[envs] = np.maximum(speed, 0.0)
         points = bezier_points(self.normaliser.points_to_m(out["bezier"]), self._times)  # (B, 5, 2) [m]
-        self.predictions[envs] = points.cpu().numpy()
+        self.last_future_xy[envs] = points.cpu().numpy()

@@ -1,0 +1,179 @@
+"""`hwysim record`: Rerun recordings (.rrd, one per episode) of a policy driving, or of a dataset episode.
+
+    hwysim record --policy expert --track eval --episodes 2 --density 15 --steps 3000 --seed 0 --out DIR
+    hwysim record --dataset DIR --episode N --out DIR          # replay stored samples, no simulation
+
+Files: DIR/episode-00000.rrd ... (viz.writer documents the layout); open them with `hwysim view FILE`.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+POLICIES = ("expert",)  # model policies join here (see build_policy)
+SIMULATION_DEFAULTS = {"policy": "expert", "track": "eval", "episodes": 1, "density": 15.0, "steps": 3000}
+DEFAULT_LOG_EVERY = 5  # 10 Hz top-down scene: keeps the recording under ~10% of the rollout (viz.bench); 1 = 50 Hz
+
+
+def register(sub) -> None:
+    p = sub.add_parser("record", help="write Rerun recordings (.rrd) of a policy's episodes or of a dataset episode")
+    p.add_argument("--out", required=True, help="folder for the .rrd files (created if missing)")
+    p.add_argument("--policy", choices=POLICIES, default=None, help="policy to drive the ego (default: expert)")
+    p.add_argument("--checkpoint", default=None, help="a trained model (from hwysim train) to drive the ego instead")
+    p.add_argument("--decision-period", type=float, default=0.1, help="model decision period, s (default: 0.1)")
+    p.add_argument("--device", default="cpu", help="torch device for a model (default: cpu)")
+    p.add_argument("--track", default=None, help="built-in track name or TOML file (default: eval)")
+    p.add_argument("--episodes", type=int, default=None, help="episodes to record (default: 1)")
+    p.add_argument("--first-episode", type=int, default=0, help="id of the first episode (default: 0)")
+    p.add_argument("--density", type=float, default=None, help="traffic density, vehicles/km, 0-60 (default: 15)")
+    p.add_argument("--steps", type=int, default=None, help="step budget per episode, 20 ms each (default: 3000 = "
+                                                           "60 s; an episode also ends on a collision or a lap)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    p.add_argument("--envs", type=int, default=None, help="parallel environments (default: min(episodes, 8))")
+    p.add_argument("--log-every", type=int, default=None,
+                   help=f"log the top-down scene every N steps (default: {DEFAULT_LOG_EVERY} = 10 Hz when simulating, "
+                        f"1 = 50 Hz for a --dataset replay; 1 makes a simulated recording about 20%% slower); time "
+                        f"series and events are logged every step")
+    p.add_argument("--dataset", default=None, help="replay from this collected dataset instead of simulating")
+    p.add_argument("--episode", type=int, default=None, help="with --dataset: the episode id to replay")
+    p.add_argument("--json", action="store_true", help="print the files written as one JSON object")
+    p.set_defaults(run=run)
+
+
+def build_policy(args, sim):
+    """The policy that drives the ego: the expert (--policy expert) or a trained model (--checkpoint)."""
+    if args.checkpoint is not None:
+        from planner.policy import ModelPolicy  # torch only when a model drives
+
+        return ModelPolicy.from_checkpoint(args.checkpoint, sim, decision_period=args.decision_period,
+                                           device=args.device)
+    if args.policy == "expert":
+        from expert.rule_based import ExpertPolicy
+
+        return ExpertPolicy(sim)
+    from hwysim.errors import ConfigError
+
+    raise ConfigError(f"--policy {args.policy!r} is not available; policies: {', '.join(POLICIES)}")
+
+
+def check_out_dir(out) -> Path:
+    """The --out folder, created; ConfigError when it cannot be written."""
+    from hwysim.errors import ConfigError
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} exists and is not a folder")
+    parent = out
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise ConfigError(f"--out {out} is not writable (no write permission in {parent})")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".hwysim-write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as error:
+        raise ConfigError(f"--out {out} is not writable ({error.strerror or error.__class__.__name__})") from None
+    return out
+
+
+def _validate(args) -> None:
+    from hwysim.errors import ConfigError
+    from hwysim.sim import check_density
+
+    simulation_flags = {"--policy": args.policy, "--checkpoint": args.checkpoint, "--track": args.track,
+                        "--episodes": args.episodes, "--density": args.density, "--steps": args.steps}
+    if args.policy is not None and args.checkpoint is not None:
+        raise ConfigError("give either --policy or --checkpoint, not both")
+    if args.checkpoint is not None and not Path(args.checkpoint).is_file():
+        raise ConfigError(f"--checkpoint {args.checkpoint}: no such file")
+    if args.dataset is not None:
+        simulation_flags = [flag for flag, value in simulation_flags.items() if value is not None]
+        if simulation_flags:
+            raise ConfigError(f"--dataset replays stored samples; {', '.join(simulation_flags)} cannot be combined "
+                              f"with it")
+        if args.episode is None:
+            raise ConfigError("--dataset needs --episode N (the episode id to replay)")
+        if args.episode < 0:
+            raise ConfigError(f"--episode must be non-negative, got {args.episode}")
+    elif args.episode is not None:
+        raise ConfigError("--episode selects a dataset episode and needs --dataset DIR (to simulate, use "
+                          "--first-episode)")
+    for flag, default in SIMULATION_DEFAULTS.items():
+        if flag == "policy" and args.checkpoint is not None:
+            continue
+        if getattr(args, flag) is None:
+            setattr(args, flag, default)
+    if args.episodes < 1:
+        raise ConfigError(f"--episodes must be at least 1, got {args.episodes}")
+    if args.first_episode < 0:
+        raise ConfigError(f"--first-episode must be non-negative, got {args.first_episode}")
+    if args.steps < 1:
+        raise ConfigError(f"--steps must be at least 1, got {args.steps}")
+    if args.seed < 0:
+        raise ConfigError(f"--seed must be non-negative, got {args.seed}")
+    if args.envs is not None and args.envs < 1:
+        raise ConfigError(f"--envs must be at least 1, got {args.envs}")
+    if args.log_every is None:
+        args.log_every = 1 if args.dataset is not None else DEFAULT_LOG_EVERY
+    if args.log_every < 1:
+        raise ConfigError(f"--log-every must be at least 1, got {args.log_every}")
+    check_density(args.density, "--density")
+
+
+def run(args) -> int:
+    _validate(args)
+    if args.dataset is not None:
+        written = _replay(args)
+    else:
+        written = _simulate(args)
+    if args.json:
+        print(json.dumps({"files": [str(p) for p in written]}))
+    else:
+        for path in written:
+            print(f"record: wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+        if written:
+            print(f"record: open with `hwysim view {written[0]}`")
+    return 0
+
+
+def _simulate(args) -> list:
+    from hwysim.observe import Observer
+    from hwysim.params import SimParams
+    from hwysim.rollout import EpisodeSpec, run_episodes
+    from hwysim.sim import DEFAULT_BEHAVIOUR_MIX, BatchSim
+    from hwysim.track import load_track
+    from viz.recording import PredictionFeed, RerunSink
+
+    track = load_track(args.track)
+    out = check_out_dir(args.out)
+    n_envs = args.envs or min(args.episodes, 8)
+    params = SimParams(max_steps=args.steps)
+    sim = BatchSim(track, n_envs, max_density_per_km=max(args.density, 1.0), params=params)
+    specs = [EpisodeSpec(episode=args.first_episode + k, density=args.density, behaviour_mix=DEFAULT_BEHAVIOUR_MIX)
+             for k in range(args.episodes)]
+    sink = RerunSink(out, log_every=args.log_every, max_episodes=args.episodes,
+                     meta={"policy": args.checkpoint or args.policy, "seed": args.seed, "track": track.name})
+    policy = build_policy(args, sim)
+    sinks = [PredictionFeed(policy, sink), sink] if hasattr(policy, "last_future_xy") else [sink]
+    try:
+        run_episodes(sim, Observer(sim), policy, specs, args.seed, sinks)
+    finally:
+        written = sink.close()
+    return written
+
+
+def _replay(args) -> list:
+    from hwysim.dataset.reader import Dataset
+    from hwysim.track import load_track
+    from viz.replay import dataset_episode_trace
+    from viz.writer import episode_file_name, write_episode_rrd
+
+    ds = Dataset(args.dataset)
+    track = load_track(ds.config["track"])
+    trace = dataset_episode_trace(ds, args.episode, track, log_every=args.log_every)
+    out = check_out_dir(args.out)
+    rec_id = f"hwysim-dataset-{Path(args.dataset).resolve().name}-ep{args.episode:05d}"
+    return [write_episode_rrd(out / episode_file_name(args.episode), track, trace, recording_id=rec_id)]
