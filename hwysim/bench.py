@@ -229,6 +229,7 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results.update(expert_quality(load_track(track_name), n_episodes=16, n_envs=16, max_steps=2000))
         results.update(measure_expert_episodes_per_min(n_episodes=10))
         results.update(measure_planner(quick=True))
+        results["rrd_logging_overhead_fraction"] = _rrd_overhead(repeats=3)
     else:
         results.update(measure_traffic_collisions(track_name, n_envs=64, steps=5000))
         results.update(measure_collect(track_name))
@@ -236,7 +237,14 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results.update(expert_quality(load_track(track_name), n_episodes=100, n_envs=50, max_steps=10_000))
         results.update(measure_expert_episodes_per_min(n_episodes=50))
         results.update(measure_planner(quick=False))
+        results["rrd_logging_overhead_fraction"] = _rrd_overhead(repeats=7)
     return results
+
+
+def _rrd_overhead(repeats: int) -> float:
+    from viz.bench import measure_rrd_logging_overhead  # rerun only here
+
+    return measure_rrd_logging_overhead(repeats=repeats)
 
 
 def format_results(results: dict) -> str:

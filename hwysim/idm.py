@@ -15,6 +15,17 @@ OVERSPEED_RAMP = 0.05  # [-] relative excess over the desired speed at which bra
 
 
 @hot_kernel
+def gap_term(v, v_leader, gap, accel_max, comfort_brake, time_gap, min_gap):
+    """IDM's interaction term (s*/s)^2 with s* = s0 + max(0, v T + v (v - v_leader) / (2 sqrt(a b)))."""
+    dynamic = v * time_gap + v * (v - v_leader) / (2.0 * np.sqrt(accel_max * comfort_brake))
+    if dynamic < 0.0:
+        dynamic = 0.0
+    g = gap if gap > MIN_GAP_FOR_DIVISION else MIN_GAP_FOR_DIVISION
+    q = (min_gap + dynamic) / g
+    return q * q
+
+
+@hot_kernel
 def idm_acceleration(v, v_desired, gap, v_leader, accel_max, comfort_brake, time_gap, min_gap, max_brake):
     """IDM acceleration [m/s2] of a follower at speed v [m/s] behind a leader at v_leader.
 
@@ -35,14 +46,7 @@ def idm_acceleration(v, v_desired, gap, v_leader, accel_max, comfort_brake, time
         free = -comfort_brake * (over if over < 1.0 else 1.0)
     interaction = 0.0
     if gap < NO_LEADER_GAP:
-        closing = v - v_leader
-        dynamic = v * time_gap + v * closing / (2.0 * np.sqrt(accel_max * comfort_brake))
-        if dynamic < 0.0:
-            dynamic = 0.0
-        desired_gap = min_gap + dynamic
-        g = gap if gap > MIN_GAP_FOR_DIVISION else MIN_GAP_FOR_DIVISION
-        q = desired_gap / g
-        interaction = -accel_max * q * q
+        interaction = -accel_max * gap_term(v, v_leader, gap, accel_max, comfort_brake, time_gap, min_gap)
     a = free + interaction
     if a < -max_brake:
         a = -max_brake
@@ -66,14 +70,7 @@ def acc_acceleration(v, v_set, gap, v_leader, max_accel, comfort_brake, max_brak
         track = -comfort_brake
     a = track
     if gap < NO_LEADER_GAP:
-        closing = v - v_leader
-        dynamic = v * time_gap + v * closing / (2.0 * np.sqrt(max_accel * comfort_brake))
-        if dynamic < 0.0:
-            dynamic = 0.0
-        desired_gap = min_gap + dynamic
-        g = gap if gap > MIN_GAP_FOR_DIVISION else MIN_GAP_FOR_DIVISION
-        q = desired_gap / g
-        follow = max_accel * (1.0 - q * q)
+        follow = max_accel * (1.0 - gap_term(v, v_leader, gap, max_accel, comfort_brake, time_gap, min_gap))
         if follow < a:
             a = follow
     if a < -max_brake:

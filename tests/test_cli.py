@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 
@@ -83,5 +84,8 @@ def test_bench_quick_json_has_the_keys():
                 "traffic_collisions_per_1e6_vehicle_steps", "collect_samples_per_s", "dataset_bytes_per_sample",
                 "raster_images_per_s_per_core", "expert_ego_fault_collisions_per_episode",
                 "expert_collisions_per_episode", "expert_overtakes_per_episode", "expert_rightmost_lane_share",
-                "expert_mean_abs_speed_diff_mps"):
-        assert key in figures and figures[key] >= 0.0, key
+                "expert_mean_abs_speed_diff_mps", "loader_samples_per_s_per_worker",
+                "train_samples_per_s_small_cpu", "train_samples_per_s_paper_cpu", "eval_policy_decisions_per_s_small",
+                "eval_episodes_per_min_expert", "rrd_logging_overhead_fraction"):
+        assert key in figures and math.isfinite(figures[key]), key
+    assert figures["sim_vehicle_updates_per_s"] > 0 and figures["collect_samples_per_s"] > 0
