@@ -1,4 +1,4 @@
-"""Shared fixtures: the built-in tracks, loaded once per test session."""
+"""Shared fixtures: the built-in tracks and a tiny planner dataset, built once per test session."""
 
 import pytest
 
@@ -13,3 +13,14 @@ def train_track():
 @pytest.fixture(scope="session")
 def eval_track():
     return load_track("eval")
+
+
+@pytest.fixture(scope="session")
+def planner_tiny_dataset(tmp_path_factory):
+    """4 episodes x 600 steps of expert data (475 samples each, 2 shards) for the planner tests."""
+    from hwysim.dataset.collect import CollectConfig, collect
+
+    root = tmp_path_factory.mktemp("planner_tiny_dataset")
+    collect(root, CollectConfig(episodes=4, steps_per_episode=600, seed=0, episodes_per_shard=2), n_envs=4,
+            progress=False)
+    return root

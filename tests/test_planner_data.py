@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 import torch
 
-from hwysim.dataset.collect import CollectConfig, collect
 from hwysim.dataset.reader import HISTORY_SPACING_STEPS, Dataset
 from hwysim.errors import ConfigError
 from hwysim.track import load_track
@@ -13,20 +12,9 @@ from planner.losses import bezier_points, bezier_times, inverse_frequency_weight
 from planner.metrics import MetricAccumulator, classification_metrics
 from planner.normalise import N_FEATURES, Normaliser, feature_names, image_lut, lane_change_status
 
-TINY = CollectConfig(episodes=4, steps_per_episode=600, seed=0, episodes_per_shard=2)
-
-
-def tiny_dataset_dir(tmp_path_factory):
-    """4 episodes x 600 steps (475 samples each, 2 shards), built once per session (shared with test_train)."""
-    root = tmp_path_factory.getbasetemp() / "planner_tiny_dataset"
-    if not (root / "manifest.json").exists():
-        collect(root, TINY, n_envs=4, progress=False)
-    return root
-
-
 @pytest.fixture(scope="module")
-def tiny(tmp_path_factory):
-    ds = Dataset(tiny_dataset_dir(tmp_path_factory))
+def tiny(planner_tiny_dataset):
+    ds = Dataset(planner_tiny_dataset)
     split = split_episodes(ds, 0.25)
     norm = Normaliser.fit(ds, split.train_rows)
     return ds, split, norm, load_track(ds.config["track"])

@@ -13,12 +13,10 @@ import pytest
 import torch
 
 from hwysim.cli import main
-from hwysim.dataset.collect import CollectConfig, collect
 from planner.checkpoint import load_checkpoint, load_planner
 from planner.data import PlannerData, split_episodes
 from planner.model import VARIANTS, ModelConfig
 
-TINY = CollectConfig(episodes=4, steps_per_episode=600, seed=0, episodes_per_shard=2)
 # 2 epochs of 2 batches of 4 samples: 4 optimiser steps; validation on 2 batches
 COMMON = ["--batch-size", "4", "--epochs", "2", "--limit-train-batches", "2", "--limit-val-batches", "2",
           "--log-every", "1", "--val-fraction", "0.25", "--no-progress"]
@@ -26,17 +24,9 @@ LOSS_KEYS = ("train_loss_total", "train_loss_lane_change", "train_loss_speed", "
              "train_loss_car_network", "val_loss_total", "val_lc_accuracy", "val_ade")
 
 
-def tiny_dataset_dir(tmp_path_factory):
-    """Same data set as tests/test_planner_data.py (built once per session at the same path)."""
-    root = tmp_path_factory.getbasetemp() / "planner_tiny_dataset"
-    if not (root / "manifest.json").exists():
-        collect(root, TINY, n_envs=4, progress=False)
-    return root
-
-
 @pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    return tiny_dataset_dir(tmp_path_factory)
+def data_dir(planner_tiny_dataset):
+    return planner_tiny_dataset
 
 
 def train_cli(*args) -> int:
