@@ -4,6 +4,8 @@ Each environment keeps `order` (slots sorted by s) and its inverse `rank`. The o
 one step to the next, so an insertion sort restores it in O(N). A leader in lane k is found by walking
 forward through the order from the vehicle until a vehicle occupying lane k turns up (usually within a
 few places), never by comparing all pairs. A vehicle changing lanes occupies both its lanes.
+For the step, `occupied_lane_leaders` finds every vehicle's leader in one backward sweep through the order
+instead (same results as `leader_in_occupied_lanes`, without the per-vehicle walks and their branch misses).
 
 Kernels take one environment's packed rows: vf = vehicle_f[e] (NF, N), vi = vehicle_i[e] (NI, N).
 """
@@ -94,3 +96,54 @@ def leader_in_occupied_lanes(vf, vi, lane_offset, ref_length, count, i):
         if gap2 < gap:
             return j2, gap2, v2
     return j, gap, v_lead
+
+
+@hot_kernel
+def _mark_occupied(last, vf, vi, j):
+    """last[k] = j for the lane(s) slot j occupies."""
+    last[vi[I_LANE, j]] = j
+    if vf[F_LC_DURATION, j] > 0.0:
+        last[vi[I_LANE_FROM, j]] = j
+
+
+@hot_kernel
+def _gap_to(vf, vi, lane_offset, ref_length, i, r, j, k):
+    """Bumper gap [m] along lane k from slot i (rank r) to its leader j, as in find_leader."""
+    ds = vf[F_S, j] - vf[F_S, i]
+    if ds < 0.0 or (ds == 0.0 and vi[I_RANK, j] < r):
+        ds += ref_length
+    scale = 1.0 - vf[F_KAPPA, i] * lane_offset[k]
+    return ds * scale - 0.5 * (vf[F_LENGTH, i] + vf[F_LENGTH, j])
+
+
+@hot_kernel
+def occupied_lane_leaders(vf, vi, lane_offset, ref_length, count, last, leader, gap):
+    """leader_in_occupied_lanes for every slot at once, by one sweep through the order from the front.
+
+    Walking the order backwards, last[k] is the nearest vehicle ahead occupying lane k; before the sweep it
+    holds each lane's rearmost occupant, the leader around the loop of the frontmost ones.
+    last: (L,) int64 scratch; outputs leader (N,) int64 (slot or -1) and gap (N,) float64 [m] (NO_LEADER_GAP
+    when none), for slots < count.
+    """
+    order = vi[I_ORDER]
+    for k in range(last.shape[0]):
+        last[k] = -1
+    for r in range(count - 1, -1, -1):  # ends holding the lowest-ranked occupant of each lane
+        _mark_occupied(last, vf, vi, order[r])
+    for r in range(count - 1, -1, -1):
+        i = order[r]
+        lane = vi[I_LANE, i]
+        j = last[lane]
+        best, best_gap = -1, NO_LEADER_GAP
+        if j >= 0 and j != i:  # j == i: i is the lane's only occupant
+            best, best_gap = j, _gap_to(vf, vi, lane_offset, ref_length, i, r, j, lane)
+        if vf[F_LC_DURATION, i] > 0.0:
+            origin = vi[I_LANE_FROM, i]
+            j = last[origin]
+            if origin != lane and j >= 0 and j != i:
+                g = _gap_to(vf, vi, lane_offset, ref_length, i, r, j, origin)
+                if g < best_gap:
+                    best, best_gap = j, g
+        leader[i] = best
+        gap[i] = best_gap
+        _mark_occupied(last, vf, vi, i)

@@ -4,7 +4,8 @@ Order inside an environment (all sequential, so the result never depends on thre
   1. ego set speed -> desired speed; Travel Assist state machine (may start or reverse the ego's motion)
   2. traffic lane-change decisions (staggered: slot i decides when (step + i) % decision_steps == 0),
      applied at once so a later decider sees an earlier one in its target lane
-  3. accelerations of all vehicles from the state at the start of the step (leaders in occupied lanes)
+  3. accelerations of all vehicles from the state at the start of the step (leaders in occupied lanes,
+     found for all vehicles by one sweep through the s-order)
   4. ballistic motion along the lane (ds_ref = ds_lane / (1 - kappa d)), lateral motion, refresh
   5. restore the s-order; collisions; lap and step budget
 Environments are independent and run in parallel (`prange`; NUMBA_NUM_THREADS threads).
@@ -13,6 +14,7 @@ ef = env_f[e] (NEF,), ei = env_i[e] (NEI,), and the road tables of hwysim.road a
 """
 from __future__ import annotations
 
+import numpy as np
 from numba import njit, prange
 
 from hwysim.jit import hot_kernel
@@ -20,7 +22,7 @@ from hwysim.collisions import detect_collisions
 from hwysim.idm import STOPPED_DESIRED_SPEED, acc_acceleration, ballistic_update
 from hwysim.kinematics import lateral_offset, refresh_vehicle
 from hwysim.mobil import decide_lane_change, vehicle_idm
-from hwysim.neighbors import leader_in_occupied_lanes, resort
+from hwysim.neighbors import occupied_lane_leaders, resort
 from hwysim.state import (
     BEHAVIOUR_EGO, DONE_COLLISION, DONE_LAP, DONE_TIMEOUT, EGO, EI_COLLISION_KIND, EI_COLLISION_WITH, EI_COUNT,
     EI_DONE, EI_DONE_REASON, EI_EVENTS, EI_STEP, EI_TRAFFIC_COLLISIONS, EV_COLLISION, EV_LAP, EV_TIMEOUT,
@@ -31,9 +33,9 @@ from hwysim.travel_assist import travel_assist_step
 
 
 @hot_kernel
-def vehicle_acceleration(vf, vi, lane_offset, ref_length, params, count, i):
-    """Acceleration [m/s2] of slot i: ACC for the ego, IDM for traffic, behind the closest occupied-lane leader."""
-    leader, gap, v_leader = leader_in_occupied_lanes(vf, vi, lane_offset, ref_length, count, i)
+def vehicle_acceleration(vf, vi, params, i, leader, gap):
+    """Acceleration [m/s2] of slot i behind `leader` (slot or -1) at bumper gap `gap` [m]: ACC for the ego, IDM for traffic."""
+    v_leader = vf[F_V, leader] if leader >= 0 else 0.0
     if vi[I_BEHAVIOUR, i] == BEHAVIOUR_EGO:
         return acc_acceleration(
             vf[F_V, i], vf[F_V_DESIRED, i], gap, v_leader, params.acc_max_accel, params.acc_comfort_brake,
@@ -66,8 +68,12 @@ def move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params
 
 
 @hot_kernel
-def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, params, decision_steps):
-    """Advance one environment by one step (no-op when its episode is done); ORs its EV_* bits into ei."""
+def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, params, decision_steps,
+             lane_last, leader, gap):
+    """Advance one environment by one step (no-op when its episode is done); ORs its EV_* bits into ei.
+
+    lane_last (L,) int64, leader (N,) int64 and gap (N,) float64 are scratch for occupied_lane_leaders.
+    """
     if ei[EI_DONE] != 0:
         return
     count = ei[EI_COUNT]
@@ -90,8 +96,9 @@ def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, p
             vf[F_LC_DURATION, i] = duration
             vf[F_LC_COOLDOWN, i] = params.lane_change_cooldown
 
+    occupied_lane_leaders(vf, vi, lane_offset, ref_length, count, lane_last, leader, gap)
     for i in range(count):
-        vf[F_ACCEL, i] = vehicle_acceleration(vf, vi, lane_offset, ref_length, params, count, i)
+        vf[F_ACCEL, i] = vehicle_acceleration(vf, vi, params, i, leader[i], gap[i])
     for i in range(count):
         move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params, i)
     resort(vf, vi, count)
@@ -125,8 +132,12 @@ def step_batch(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lan
     The ego command is held over the substeps and `events` holds the OR of their bits; use n_substeps = 1
     whenever each step is observed (collection, evaluation, recording).
     """
+    capacity = vehicle_f.shape[2]
     for e in prange(env_i.shape[0]):
         env_i[e, EI_EVENTS] = 0
+        lane_last = np.empty(lane_offset.shape[0], np.int64)  # scratch of the leader sweep
+        leader = np.empty(capacity, np.int64)
+        gap = np.empty(capacity, np.float64)
         for _ in range(n_substeps):
             step_env(vehicle_f[e], vehicle_i[e], env_f[e], env_i[e], keys[e], segs, zones, cells, lane_offset,
-                     ref_length, params, decision_steps)
+                     ref_length, params, decision_steps, lane_last, leader, gap)

@@ -16,7 +16,7 @@ from hwysim import geometry as geo
 from hwysim.collisions import detect_collisions
 from hwysim.idm import NO_LEADER_GAP, acc_acceleration, ballistic_update, idm_acceleration
 from hwysim.mobil import UNSAFE, decide_lane_change, lane_change_incentive
-from hwysim.neighbors import find_follower, find_leader, leader_in_occupied_lanes
+from hwysim.neighbors import find_follower, find_leader, leader_in_occupied_lanes, occupied_lane_leaders
 from hwysim.params import SimParams
 from hwysim.rng import PURPOSE_CUT_IN, PURPOSE_SPAWN, uniform01
 from hwysim.road import kappa_at, limit_ahead
@@ -309,6 +309,22 @@ def test_leader_in_occupied_lanes_matches_brute_force(states):
     assert from_origin > 0  # some changers' closest leader is only in their origin lane
 
 
+def test_occupied_lane_leaders_sweep_matches_per_vehicle_search(states):
+    road, cases = states
+    lane_offset, ref_length = road.lane_offset, road.ref_length
+    changers = 0
+    for vf, vi, count in cases:
+        capacity = vf.shape[1]
+        last = np.full(len(lane_offset), 99, np.int64)
+        leader, gap = np.full(capacity, 99, np.int64), np.full(capacity, np.nan)
+        occupied_lane_leaders(vf, vi, lane_offset, ref_length, I64(count), last, leader, gap)
+        for i in range(count):
+            j, g, _ = leader_in_occupied_lanes(vf, vi, lane_offset, ref_length, I64(count), I64(i))
+            assert (leader[i], gap[i]) == (j, g), i  # bit-identical: the step's results do not change
+            changers += vf[F_LC_DURATION, i] > 0.0
+    assert changers > 0
+
+
 def test_neighbours_of_a_lone_vehicle(train_track):
     sim = BatchSim(train_track, 1)
     sim.set_vehicles(0, s=[10.0], lane=[1], v=[20.0])
@@ -316,6 +332,9 @@ def test_neighbours_of_a_lone_vehicle(train_track):
     r = sim.road
     for kernel in (find_leader, find_follower):
         assert kernel(vf, vi, r.lane_offset, r.ref_length, I64(1), I64(0), I64(1)) == (-1, NO_LEADER_GAP, 0.0)
+    leader, gap = np.zeros(vf.shape[1], np.int64), np.zeros(vf.shape[1])
+    occupied_lane_leaders(vf, vi, r.lane_offset, r.ref_length, I64(1), np.zeros(3, np.int64), leader, gap)
+    assert (leader[0], gap[0]) == (-1, NO_LEADER_GAP)
     # two vehicles: each is the other's leader AND follower around the loop
     sim.set_vehicles(0, s=[10.0, 3000.0], lane=[0, 0], v=[20.0, 20.0])
     L = r.ref_length
