@@ -48,7 +48,8 @@ token in the torso, object or image, is indexed (b, t, n), the locality of every
 block mixes only (b, *, n), a feature block only (b, t, *)), and the image reaches the object tokens through
 feature attention in every feature block instead of only at the end.
 
-Readout. After the torso and a final LayerNorm the tokens of the newest frame, (B, N, D), are reshaped to
+Readout. Only the newest frame's tokens are read out, so the last block computes only them (its time
+attention uses frame 0 as the one query, all frames as keys). After the torso and a final LayerNorm the tokens of the newest frame, (B, N, D), are reshaped to
 (B, N * D) (a plain reshape of a tensor whose last two axes are (token, channel): no mixing of tokens
 across heads) and go through a shared linear "neck" to the four head MLPs.
 """
@@ -200,17 +201,26 @@ class SelfAttention(nn.Module):
         self.proj = nn.Linear(d_model, d_model)
         self.dropout = dropout
 
-    def forward(self, x: torch.Tensor, key_valid: torch.Tensor) -> torch.Tensor:
-        # x: (S, L, D) S independent sequences of L tokens; key_valid: (S, L) bool, >= 1 True per row
+    def forward(self, x: torch.Tensor, key_valid: torch.Tensor, n_queries: int | None = None) -> torch.Tensor:
+        # x: (S, L, D) S independent sequences of L tokens; key_valid: (S, L) bool, >= 1 True per row.
+        # n_queries: only the first n_queries tokens of each sequence are queries (default: all L); the
+        # result is then (S, n_queries, D), equal to the first n_queries rows of the full result.
         S, L, D = x.shape
         H = self.n_heads
-        qkv = self.qkv(x).view(S, L, 3, H, D // H)  # (S, L, 3, H, Dh)
-        q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # 3 x (S, H, L, Dh): heads split per token
+        Q = L if n_queries is None else n_queries
+        if Q == L:
+            qkv = self.qkv(x).view(S, L, 3, H, D // H)  # (S, L, 3, H, Dh)
+            q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # 3 x (S, H, L, Dh): heads split per token
+        else:
+            w, b = self.qkv.weight, self.qkv.bias  # (3D, D), (3D,): rows [q; k; v]
+            q = F.linear(x[:, :Q], w[:D], b[:D]).view(S, Q, H, D // H).transpose(1, 2)  # (S, H, Q, Dh)
+            kv = F.linear(x, w[D:], b[D:]).view(S, L, 2, H, D // H)  # (S, L, 2, H, Dh)
+            k, v = kv.permute(2, 0, 3, 1, 4).unbind(0)  # 2 x (S, H, L, Dh)
         mask = key_valid[:, None, None, :]  # (S, 1, 1, L), True = may attend
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask,
-                                           dropout_p=self.dropout if self.training else 0.0)  # (S, H, L, Dh)
-        y = y.transpose(1, 2).reshape(S, L, D)  # (S, L, D): heads concatenated back per token
-        return self.proj(y)  # (S, L, D)
+                                           dropout_p=self.dropout if self.training else 0.0)  # (S, H, Q, Dh)
+        y = y.transpose(1, 2).reshape(S, Q, D)  # (S, Q, D): heads concatenated back per token
+        return self.proj(y)  # (S, Q, D)
 
 
 class AttentionBlock(nn.Module):
@@ -232,19 +242,25 @@ class AttentionBlock(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(cfg.d_model, cfg.ff_dim), nn.GELU(), nn.Linear(cfg.ff_dim, cfg.d_model))
         self.drop = nn.Dropout(cfg.dropout)
 
-    def forward(self, x: torch.Tensor, frame_valid: torch.Tensor, token_valid: torch.Tensor) -> torch.Tensor:
-        # x: (B, T, N, D); frame_valid: (B, T) bool; token_valid: (B, T, N) bool (feature-attention keys)
+    def forward(self, x: torch.Tensor, frame_valid: torch.Tensor, token_valid: torch.Tensor,
+                newest_only: bool = False) -> torch.Tensor:
+        # x: (B, T, N, D); frame_valid: (B, T) bool; token_valid: (B, T, N) bool (feature-attention keys).
+        # newest_only: compute only the output of frame 0, (B, 1, N, D) (all frames still serve as time keys);
+        # the readout needs nothing else, so the last block skips 5/6 of its work.
         B, T, N, D = x.shape
         if self.axis == "time":
             seq = x.permute(0, 2, 1, 3).reshape(B * N, T, D)  # (B*N, T, D)
             key_valid = frame_valid[:, None, :].expand(B, N, T).reshape(B * N, T)  # (B*N, T)
-        else:
-            seq = x.reshape(B * T, N, D)  # (B*T, N, D)
-            key_valid = token_valid.reshape(B * T, N)  # (B*T, N)
-        seq = seq + self.drop(self.attn(self.norm1(seq), key_valid))  # (S, L, D)
-        seq = seq + self.drop(self.mlp(self.norm2(seq)))  # (S, L, D)
-        if self.axis == "time":
-            return seq.reshape(B, N, T, D).permute(0, 2, 1, 3)  # (B, T, N, D)
+            n_queries = 1 if newest_only else T
+            seq = seq[:, :n_queries] + self.drop(self.attn(self.norm1(seq), key_valid, n_queries))  # (B*N, Q, D)
+            seq = seq + self.drop(self.mlp(self.norm2(seq)))  # (B*N, Q, D)
+            return seq.reshape(B, N, n_queries, D).permute(0, 2, 1, 3)  # (B, Q, N, D)
+        if newest_only:  # feature attention is per frame: frame 0 alone gives the same result
+            x, token_valid, T = x[:, :1], token_valid[:, :1], 1
+        seq = x.reshape(B * T, N, D)  # (B*T, N, D)
+        key_valid = token_valid.reshape(B * T, N)  # (B*T, N)
+        seq = seq + self.drop(self.attn(self.norm1(seq), key_valid))  # (B*T, N, D)
+        seq = seq + self.drop(self.mlp(self.norm2(seq)))  # (B*T, N, D)
         return seq.reshape(B, T, N, D)  # (B, T, N, D)
 
 
@@ -354,10 +370,10 @@ class Planner(nn.Module):
             ], dim=1)
             return self.trunk(flat)  # (B, neck_dim)
         x, frame_valid, key_valid = self.embed(objects, frame_mask, object_mask, images)  # (B, T, N, D)
-        for block in self.blocks:
-            x = block(x, frame_valid, key_valid)  # (B, T, N, D)
-        x = self.final_norm(x)  # (B, T, N, D)
-        newest = x[:, 0]  # (B, N, D): frame 0 (time t), always valid, has attended to the history
+        last = len(self.blocks) - 1
+        for index, block in enumerate(self.blocks):
+            x = block(x, frame_valid, key_valid, newest_only=index == last)  # (B, T, N, D); last: (B, 1, N, D)
+        newest = self.final_norm(x[:, 0])  # (B, N, D): frame 0 (time t), always valid, has attended to the history
         return self.neck(newest.reshape(B, -1))  # (B, N*D) -> (B, neck_dim)
 
     def forward(self, objects, frame_mask, object_mask, images) -> dict[str, torch.Tensor]:

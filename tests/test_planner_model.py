@@ -171,6 +171,38 @@ def test_attention_block_locality_on_raw_tokens():
         assert torch.equal(diff, expected), axis
 
 
+@pytest.mark.parametrize("axis", ["time", "feature"])
+def test_newest_only_block_equals_frame_0_of_the_full_block(axis):
+    torch.manual_seed(0)
+    block = AttentionBlock(make_config("swap_aux", "small"), axis).eval()
+    tokens = torch.randn(3, T, 9, block.norm1.normalized_shape[0])  # (B, T, N, D)
+    frame_valid = torch.ones(3, T, dtype=torch.bool)
+    frame_valid[1, 2:] = False  # sample 1's old frames are missing keys
+    token_valid = torch.rand(3, T, 9) > 0.3
+    token_valid[..., 0] = True
+    with torch.no_grad():
+        full = block(tokens, frame_valid, token_valid)  # (B, T, N, D)
+        newest = block(tokens, frame_valid, token_valid, newest_only=True)  # (B, 1, N, D)
+    assert newest.shape == (3, 1, 9, tokens.shape[-1])
+    torch.testing.assert_close(newest[:, 0], full[:, 0], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("variant", ["transformer", "swap_aux"])
+def test_model_output_equals_the_unpruned_torso(variant):
+    """The last block computes frame 0 only; the outputs equal running every block on every frame."""
+    torch.manual_seed(0)
+    model = Planner(make_config(variant, "small")).eval()
+    inputs = make_inputs(B=3)
+    with torch.no_grad():
+        out = model(*inputs)
+        x, frame_valid, key_valid = model.embed(*inputs)
+        for block in model.blocks:
+            x = block(x, frame_valid, key_valid)  # (B, T, N, D), every frame
+        h = model.neck(model.final_norm(x)[:, 0].reshape(3, -1))
+        torch.testing.assert_close(out["speed"], model.speed_head(h), rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(out["lane_change"], model.lane_change_head(h).view(3, 5, 4), rtol=1e-5, atol=1e-5)
+
+
 def test_swap_model_mixes_time_and_keeps_samples_apart():
     torch.manual_seed(0)
     model = Planner(make_config("swap_aux", "small")).eval()
