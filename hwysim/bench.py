@@ -17,7 +17,9 @@ Figures (medians over repeats after warm-up; this machine is shared and noisy):
   train_samples_per_s_small_cpu / _paper_cpu   optimiser steps of swap_aux, batch 64, on this CPU
   eval_policy_decisions_per_s_small  small swap_aux decisions (history, 6 images, forward) per second, batched
   eval_episodes_per_min_expert       full expert episodes on the eval track at 15 veh/km per minute
-  rrd_logging_overhead_fraction      share of rollout time spent recording .rrd files (viz)
+  rrd_logging_overhead_fraction      share of rollout time spent recording .rrd files (viz.bench), small planner
+                                     deciding every 0.1 s (`hwysim eval --rrd`, `hwysim record --checkpoint`)
+  rrd_logging_overhead_fraction_expert   the same with the expert, the cheapest policy: the worst case
 """
 from __future__ import annotations
 
@@ -190,6 +192,9 @@ def measure_planner(quick: bool) -> dict:
             timings.append(time.perf_counter() - t0)
         sim.step(cmd_lane, cmd_speed)
     results["eval_policy_decisions_per_s_small"] = n_envs / statistics.median(timings)
+    results["rrd_logging_overhead_fraction"] = _rrd_overhead(
+        repeats=3 if quick else 5, steps=1000 if quick else 3000,
+        make_policy=lambda s: ModelPolicy(model, normaliser, s, decision_period=0.1))
     return results
 
 
@@ -229,7 +234,7 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results.update(expert_quality(load_track(track_name), n_episodes=16, n_envs=16, max_steps=2000))
         results.update(measure_expert_episodes_per_min(n_episodes=10))
         results.update(measure_planner(quick=True))
-        results["rrd_logging_overhead_fraction"] = _rrd_overhead(repeats=3)
+        results["rrd_logging_overhead_fraction_expert"] = _rrd_overhead(repeats=3)
     else:
         results.update(measure_traffic_collisions(track_name, n_envs=64, steps=5000))
         results.update(measure_collect(track_name))
@@ -237,14 +242,14 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results.update(expert_quality(load_track(track_name), n_episodes=100, n_envs=50, max_steps=10_000))
         results.update(measure_expert_episodes_per_min(n_episodes=50))
         results.update(measure_planner(quick=False))
-        results["rrd_logging_overhead_fraction"] = _rrd_overhead(repeats=7)
+        results["rrd_logging_overhead_fraction_expert"] = _rrd_overhead(repeats=7)
     return results
 
 
-def _rrd_overhead(repeats: int) -> float:
+def _rrd_overhead(repeats: int, steps: int = 3000, make_policy=None) -> float:
     from viz.bench import measure_rrd_logging_overhead  # rerun only here
 
-    return measure_rrd_logging_overhead(repeats=repeats)
+    return measure_rrd_logging_overhead(repeats=repeats, steps=steps, make_policy=make_policy)
 
 
 def format_results(results: dict) -> str:

@@ -7,10 +7,15 @@ machine's speed drifts by 2-4x over minutes here); the figure is the median over
 
     fraction_i = (t_with_i - t_without_i) / t_with_i
 
-i.e. the part of the recorded run's wall time spent recording (0.10 = a tenth). `hwysim bench` reports it as
-rrd_logging_overhead_fraction. The default case is the documented `hwysim record` example with its defaults:
-2 episodes of 3000 steps at 15 veh/km on `eval`, 2 environments, every episode recorded, the top-down scene
-every 5 steps (10 Hz; time series and events every step, lane-ID images at 5 Hz).
+i.e. the part of the recorded run's wall time spent recording (0.10 = a tenth). The default case is the
+documented `hwysim record` example: 2 episodes of 3000 steps at 15 veh/km on `eval`, 2 environments, every
+episode recorded, the top-down scene every 5 steps (10 Hz; time series and events every step, lane-ID images
+at 5 Hz). The policy is the expert unless `make_policy` gives another.
+
+`hwysim bench` reports two cases: rrd_logging_overhead_fraction with the small planner deciding every 0.1 s
+(what `hwysim eval --rrd` and `hwysim record --checkpoint` record), and rrd_logging_overhead_fraction_expert
+with the expert, the cheapest policy (~17 us per environment-step), so the worst case: recording costs about
+9 us per environment-step plus ~15 ms per file whatever the policy.
 """
 from __future__ import annotations
 
@@ -19,8 +24,7 @@ import tempfile
 import time
 
 
-def _rollout(track, n_envs: int, episodes: int, steps: int, density: float, seed: int, sink) -> float:
-    from expert.rule_based import ExpertPolicy
+def _rollout(track, n_envs: int, episodes: int, steps: int, density: float, seed: int, sink, make_policy) -> float:
     from hwysim.observe import Observer
     from hwysim.params import SimParams
     from hwysim.rollout import EpisodeSpec, run_episodes
@@ -29,7 +33,7 @@ def _rollout(track, n_envs: int, episodes: int, steps: int, density: float, seed
     sim = BatchSim(track, n_envs, max_density_per_km=max(density, 1.0), params=SimParams(max_steps=steps))
     specs = [EpisodeSpec(episode=e, density=density, behaviour_mix=DEFAULT_BEHAVIOUR_MIX) for e in range(episodes)]
     t0 = time.perf_counter()
-    run_episodes(sim, Observer(sim), ExpertPolicy(sim), specs, seed, [sink] if sink is not None else [])
+    run_episodes(sim, Observer(sim), make_policy(sim), specs, seed, [sink] if sink is not None else [])
     if sink is not None:
         sink.close()
     return time.perf_counter() - t0
@@ -37,13 +41,18 @@ def _rollout(track, n_envs: int, episodes: int, steps: int, density: float, seed
 
 def measure_rrd_logging_overhead(track_name: str = "eval", episodes: int = 2, steps: int = 3000,
                                  density: float = 15.0, n_envs: int | None = None, log_every: int = 5,
-                                 repeats: int = 5, seed: int = 0, details: dict | None = None) -> float:
+                                 repeats: int = 5, seed: int = 0, make_policy=None,
+                                 details: dict | None = None) -> float:
     """Fraction of the recorded rollout's wall time spent recording (see the module docstring).
 
-    details: an optional dict that receives the medians (seconds) and the per-run times.
+    make_policy: sim -> policy (default: the expert). details: an optional dict that receives the medians
+    (seconds) and the per-run times.
     """
     from hwysim.track import load_track
     from viz.recording import RerunSink
+
+    if make_policy is None:
+        from expert.rule_based import ExpertPolicy as make_policy
 
     track = load_track(track_name)
     n_envs = n_envs or min(episodes, 8)
@@ -51,10 +60,10 @@ def measure_rrd_logging_overhead(track_name: str = "eval", episodes: int = 2, st
     with tempfile.TemporaryDirectory(prefix="hwysim-bench-rrd-") as tmp:
         def recorded() -> float:
             return _rollout(track, n_envs, episodes, steps, density, seed,
-                            RerunSink(tmp, log_every=log_every, max_episodes=episodes))
+                            RerunSink(tmp, log_every=log_every, max_episodes=episodes), make_policy)
 
         def plain() -> float:
-            return _rollout(track, n_envs, episodes, steps, density, seed, None)
+            return _rollout(track, n_envs, episodes, steps, density, seed, None, make_policy)
 
         plain()
         recorded()  # warm-up: numba compiles / loads, rerun and pyarrow import
