@@ -48,6 +48,9 @@ token in the torso, object or image, is indexed (b, t, n), the locality of every
 block mixes only (b, *, n), a feature block only (b, t, *)), and the image reaches the object tokens through
 feature attention in every feature block instead of only at the end.
 
+Inference shortcut: in eval mode the leading time blocks skip the (sample, feature) columns that are absent
+in every frame, whose output is the same for every sample (Planner.leading_time_blocks).
+
 Readout. Only the newest frame's tokens are read out, so the last block computes only them (its time
 attention uses frame 0 as the one query, all frames as keys). After the torso and a final LayerNorm the tokens of the newest frame, (B, N, D), are reshaped to
 (B, N * D) (a plain reshape of a tensor whose last two axes are (token, channel): no mixing of tokens
@@ -252,8 +255,7 @@ class AttentionBlock(nn.Module):
             seq = x.permute(0, 2, 1, 3).reshape(B * N, T, D)  # (B*N, T, D)
             key_valid = frame_valid[:, None, :].expand(B, N, T).reshape(B * N, T)  # (B*N, T)
             n_queries = 1 if newest_only else T
-            seq = seq[:, :n_queries] + self.drop(self.attn(self.norm1(seq), key_valid, n_queries))  # (B*N, Q, D)
-            seq = seq + self.drop(self.mlp(self.norm2(seq)))  # (B*N, Q, D)
+            seq = self.time_sequences(seq, key_valid, n_queries)  # (B*N, Q, D)
             return seq.reshape(B, N, n_queries, D).permute(0, 2, 1, 3)  # (B, Q, N, D)
         if newest_only:  # feature attention is per frame: frame 0 alone gives the same result
             x, token_valid, T = x[:, :1], token_valid[:, :1], 1
@@ -262,6 +264,12 @@ class AttentionBlock(nn.Module):
         seq = seq + self.drop(self.attn(self.norm1(seq), key_valid))  # (B*T, N, D)
         seq = seq + self.drop(self.mlp(self.norm2(seq)))  # (B*T, N, D)
         return seq.reshape(B, T, N, D)  # (B, T, N, D)
+
+
+    def time_sequences(self, seq: torch.Tensor, key_valid: torch.Tensor, n_queries: int) -> torch.Tensor:
+        """A time block on S independent sequences: (S, T, D) tokens, (S, T) valid keys -> (S, n_queries, D)."""
+        seq_q = seq[:, :n_queries] + self.drop(self.attn(self.norm1(seq), key_valid, n_queries))  # (S, Q, D)
+        return seq_q + self.drop(self.mlp(self.norm2(seq_q)))  # (S, Q, D)
 
 
 class Head(nn.Module):
@@ -356,8 +364,47 @@ class Planner(nn.Module):
         tokens = tokens + self.time_pe[None, :, None, :] + self.feature_pe[None, None, :, :]  # (B, T, N, D)
         return tokens, frame_mask, key_valid
 
-    def encode(self, objects, frame_mask, object_mask, images) -> torch.Tensor:
-        """Inputs -> (B, neck_dim) shared representation for the heads."""
+    def absent_column_tokens(self) -> torch.Tensor:
+        """(N, T, D): the tokens of feature n at every frame when its cell is absent in all of them (as embed
+        builds them: the "missing" embedding plus both positional encodings; image columns are never absent)."""
+        cfg = self.cfg
+        missing = torch.cat([self.missing, self.missing.new_zeros(cfg.image_tokens, cfg.d_model)])  # (N, D)
+        return missing[:, None, :] + self.time_pe[None, :, :] + self.feature_pe[:, None, :]  # (N, T, D)
+
+    def leading_time_blocks(self, x, frame_valid, key_valid) -> tuple[torch.Tensor, int]:
+        """Run the torso's leading time blocks, computing only the columns that can differ between samples.
+
+        A time block mixes only the T tokens of one (sample, feature) column. A column whose cells are absent
+        in all T frames of a sample whose T frames all exist holds the same tokens in every such sample, so
+        its output is that of `absent_column_tokens` through the same blocks, computed once. Most vehicle
+        slots are empty on a highway (3-5 of 20 are within 100 m at 15-25 veh/km), so this skips ~70 % of
+        the first block. Inference only (with dropout the columns would differ). Returns (the tokens after
+        those blocks, (B, T, N, D), or (B, 1, N, D) if they include the last block; how many blocks ran).
+        """
+        B, T, N, D = x.shape
+        n_lead = 0
+        while n_lead < len(self.blocks) and self.blocks[n_lead].axis == "time":
+            n_lead += 1
+        last = len(self.blocks) - 1
+        live = key_valid.any(dim=1) | ~frame_valid.all(dim=1, keepdim=True)  # (B, N) columns to compute
+        seq = x.transpose(1, 2)[live]  # (M, T, D) the live columns
+        seq_keys = frame_valid[:, None, :].expand(B, N, T)[live]  # (M, T)
+        absent = self.absent_column_tokens()  # (N, T, D)
+        absent_keys = frame_valid.new_ones(N, T)  # (N, T)
+        for index in range(n_lead):
+            n_queries = 1 if index == last else T
+            seq = self.blocks[index].time_sequences(seq, seq_keys, n_queries)  # (M, Q, D)
+            absent = self.blocks[index].time_sequences(absent, absent_keys, n_queries)  # (N, Q, D)
+        out = absent[None].expand(B, N, absent.shape[1], D).clone()  # (B, N, Q, D)
+        out[live] = seq
+        return out.transpose(1, 2), n_lead  # (B, Q, N, D)
+
+    def encode(self, objects, frame_mask, object_mask, images, fold_absent: bool = True) -> torch.Tensor:
+        """Inputs -> (B, neck_dim) shared representation for the heads.
+
+        fold_absent: in eval mode, compute the leading time blocks only for the columns that are not absent
+        throughout (see leading_time_blocks); False runs every column (the same result, for tests).
+        """
         cfg = self.cfg
         B = objects.shape[0]
         if cfg.variant == "mlp":
@@ -371,8 +418,11 @@ class Planner(nn.Module):
             return self.trunk(flat)  # (B, neck_dim)
         x, frame_valid, key_valid = self.embed(objects, frame_mask, object_mask, images)  # (B, T, N, D)
         last = len(self.blocks) - 1
-        for index, block in enumerate(self.blocks):
-            x = block(x, frame_valid, key_valid, newest_only=index == last)  # (B, T, N, D); last: (B, 1, N, D)
+        start = 0
+        if fold_absent and not self.training and self.blocks[0].axis == "time":
+            x, start = self.leading_time_blocks(x, frame_valid, key_valid)  # (B, T or 1, N, D)
+        for index in range(start, len(self.blocks)):
+            x = self.blocks[index](x, frame_valid, key_valid, newest_only=index == last)  # last: (B, 1, N, D)
         newest = self.final_norm(x[:, 0])  # (B, N, D): frame 0 (time t), always valid, has attended to the history
         return self.neck(newest.reshape(B, -1))  # (B, N*D) -> (B, neck_dim)
 

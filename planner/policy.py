@@ -4,7 +4,8 @@ Every step the policy stores the observation of every environment in a ring buff
 (251 steps at 50 Hz). Every `decision_period` seconds (counted from the episode start) it builds, for the
 environments due, the same inputs the model was trained on: the object-list history (6 frames at t, t-1 s,
 ... t-5 s, newest first, zero and masked before the episode start) and the 6 lane-ID images rendered from
-the stored poses and object lists; then:
+the stored poses and object lists (each image is rendered once, as the newest frame of its decision, and
+reused for the 5 later decisions that see it); then:
     lane command = argmax of the lane-change logits at future step 0 (transition -> keep), sent once per
                    decision (keep in between, so a busy Travel Assist is not flooded with requests)
     set speed    = predicted speed at future step 0 in m/s, clamped to >= 0, held until the next decision
@@ -47,6 +48,9 @@ class ModelPolicy:
         self.cmd_speed = np.zeros(e)
         self.last_future_xy = np.zeros((e, 5, 2))  # [m] ego frame, from the last decision
         self._times = bezier_times(5).to(self.device)
+        # newest-frame images of past decisions, (E, image_slots, 100, 50) uint8, allocated on first use
+        self.image_slots = (N_FRAMES - 1) * FRAME_STEPS // self.decision_steps + 1
+        self.image_ring = None
 
     @classmethod
     def from_checkpoint(cls, path, sim, decision_period: float = 0.1, device: str = "cpu") -> "ModelPolicy":
@@ -81,6 +85,35 @@ class ModelPolicy:
         self.steps_seen[running] += 1
         return self.cmd_lane, self.cmd_speed
 
+    def _render(self, columns: dict, frames) -> np.ndarray:
+        """Lane-ID images of columns[...][:, frames]: (B, len(frames), 100, 50) uint8."""
+        pick = lambda name: columns[name][:, frames]  # noqa: E731
+        flat = lambda name: pick(name).reshape((-1,) + pick(name).shape[2:]).astype(np.float64)  # noqa: E731
+        images = render_lane_images(
+            self.sim.track, flat("ego_x"), flat("ego_y"), flat("ego_heading"), flat("obj_x"), flat("obj_y"),
+            flat("obj_length"), (pick("obj_lane_id") > 0).reshape(-1, 20), threads=1,
+        )
+        return images.reshape(columns["ego_x"].shape[0], len(frames), IMAGE_ROWS, IMAGE_COLS)
+
+    def _frame_images(self, envs: np.ndarray, t: np.ndarray, frame_valid: np.ndarray, columns: dict) -> np.ndarray:
+        """The 6 lane-ID images of each deciding environment, (B, 6, 100, 50) uint8, 0 before the start.
+
+        When a frame interval is a whole number of decision periods (50 steps = 10 x 5 by default), frame k
+        (t - k s) was the newest frame of an earlier decision: only frame 0 is rendered, the others come
+        from a ring of those renders (the same pixels, 1/6 of the work).
+        """
+        if FRAME_STEPS % self.decision_steps != 0:
+            images = self._render(columns, list(range(N_FRAMES)))
+        else:
+            if self.image_ring is None:
+                self.image_ring = np.zeros((self.sim.n_envs, self.image_slots, IMAGE_ROWS, IMAGE_COLS), np.uint8)
+            self.image_ring[envs, (t // self.decision_steps) % self.image_slots] = self._render(columns, [0])[:, 0]
+            back = FRAME_STEPS * np.arange(N_FRAMES)  # (6,)
+            slots = ((t[:, None] - back[None, :]) // self.decision_steps) % self.image_slots  # (B, 6)
+            images = self.image_ring[envs[:, None], slots]  # (B, 6, 100, 50)
+        images[~frame_valid] = 0
+        return images
+
     def _decide(self, envs: np.ndarray) -> None:
         t = self.steps_seen[envs]  # (B,) steps since the episode start
         back = FRAME_STEPS * np.arange(N_FRAMES)  # (6,)
@@ -89,12 +122,7 @@ class ModelPolicy:
         columns = {name: self.ring[name][envs[:, None], slots] for name in self.ring}  # (B, 6[, 20])
         features, present = object_features(columns)  # (B, 6, 106), (B, 6, 20)
         objects = self.normaliser.objects(features, cell_validity(frame_valid, present))
-        flat = lambda name: columns[name].reshape((-1,) + columns[name].shape[2:]).astype(np.float64)  # noqa: E731
-        images = render_lane_images(
-            self.sim.track, flat("ego_x"), flat("ego_y"), flat("ego_heading"), flat("obj_x"), flat("obj_y"),
-            flat("obj_length"), (columns["obj_lane_id"] > 0).reshape(-1, 20), threads=1,
-        ).reshape(envs.size, N_FRAMES, IMAGE_ROWS, IMAGE_COLS)
-        images[~frame_valid] = 0
+        images = self._frame_images(envs, t, frame_valid, columns)  # (B, 6, 100, 50) uint8
         batch = {
             "objects": torch.from_numpy(objects).to(self.device),
             "frame_mask": torch.from_numpy(frame_valid).to(self.device),

@@ -203,6 +203,21 @@ def test_model_output_equals_the_unpruned_torso(variant):
         torch.testing.assert_close(out["lane_change"], model.lane_change_head(h).view(3, 5, 4), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("variant", ["swap_aux", "transformer"])
+def test_folding_absent_columns_gives_the_same_encoding(variant):
+    """Eval mode computes the leading time blocks only for columns not absent throughout: same result."""
+    torch.manual_seed(0)
+    model = Planner(make_config(variant, "small")).eval()
+    objects, frame_mask, object_mask, images = make_inputs(B=6)
+    object_mask[:] = (torch.arange(V) < torch.tensor([0, 1, 3, 5, 20, 2])[:, None])[:, None, :]  # nearest first
+    object_mask[3, 4:, 5] = True  # a vehicle that was near only in old frames keeps its column live
+    frame_mask[5, 3:] = False  # an episode start: its absent columns see other keys, so they stay live
+    with torch.no_grad():
+        folded = model.encode(objects, frame_mask, object_mask, images)
+        full = model.encode(objects, frame_mask, object_mask, images, fold_absent=False)
+    torch.testing.assert_close(folded, full, rtol=1e-5, atol=1e-6)
+
+
 def test_swap_model_mixes_time_and_keeps_samples_apart():
     torch.manual_seed(0)
     model = Planner(make_config("swap_aux", "small")).eval()
