@@ -6,35 +6,15 @@ import numpy as np
 import pytest
 
 from hwysim import geometry as geo
-from hwysim.track import load_track, track_from_dict
+from hwysim.track import load_track
 
-# A clockwise (right-turning) loop with a symmetric bump (+30, -60, +30 deg) on the return straight, to
-# exercise negative curvature, total turning -360 deg and a start pose away from the origin.
-CLOCKWISE = {
-    "name": "clockwise",
-    "lanes": 2,
-    "lane_width_m": 3.5,
-    "start_x_m": 10.0,
-    "start_y_m": -20.0,
-    "start_heading_deg": 30.0,
-    "segment": [
-        {"kind": "straight", "length_m": 800.0},
-        {"kind": "arc", "radius_m": 100.0, "angle_deg": -180.0},
-        {"kind": "straight", "length_m": 100.0},
-        {"kind": "arc", "radius_m": 200.0, "angle_deg": 30.0},
-        {"kind": "arc", "radius_m": 200.0, "angle_deg": -60.0},
-        {"kind": "arc", "radius_m": 200.0, "angle_deg": 30.0},
-        {"kind": "straight", "length_m": 300.0},
-        {"kind": "arc", "radius_m": 100.0, "angle_deg": -180.0},
-    ],
-    "zone": [{"start_m": 0.0, "limit_kmh": 50}, {"start_m": 500.0, "limit_kmh": 80}],
-}
+from clockwise_track import clockwise_track  # right turns, total turning -360 deg, start away from the origin
 
 
 @pytest.fixture(scope="module", params=["train", "eval", "clockwise"])
 def track(request):
     if request.param == "clockwise":
-        return track_from_dict(CLOCKWISE, "clockwise (test)")
+        return clockwise_track()
     return load_track(request.param)
 
 

@@ -22,34 +22,21 @@ from hwysim.raster import (
     EGO_COL, EGO_PIXEL, EGO_ROW, IMAGE_COLS, IMAGE_ROWS, METRES_PER_PIXEL, OFF_ROAD, VEHICLE_PIXEL,
     VEHICLE_WIDTH_M, render_lane_images,
 )
-from hwysim.track import load_track, track_from_dict
+from hwysim.track import load_track
+
+from clockwise_track import clockwise_track
 
 MAX_DIFF_PER_IMAGE = 3
 K = 20
 
 # Right-turning loop with tight 180 deg arcs (R 100 m, cut into two pieces) and an S-bump of 30/-60/30 deg.
-CLOCKWISE = {
-    "name": "clockwise", "lanes": 2, "lane_width_m": 3.5,
-    "start_x_m": 10.0, "start_y_m": -20.0, "start_heading_deg": 30.0,
-    "segment": [
-        {"kind": "straight", "length_m": 800.0},
-        {"kind": "arc", "radius_m": 100.0, "angle_deg": -180.0},
-        {"kind": "straight", "length_m": 100.0},
-        {"kind": "arc", "radius_m": 200.0, "angle_deg": 30.0},
-        {"kind": "arc", "radius_m": 200.0, "angle_deg": -60.0},
-        {"kind": "arc", "radius_m": 200.0, "angle_deg": 30.0},
-        {"kind": "straight", "length_m": 300.0},
-        {"kind": "arc", "radius_m": 100.0, "angle_deg": -180.0},
-    ],
-    "zone": [{"start_m": 0.0, "limit_kmh": 50}],
-}
 
 TRACKS = {}
 
 
 def get_track(name):
     if name not in TRACKS:
-        TRACKS[name] = track_from_dict(CLOCKWISE, "clockwise (test)") if name == "clockwise" else load_track(name)
+        TRACKS[name] = clockwise_track() if name == "clockwise" else load_track(name)
     return TRACKS[name]
 
 

@@ -10,6 +10,8 @@ import shutil
 import time
 from pathlib import Path
 
+from hwysim.commands.checks import require_at_least
+
 SETTINGS = {
     # collection: episodes x steps on the train track; training: optimiser steps of batch 64 (small preset);
     # evaluation: episodes per density on the unseen eval track, step budget, recordings per policy/density
@@ -37,8 +39,7 @@ def run(args) -> int:
         if not args.overwrite:
             raise ConfigError(f"--out {out} exists and is not empty; pass --overwrite or choose another --out")
         shutil.rmtree(out)
-    if args.seed < 0:
-        raise ConfigError(f"--seed must be non-negative, got {args.seed}")
+    require_at_least(args, 0, "seed")
     started = time.perf_counter()
 
     print(f"[1/3] collect: {settings['episodes']} expert episodes x {settings['steps_per_episode']} steps "

@@ -5,6 +5,8 @@ import json
 import os
 from pathlib import Path
 
+from hwysim.commands.checks import require_at_least
+
 
 def register(sub) -> None:
     p = sub.add_parser("eval", help="closed-loop evaluation of policies (the paper's Table 2)")
@@ -65,16 +67,8 @@ def run(args) -> int:
     from hwysim.track import load_track
 
     densities = parse_densities(args.densities)
-    if args.episodes < 1:
-        raise ConfigError(f"--episodes must be at least 1, got {args.episodes}")
-    if args.envs < 1:
-        raise ConfigError(f"--envs must be at least 1, got {args.envs}")
-    if args.max_steps < 1:
-        raise ConfigError(f"--max-steps must be at least 1, got {args.max_steps}")
-    if args.seed < 0:
-        raise ConfigError(f"--seed must be non-negative, got {args.seed}")
-    if args.rrd < 0:
-        raise ConfigError(f"--rrd must be non-negative, got {args.rrd}")
+    require_at_least(args, 1, "episodes", "envs", "max_steps")
+    require_at_least(args, 0, "seed", "rrd")
     track = load_track(args.track)
     policies = list(args.policy) + list(args.checkpoint)
     if not policies:

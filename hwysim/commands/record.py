@@ -11,6 +11,8 @@ import json
 import os
 from pathlib import Path
 
+from hwysim.commands.checks import require_at_least
+
 POLICIES = ("expert",)  # model policies join here (see build_policy)
 SIMULATION_DEFAULTS = {"policy": "expert", "track": "eval", "episodes": 1, "density": 15.0, "steps": 3000}
 DEFAULT_LOG_EVERY = 5  # 10 Hz top-down scene: keeps the recording under ~10% of the rollout (viz.bench); 1 = 50 Hz
@@ -96,8 +98,7 @@ def _validate(args) -> None:
                               f"with it")
         if args.episode is None:
             raise ConfigError("--dataset needs --episode N (the episode id to replay)")
-        if args.episode < 0:
-            raise ConfigError(f"--episode must be non-negative, got {args.episode}")
+        require_at_least(args, 0, "episode")
     elif args.episode is not None:
         raise ConfigError("--episode selects a dataset episode and needs --dataset DIR (to simulate, use "
                           "--first-episode)")
@@ -106,20 +107,10 @@ def _validate(args) -> None:
             continue
         if getattr(args, flag) is None:
             setattr(args, flag, default)
-    if args.episodes < 1:
-        raise ConfigError(f"--episodes must be at least 1, got {args.episodes}")
-    if args.first_episode < 0:
-        raise ConfigError(f"--first-episode must be non-negative, got {args.first_episode}")
-    if args.steps < 1:
-        raise ConfigError(f"--steps must be at least 1, got {args.steps}")
-    if args.seed < 0:
-        raise ConfigError(f"--seed must be non-negative, got {args.seed}")
-    if args.envs is not None and args.envs < 1:
-        raise ConfigError(f"--envs must be at least 1, got {args.envs}")
     if args.log_every is None:
         args.log_every = 1 if args.dataset is not None else DEFAULT_LOG_EVERY
-    if args.log_every < 1:
-        raise ConfigError(f"--log-every must be at least 1, got {args.log_every}")
+    require_at_least(args, 1, "episodes", "steps", "envs", "log_every")
+    require_at_least(args, 0, "first_episode", "seed")
     check_density(args.density, "--density")
 
 

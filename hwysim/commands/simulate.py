@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+from hwysim.commands.checks import require_at_least
+
 
 def register(sub) -> None:
     p = sub.add_parser("simulate", help="run the simulator with a lane-keeping ego and print a summary")
@@ -26,12 +28,8 @@ def run(args) -> int:
     from hwysim.state import DONE_NAMES
     from hwysim.track import load_track
 
-    if args.envs < 1:
-        raise ConfigError(f"--envs must be at least 1, got {args.envs}")
-    if args.steps < 1:
-        raise ConfigError(f"--steps must be at least 1, got {args.steps}")
-    if args.seed < 0:
-        raise ConfigError(f"--seed must be non-negative, got {args.seed}")
+    require_at_least(args, 1, "envs", "steps")
+    require_at_least(args, 0, "seed")
     check_density(args.density, "--density")
     params = SimParams()
     if args.cut_in_share is not None:
