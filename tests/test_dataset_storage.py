@@ -9,6 +9,7 @@ import json
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -126,15 +127,24 @@ def test_resume_after_a_lost_unit_equals_the_clean_run(reference, tmp_path):
     out = copy_of(reference, tmp_path)
     before = stat_of(out)
     shutil.rmtree(out / "shards" / "shard-00002")
-    # a unit of a killed process, written up to its shard.json but not renamed into place
-    leftover = out / "shards" / ".shard-00002.tmp-123"
+    # a unit of a killed process of this host, written up to its shard.json but not renamed into place
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    host = socket.gethostname()
+    leftover = out / "shards" / f".shard-00002.tmp-{host}-{dead.pid}"
     shutil.copytree(reference / "shards" / "shard-00002", leftover)
     (leftover / "ego_x.npy").write_bytes(b"\x93NUMPY half")
+    # temporaries of a live process here and of another machine sharing --out are not ours to remove
+    alive = out / "shards" / f".shard-00003.tmp-{host}-{os.getpid()}"
+    elsewhere = out / f".manifest.json.tmp-other-{host}-{dead.pid}"
+    alive.mkdir()
+    elsewhere.write_text("{")
     # without --resume the existing dataset is refused
     one_line_error(collect(out), "--resume")
     summary = collected(out, "--resume", envs=3)
     assert summary["units_written"] == 1 and summary["units_skipped"] == N_SHARDS - 1
     assert_same_dataset(reference, out)
+    assert not leftover.exists() and alive.exists() and elsewhere.exists()
     # the other shards were not rewritten
     after = stat_of(out)
     for name, info in before.items():

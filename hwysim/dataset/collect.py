@@ -16,7 +16,7 @@ import numpy as np
 from hwysim.dataset.process import process_episode
 from hwysim.dataset.schema import EPISODE_COLUMNS, RAW_COLUMNS
 from hwysim.dataset.storage import (
-    DatasetError, completed_shards, read_manifest, shard_name, write_manifest, write_shard,
+    DatasetError, completed_shards, read_manifest, remove_stale_temporaries, shard_name, write_manifest, write_shard,
 )
 from hwysim.errors import ConfigError
 from hwysim.observe import Observer
@@ -107,6 +107,7 @@ def prepare_output(out: Path, config: CollectConfig, resume: bool, shard_index: 
         if own_done and not resume:
             raise DatasetError(f"{out} already holds {len(own_done)} shard(s) of this dataset; pass --resume "
                                f"to continue it")
+        remove_stale_temporaries(out)  # what killed runs of this host left half-written
         return done
     if out.exists() and any(out.iterdir()):
         raise DatasetError(f"{out} is not empty and holds no hwysim dataset; choose another --out")

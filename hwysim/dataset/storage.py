@@ -1,5 +1,8 @@
 """On-disk layout of a dataset directory; every write goes to a temporary name and is renamed.
 
+Temporary names end in ".tmp-<host>-<pid>"; those of this host's dead processes (killed runs) are removed
+when a collection starts in the directory, those of live processes and of other hosts are left alone.
+
     DIR/manifest.json                  schema version, the collection config, the completed shards, totals
     DIR/shards/shard-00007/            one work unit of episodes, written whole or not at all
         shard.json                     samples, episodes and, per file, bytes and sha256
@@ -12,6 +15,7 @@ import hashlib
 import json
 import os
 import shutil
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -41,8 +45,47 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+TEMP_MARK = ".tmp-"
+
+
+def temp_name(name: str) -> str:
+    """The temporary name of file or folder `name` for this process: .<name>.tmp-<host>-<pid>."""
+    return f".{name}{TEMP_MARK}{socket.gethostname()}-{os.getpid()}"
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
+
+
+def remove_stale_temporaries(root: Path) -> list[Path]:
+    """Remove the temporaries in root and root/shards left by dead processes of this host; returns them."""
+    host = socket.gethostname()
+    removed = []
+    for folder in (root, root / SHARDS):
+        if not folder.is_dir():
+            continue
+        for path in folder.iterdir():
+            if not path.name.startswith(".") or TEMP_MARK not in path.name:
+                continue
+            owner, _, pid = path.name.rsplit(TEMP_MARK, 1)[1].rpartition("-")
+            if owner != host or not pid.isdigit() or _process_alive(int(pid)):
+                continue
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
+
+
 def write_json_atomic(path: Path, data: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = path.with_name(temp_name(path.name))
     with open(tmp, "w") as handle:
         json.dump(data, handle, indent=1, sort_keys=True)
         handle.flush()
@@ -55,7 +98,7 @@ def write_shard(root: Path, unit: int, columns: dict[str, np.ndarray], episodes:
     shards = root / SHARDS
     shards.mkdir(parents=True, exist_ok=True)
     name = shard_name(unit)
-    tmp = shards / f".{name}.tmp-{os.getpid()}"
+    tmp = shards / temp_name(name)
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
