@@ -170,7 +170,7 @@ def measure_planner(quick: bool) -> dict:
         results["train_samples_per_s_small_cpu"] = measure_train_samples_per_s(
             data, "small", batch_size=64, steps=3 if quick else 5)
         results["train_samples_per_s_paper_cpu"] = measure_train_samples_per_s(
-            data, "paper", batch_size=64, steps=2 if quick else 3, warmup=1)
+            data, "paper", batch_size=64, steps=1 if quick else 3, warmup=1)
         ds = Dataset(data)
         normaliser = Normaliser.fit(ds, np.arange(len(ds)))
     torch.manual_seed(0)
@@ -193,7 +193,7 @@ def measure_planner(quick: bool) -> dict:
         sim.step(cmd_lane, cmd_speed)
     results["eval_policy_decisions_per_s_small"] = n_envs / statistics.median(timings)
     results["rrd_logging_overhead_fraction"] = _rrd_overhead(
-        repeats=3 if quick else 5, steps=1000 if quick else 3000,
+        repeats=2 if quick else 5, steps=500 if quick else 3000,
         make_policy=lambda s: ModelPolicy(model, normaliser, s, decision_period=0.1))
     return results
 
