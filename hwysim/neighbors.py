@@ -44,6 +44,16 @@ def resort(vf, vi, count):
 
 
 @hot_kernel
+def _gap_to(vf, vi, lane_offset, ref_length, i, r, j, k):
+    """Bumper gap [m] along lane k from slot i (rank r) to a vehicle j ahead (around the loop if need be)."""
+    ds = vf[F_S, j] - vf[F_S, i]
+    if ds < 0.0 or (ds == 0.0 and vi[I_RANK, j] < r):
+        ds += ref_length
+    scale = 1.0 - vf[F_KAPPA, i] * lane_offset[k]
+    return ds * scale - 0.5 * (vf[F_LENGTH, i] + vf[F_LENGTH, j])
+
+
+@hot_kernel
 def find_leader(vf, vi, lane_offset, ref_length, count, i, k):
     """Nearest vehicle ahead of slot i occupying lane k.
 
@@ -52,18 +62,13 @@ def find_leader(vf, vi, lane_offset, ref_length, count, i, k):
     """
     order = vi[I_ORDER]
     r = vi[I_RANK, i]
-    s_i = vf[F_S, i]
     for step in range(1, count):
         rr = r + step
         if rr >= count:
             rr -= count
         j = order[rr]
         if occupies(vf, vi, j, k):
-            ds = vf[F_S, j] - s_i
-            if ds < 0.0 or (ds == 0.0 and rr < r):
-                ds += ref_length
-            scale = 1.0 - vf[F_KAPPA, i] * lane_offset[k]
-            return j, ds * scale - 0.5 * (vf[F_LENGTH, i] + vf[F_LENGTH, j]), vf[F_V, j]
+            return j, _gap_to(vf, vi, lane_offset, ref_length, i, r, j, k), vf[F_V, j]
     return -1, NO_LEADER_GAP, 0.0
 
 
@@ -89,7 +94,9 @@ def find_follower(vf, vi, lane_offset, ref_length, count, i, k):
 
 @hot_kernel
 def leader_in_occupied_lanes(vf, vi, lane_offset, ref_length, count, i):
-    """The closest leader over the lane(s) slot i occupies: (slot or -1, gap [m], leader speed [m/s])."""
+    """The closest leader over the lane(s) slot i occupies: (slot or -1, gap [m], leader speed [m/s]).
+
+    One vehicle's query; the step finds every vehicle's at once with occupied_lane_leaders (tested equal)."""
     j, gap, v_lead = find_leader(vf, vi, lane_offset, ref_length, count, i, vi[I_LANE, i])
     if vf[F_LC_DURATION, i] > 0.0 and vi[I_LANE_FROM, i] != vi[I_LANE, i]:
         j2, gap2, v2 = find_leader(vf, vi, lane_offset, ref_length, count, i, vi[I_LANE_FROM, i])
@@ -104,16 +111,6 @@ def _mark_occupied(last, vf, vi, j):
     last[vi[I_LANE, j]] = j
     if vf[F_LC_DURATION, j] > 0.0:
         last[vi[I_LANE_FROM, j]] = j
-
-
-@hot_kernel
-def _gap_to(vf, vi, lane_offset, ref_length, i, r, j, k):
-    """Bumper gap [m] along lane k from slot i (rank r) to its leader j, as in find_leader."""
-    ds = vf[F_S, j] - vf[F_S, i]
-    if ds < 0.0 or (ds == 0.0 and vi[I_RANK, j] < r):
-        ds += ref_length
-    scale = 1.0 - vf[F_KAPPA, i] * lane_offset[k]
-    return ds * scale - 0.5 * (vf[F_LENGTH, i] + vf[F_LENGTH, j])
 
 
 @hot_kernel

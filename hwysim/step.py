@@ -34,7 +34,9 @@ from hwysim.travel_assist import travel_assist_step
 
 @hot_kernel
 def vehicle_acceleration(vf, vi, params, i, leader, gap):
-    """Acceleration [m/s2] of slot i behind `leader` (slot or -1) at bumper gap `gap` [m]: ACC for the ego, IDM for traffic."""
+    """Acceleration [m/s2] of slot i behind `leader` (slot or -1) at bumper gap `gap` [m].
+
+    ACC for the ego, IDM for traffic."""
     v_leader = vf[F_V, leader] if leader >= 0 else 0.0
     if vi[I_BEHAVIOUR, i] == BEHAVIOUR_EGO:
         return acc_acceleration(
