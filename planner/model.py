@@ -52,9 +52,10 @@ Inference shortcut: in eval mode the leading time blocks skip the (sample, featu
 in every frame, whose output is the same for every sample (Planner.leading_time_blocks).
 
 Readout. Only the newest frame's tokens are read out, so the last block computes only them (its time
-attention uses frame 0 as the one query, all frames as keys). After the torso and a final LayerNorm the tokens of the newest frame, (B, N, D), are reshaped to
-(B, N * D) (a plain reshape of a tensor whose last two axes are (token, channel): no mixing of tokens
-across heads) and go through a shared linear "neck" to the four head MLPs.
+attention uses frame 0 as the one query, all frames as keys). After the torso and a final LayerNorm the
+tokens of the newest frame, (B, N, D), are reshaped to (B, N * D) (a plain reshape of a tensor whose last
+two axes are (token, channel): no mixing of tokens across heads) and go through a shared linear "neck" to
+the four head MLPs.
 """
 
 from __future__ import annotations
@@ -264,7 +265,6 @@ class AttentionBlock(nn.Module):
         seq = seq + self.drop(self.attn(self.norm1(seq), key_valid))  # (B*T, N, D)
         seq = seq + self.drop(self.mlp(self.norm2(seq)))  # (B*T, N, D)
         return seq.reshape(B, T, N, D)  # (B, T, N, D)
-
 
     def time_sequences(self, seq: torch.Tensor, key_valid: torch.Tensor, n_queries: int) -> torch.Tensor:
         """A time block on S independent sequences: (S, T, D) tokens, (S, T) valid keys -> (S, n_queries, D)."""

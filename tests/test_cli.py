@@ -86,6 +86,7 @@ def test_bench_quick_json_has_the_keys():
                 "expert_collisions_per_episode", "expert_overtakes_per_episode", "expert_rightmost_lane_share",
                 "expert_mean_abs_speed_diff_mps", "loader_samples_per_s_per_worker",
                 "train_samples_per_s_small_cpu", "train_samples_per_s_paper_cpu", "eval_policy_decisions_per_s_small",
-                "eval_episodes_per_min_expert", "rrd_logging_overhead_fraction", "rrd_logging_overhead_fraction_expert"):
+                "eval_episodes_per_min_expert", "rrd_logging_overhead_fraction",
+                "rrd_logging_overhead_fraction_expert"):
         assert key in figures and math.isfinite(figures[key]), key
     assert figures["sim_vehicle_updates_per_s"] > 0 and figures["collect_samples_per_s"] > 0
