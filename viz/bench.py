@@ -15,7 +15,7 @@ at 5 Hz). The policy is the expert unless `make_policy` gives another.
 `hwysim bench` reports two cases: rrd_logging_overhead_fraction with the small planner deciding every 0.1 s
 (what `hwysim eval --rrd` and `hwysim record --checkpoint` record), and rrd_logging_overhead_fraction_expert
 with the expert, the cheapest policy (~17 us per environment-step), so the worst case: recording costs about
-9 us per environment-step plus ~15 ms per file whatever the policy.
+5-9 us per environment-step plus ~15 ms per file whatever the policy.
 """
 from __future__ import annotations
 
