@@ -81,14 +81,10 @@ def lane_change_incentive(vf, vi, lane_offset, ref_length, params, count, i, tar
 
 
 @hot_kernel
-def decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, step):
-    """(target lane or -1, lateral duration [s]) for traffic slot i this step.
+def mobil_target_lane(vf, vi, lane_offset, ref_length, params, count, i, min_gap, safe_brake):
+    """The lane MOBIL moves slot i to under the given safety limits, or -1 to stay (no randomness).
 
-    The caller checks that i is traffic, not changing lanes and out of cooldown.
-    """
-    abrupt = uniform01(key, step, i, PURPOSE_CUT_IN, DRAW_CUT_IN) < params.cut_in_share
-    min_gap = params.cut_in_min_gap if abrupt else params.mobil_min_gap
-    safe_brake = params.cut_in_safe_brake if abrupt else params.mobil_safe_brake
+    Any slot may ask, the ego included (the `mobil` reference policy drives the ego with it)."""
     current = vi[I_LANE, i]
     best_lane = -1
     best_margin = 0.0
@@ -104,5 +100,18 @@ def decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, s
         if margin > best_margin:
             best_margin = margin
             best_lane = current - 1
+    return best_lane
+
+
+@hot_kernel
+def decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, step):
+    """(target lane or -1, lateral duration [s]) for traffic slot i this step.
+
+    The caller checks that i is traffic, not changing lanes and out of cooldown.
+    """
+    abrupt = uniform01(key, step, i, PURPOSE_CUT_IN, DRAW_CUT_IN) < params.cut_in_share
+    min_gap = params.cut_in_min_gap if abrupt else params.mobil_min_gap
+    safe_brake = params.cut_in_safe_brake if abrupt else params.mobil_safe_brake
+    best_lane = mobil_target_lane(vf, vi, lane_offset, ref_length, params, count, i, min_gap, safe_brake)
     duration = params.cut_in_duration if abrupt else params.lane_change_duration
     return best_lane, duration

@@ -20,6 +20,7 @@ class SimParams(NamedTuple):
     idm_delta: float = 4.0  # [-] free-road exponent (only 4 is used: evaluated as x*x*x*x)
     max_brake: float = 9.0  # [m/s2] physical braking limit of every vehicle
     zone_lookahead_brake: float = 1.0  # [m/s2] deceleration used to meet a lower limit at a zone start
+    congestion_speed: float = 60.0 / 3.6  # [m/s] European rule: no passing on the right above this speed
 
     # --- behaviours: desired speed = factor x local limit, factor ~ N(base, spread) ---
     factor_slow: float = 0.70  # [-]
