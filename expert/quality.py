@@ -1,63 +1,59 @@
-"""Closed-loop quality of the expert: collisions, overtakes, keep-right and speed keeping per episode."""
+"""Closed-loop quality of the expert, through the one rollout loop (hwysim.rollout) and the evaluation metrics.
+
+The expert drives the evaluation protocol's episodes (hwysim.evaluate.evaluation_specs: one lap or the step
+budget) at each density; every figure is a per-episode mean of hwysim.evaluation.MetricsSink's figures:
+  right passes      vehicles passed on the right above the congestion speed (per density: target <= 0.05)
+  keep-right        share of time in the rightmost lane, and the keep-right violation share
+  collisions        all, and the ego's fault (target 0)
+  overtakes         left overtakes (hwysim.rules) per episode
+"""
 from __future__ import annotations
 
 import numpy as np
 
 from expert.rule_based import ExpertPolicy
-from hwysim.dataset.collect import episode_scenario
+from hwysim.evaluate import evaluation_specs
+from hwysim.evaluation import MetricsSink
 from hwysim.observe import Observer
 from hwysim.params import SimParams
+from hwysim.rollout import run_episodes
 from hwysim.sim import BatchSim
-from hwysim.state import CMD_LEFT, CMD_RIGHT, EGO_FAULT_KINDS, EV_COLLISION, EV_LC_SUCCESS
+
+QUALITY_DENSITIES = (5.0, 15.0, 25.0)  # [veh/km]
 
 
-def expert_quality(track, n_episodes: int = 100, n_envs: int = 50, seed: int = 0, density_min: float = 5.0,
-                   density_max: float = 35.0, max_steps: int = 10_000) -> dict:
-    """Run n_episodes expert episodes (scenarios as `hwysim collect` draws them) and average per episode.
+def expert_quality_rows(track, densities=QUALITY_DENSITIES, episodes: int = 30, n_envs: int = 50, seed: int = 0,
+                        max_steps: int = 20_000) -> list[dict]:
+    """MetricsSink's per-episode rows of the expert on `track`, `episodes` per density."""
+    specs = evaluation_specs(densities, episodes)
+    sim = BatchSim(track, min(n_envs, len(specs)), max_density_per_km=max(max(densities), 1.0),
+                   params=SimParams(max_steps=max_steps))
+    metrics = MetricsSink(sim, "expert")
+    run_episodes(sim, Observer(sim), ExpertPolicy(sim), specs, seed, [metrics])
+    return metrics.episodes
 
-    overtakes: a successful left change later followed by a successful right change.
-    rightmost_lane_share: share of steps the ego spends in lane 1 (the rightmost).
-    mean_abs_speed_diff: mean |v - local limit| [m/s] over all steps.
-    """
-    params = SimParams(max_steps=max_steps)
-    n_envs = min(n_envs, n_episodes)
-    per_episode = {"collisions": [], "ego_fault": [], "overtakes": [], "rightmost": [], "speed_diff": []}
-    for first in range(0, n_episodes, n_envs):
-        episodes = np.arange(first, min(first + n_envs, n_episodes))
-        n = episodes.shape[0]
-        scen = [episode_scenario(seed, int(ep), density_min, density_max) for ep in episodes]
-        sim = BatchSim(track, n, max_density_per_km=max(density_max, 1.0), params=params)
-        sim.reset(episodes, [s[0] for s in scen], seed=seed, behaviour_mix=np.array([s[1] for s in scen]))
-        observer, expert = Observer(sim), ExpertPolicy(sim)
-        overtakes = np.zeros(n)
-        left_done = np.zeros(n, bool)
-        rightmost = np.zeros(n)
-        speed_diff = np.zeros(n)
-        steps = np.zeros(n)
-        while not sim.episodes.done.all():
-            running = sim.episodes.done == 0
-            obs = observer.observe()
-            cmd_lane, cmd_speed = expert.act(obs)
-            rightmost += running & (obs.lane_id == 1)
-            speed_diff += np.where(running, np.abs(obs.ego_speed - obs.speed_limit), 0.0)
-            steps += running
-            sim.step(cmd_lane, cmd_speed)
-            success = running & ((sim.episodes.events & EV_LC_SUCCESS) != 0)
-            left_done |= success & (sim.ego.ta_dir == CMD_LEFT)
-            completed = success & (sim.ego.ta_dir == CMD_RIGHT) & left_done
-            overtakes += completed
-            left_done &= ~completed
-        collided = (sim.episodes.events & EV_COLLISION) != 0
-        per_episode["collisions"] += list(collided.astype(float))
-        per_episode["ego_fault"] += list((collided & np.isin(sim.episodes.collision_kind, EGO_FAULT_KINDS)).astype(float))
-        per_episode["overtakes"] += list(overtakes)
-        per_episode["rightmost"] += list(rightmost / np.maximum(steps, 1))
-        per_episode["speed_diff"] += list(speed_diff / np.maximum(steps, 1))
-    return {
-        "expert_episodes": n_episodes,
-        "expert_ego_fault_collisions_per_episode": float(np.mean(per_episode["ego_fault"])),
-        "expert_collisions_per_episode": float(np.mean(per_episode["collisions"])),
-        "expert_overtakes_per_episode": float(np.mean(per_episode["overtakes"])),
-        "expert_rightmost_lane_share": float(np.mean(per_episode["rightmost"])),
-        "expert_mean_abs_speed_diff_mps": float(np.mean(per_episode["speed_diff"])),
-    }
+
+def expert_quality(track, densities=QUALITY_DENSITIES, episodes: int = 30, n_envs: int = 50, seed: int = 0,
+                   max_steps: int = 20_000) -> dict:
+    """Bench keys `expert_*` (module docstring); per-density right passes as expert_right_passes_per_episode_<D>."""
+    rows = expert_quality_rows(track, densities, episodes, n_envs, seed, max_steps)
+
+    def mean(key, subset=None):
+        return float(np.mean([float(r[key]) for r in (rows if subset is None else subset)]))
+
+    out = {"expert_episodes": len(rows), "expert_quality_densities": [float(d) for d in densities],
+           "expert_quality_track": track.name}
+    per_density = []
+    for d in densities:
+        subset = [r for r in rows if r["density"] == float(d)]
+        value = mean("right_passes", subset)
+        out[f"expert_right_passes_per_episode_{d:g}vpkm"] = value
+        per_density.append(value)
+    out["expert_right_passes_per_episode"] = max(per_density)  # the worst density (target <= 0.05 at each)
+    out["expert_ego_fault_collisions_per_episode"] = mean("ego_fault")
+    out["expert_collisions_per_episode"] = mean("collision")
+    out["expert_overtakes_per_episode"] = mean("left_overtakes")
+    out["expert_rightmost_lane_share"] = mean("rightmost_lane_share")
+    out["expert_keep_right_violation_share"] = mean("keep_right_violation_share")
+    out["expert_mean_abs_speed_diff_mps"] = mean("speed_diff_mps")
+    return out

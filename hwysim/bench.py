@@ -12,7 +12,12 @@ Figures (medians over repeats after warm-up; this machine is shared and noisy):
   collect_samples_per_s       `hwysim collect` end to end (expert, records, processing, shards), after compile
   dataset_bytes_per_sample    bytes on disk per processed sample
   raster_images_per_s_per_core   lane-ID images rendered per second on one thread (hwysim.bench_raster)
-  expert_*                    the expert's closed-loop quality on `train` at 5-35 veh/km (expert.quality)
+  expert_*                    the expert's closed-loop quality on the bench track at 5 / 15 / 25 veh/km, evaluation
+                              episodes (one lap; --quick: 3000 steps), through the rollout loop and the evaluation
+                              metrics (expert.quality): right passes per episode per density
+                              (expert_right_passes_per_episode_<D>vpkm, their maximum as
+                              expert_right_passes_per_episode), keep-right share and violation share,
+                              (ego-fault) collisions, overtakes, speed difference
   loader_samples_per_s_per_worker   planner batches (6-frame history + 6 rendered images per sample), one worker
   train_samples_per_s_small_cpu / _paper_cpu   optimiser steps of swap_aux, batch 64, on this CPU
   eval_policy_decisions_per_s_small  small swap_aux decisions (history, 6 images, forward) per second, batched
@@ -231,7 +236,7 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results.update(measure_traffic_collisions(track_name, n_envs=16, steps=1000))
         results.update(measure_collect(track_name, episodes=32, steps_per_episode=1000, n_envs=32))
         results["raster_images_per_s_per_core"] = measure_raster_images_per_s(n_images=1024, repeats=3)
-        results.update(expert_quality(load_track(track_name), n_episodes=16, n_envs=16, max_steps=2000))
+        results.update(expert_quality(load_track(track_name), episodes=4, n_envs=12, max_steps=3000))
         results.update(measure_expert_episodes_per_min(n_episodes=10))
         results.update(measure_planner(quick=True))
         results["rrd_logging_overhead_fraction_expert"] = _rrd_overhead(repeats=3)
@@ -239,7 +244,7 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results.update(measure_traffic_collisions(track_name, n_envs=64, steps=5000))
         results.update(measure_collect(track_name))
         results["raster_images_per_s_per_core"] = measure_raster_images_per_s(n_images=4096, repeats=7)
-        results.update(expert_quality(load_track(track_name), n_episodes=100, n_envs=50, max_steps=10_000))
+        results.update(expert_quality(load_track(track_name), episodes=30, n_envs=45, max_steps=20_000))
         results.update(measure_expert_episodes_per_min(n_episodes=50))
         results.update(measure_planner(quick=False))
         results["rrd_logging_overhead_fraction_expert"] = _rrd_overhead(repeats=7)

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import time
 
+from hwysim.errors import ConfigError
 from hwysim.evaluation import MetricsSink, format_table, summarise
 from hwysim.observe import Observer
 from hwysim.params import SimParams
@@ -10,21 +11,54 @@ from hwysim.rollout import EpisodeSpec, Sink, run_episodes
 from hwysim.sim import DEFAULT_BEHAVIOUR_MIX, BatchSim
 
 POLICY_EXPERT = "expert"
+BUILTIN_POLICIES = ("expert", "keep-lane", "mobil", "left-camper")  # expert.rule_based, expert.reference
+EPISODES_PER_DENSITY_MAX = 1_000_000  # episode ids of one density are density_id + 0 .. this - 1
 RRD_LOG_EVERY = 5  # top-down scene at 10 Hz in recordings (time series every step), as `hwysim record`
 
 
+def evaluation_episode_id(density: float, k: int) -> int:
+    """Id of the k-th evaluation episode at `density` [veh/km]: round(100 density) x 1,000,000 + k.
+
+    It depends on the density's value only (to 0.01 veh/km), never on the other densities of the run, so
+    `hwysim eval --densities 15` drives the same episodes as the 15 veh/km of `--densities 5,15,25`, and
+    `hwysim record --density 15 --episode ID` replays one of them.
+    """
+    if not 0 <= k < EPISODES_PER_DENSITY_MAX:
+        raise ConfigError(f"at most {EPISODES_PER_DENSITY_MAX} evaluation episodes per density, got index {k}")
+    return int(round(100.0 * float(density))) * EPISODES_PER_DENSITY_MAX + int(k)
+
+
 def evaluation_specs(densities, episodes: int) -> list[EpisodeSpec]:
-    """Episode e of density d has id 1000 * density_index + e: the same for every policy."""
-    return [EpisodeSpec(episode=1000 * k + e, density=float(d), behaviour_mix=DEFAULT_BEHAVIOUR_MIX)
-            for k, d in enumerate(densities) for e in range(episodes)]
+    """Episodes 0 .. episodes - 1 of every density (ids from evaluation_episode_id): the same for every policy."""
+    return [EpisodeSpec(episode=evaluation_episode_id(d, e), density=float(d), behaviour_mix=DEFAULT_BEHAVIOUR_MIX)
+            for d in densities for e in range(episodes)]
+
+
+def parse_policy_names(values: list[str]) -> list[str]:
+    """Built-in policy names from repeatable, comma-separated --policy values, in order, without repeats."""
+    names: list[str] = []
+    for value in values:
+        for name in value.split(","):
+            name = name.strip()
+            if not name:
+                continue
+            if name not in BUILTIN_POLICIES:
+                raise ConfigError(f"--policy {name!r} is not a built-in policy; choose from {', '.join(BUILTIN_POLICIES)}")
+            if name not in names:
+                names.append(name)
+    return names
 
 
 def make_policy(name: str, sim, decision_period: float, device: str):
-    """(policy, label): the expert, or a model loaded from a checkpoint file."""
+    """(policy, label): a built-in policy (BUILTIN_POLICIES), or a model loaded from a checkpoint file."""
     if name == POLICY_EXPERT:
         from expert.rule_based import ExpertPolicy
 
         return ExpertPolicy(sim), POLICY_EXPERT
+    if name in BUILTIN_POLICIES:
+        from expert.reference import ReferencePolicy
+
+        return ReferencePolicy(sim, name), name
     from planner.policy import ModelPolicy  # torch only when a model is evaluated
 
     policy = ModelPolicy.from_checkpoint(name, sim, decision_period=decision_period, device=device)
@@ -83,6 +117,9 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
         bar.close()
     summary = summarise(rows)
     config = {"track": track.name, "densities": list(densities), "episodes_per_density": episodes, "seed": seed,
-              "max_steps": max_steps, "policies": policies, "decision_period_s": decision_period}
+              "max_steps": max_steps, "policies": policies, "decision_period_s": decision_period,
+              "episode_ids": {f"{d:g}": [s.episode for s in specs if s.density == float(d)] for d in densities},
+              "replay": "hwysim record --policy POLICY --track TRACK --density D --episode ID --seed SEED "
+                        "--steps MAX_STEPS drives the same episode (final_state_sha256 is printed by --json)"}
     return {"table": format_table(summary),
             "json": {"config": config, "summary": summary, "episodes": rows, "seconds": timings}}

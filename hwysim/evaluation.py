@@ -2,76 +2,88 @@
 
 Per episode:
   speed_diff_mps       mean over steps of |v - local limit| [m/s]
+  mean_speed_mps       distance driven along the reference line / time driven [m/s]
   completed            the ego finished one lap (within the step budget, without a collision)
   time_to_finish_s     lap time [s] of completed episodes (None otherwise)
-  left_overtakes       traffic vehicles passed while the ego was in a lane to their left
-  right_passes         traffic vehicles passed while the ego was in a lane to their right
+  left_overtakes       overtakes (hwysim.rules): vehicles the ego followed in its lane, then passed after a left
+                       change while in a lane to their left
   left_overtake_ratio  left_overtakes / traffic vehicles on the track (our definition; the paper gives none)
+  right_passes         vehicles the ego got ahead of while in a lane to their right, faster than the congestion
+                       speed (params.congestion_speed, 60 km/h)
+  keep_right_violation_share   share of steps in a left lane while the lane to the right was free for the next
+                       10 s at the ego's speed (hwysim.rules)
+  rightmost_lane_share share of steps with the ego's centre in the rightmost lane
   left_lane_changes, right_lane_changes   successful Travel Assist changes
   collision, ego_fault, collision_kind     the ego's collision, if any, and whose fault
   ta_failures          Travel Assist changes that ended in Failed
-A pass is the moment a vehicle's signed arc distance to the ego goes from ahead (> 0) to behind (<= 0)
-without jumping across the half-lap seam; lanes are those under the vehicles' centres at that moment.
+  final_state_sha256   sha256 of the environment's vehicle state and step count at the end of the episode: equal
+                       fingerprints mean the same episode was driven (`hwysim record --episode` prints it too)
 """
 from __future__ import annotations
+
+import hashlib
 
 import numpy as np
 
 from hwysim.rollout import Sink
+from hwysim.rules import (
+    FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S, rules_start_env,
+    rules_step_batch,
+)
 from hwysim.state import (
-    CMD_LEFT, CMD_RIGHT, COLLISION_NAMES, DONE_LAP, EGO, EGO_FAULT_KINDS, EV_COLLISION, EV_LC_FAILED, EV_LC_SUCCESS,
+    CMD_LEFT, CMD_RIGHT, COLLISION_NAMES, DONE_LAP, EGO_FAULT_KINDS, EV_COLLISION, EV_LC_FAILED, EV_LC_SUCCESS,
 )
 
-METRICS = ("speed_diff_mps", "time_to_finish_s", "completed", "left_overtake_ratio", "left_lane_changes",
+METRICS = ("speed_diff_mps", "mean_speed_mps", "time_to_finish_s", "completed", "left_overtake_ratio",
+           "left_overtakes", "right_passes", "keep_right_violation_share", "left_lane_changes",
            "right_lane_changes", "collision", "ego_fault", "ta_failures")
+
+
+def final_state_sha256(sim, env: int) -> str:
+    """Fingerprint of environment env's vehicles (every float and integer field of the used slots) and step."""
+    count = int(sim.episodes.count[env])
+    digest = hashlib.sha256()
+    digest.update(np.ascontiguousarray(sim.state.vehicle_f[env][:, :count]).tobytes())
+    digest.update(np.ascontiguousarray(sim.state.vehicle_i[env][:, :count]).tobytes())
+    digest.update(np.int64(sim.episodes.step[env]).tobytes())
+    return digest.hexdigest()
 
 
 class MetricsSink(Sink):
     def __init__(self, sim, policy_name: str):
         self.policy_name = policy_name
         e, n = sim.n_envs, sim.capacity
-        self.ref_length = sim.track.ref_length_m
-        self.lane_width = float(sim.arrays.lane_width)
-        self.prev_delta = np.zeros((e, n))
+        self.ref_length = float(sim.road.ref_length)
+        self.lane_offset = sim.road.lane_offset
+        self.congestion_speed = float(sim.params.congestion_speed)
+        self.prev_delta = np.zeros((e, n))  # [m] signed distance ahead of the ego at the last step
+        self.followed_lane = np.full((e, n), -1, np.int64)  # ego lane when it last followed the slot
+        # overtakes, right passes, keep-right violation steps, steps in the rightmost lane
+        self.rule_counts = np.zeros((e, 4), np.int64)
         self.speed_diff_sum = np.zeros(e)
-        self.left_overtakes = np.zeros(e, np.int64)
-        self.right_passes = np.zeros(e, np.int64)
+        self.travelled0 = np.zeros(e)
         self.left_changes = np.zeros(e, np.int64)
         self.right_changes = np.zeros(e, np.int64)
         self.failures = np.zeros(e, np.int64)
         self.episodes: list[dict] = []
 
-    def _delta(self, sim) -> np.ndarray:
-        """(E, N) signed reference distance of every slot ahead of the ego, in (-L/2, L/2]."""
-        s = sim.vehicles.s
-        half = 0.5 * self.ref_length
-        return (s - s[:, :1] + half) % self.ref_length - half
-
-    def _lanes(self, sim) -> np.ndarray:
-        return np.floor(sim.vehicles.d / self.lane_width + 0.5).astype(np.int64)
-
     def episode_started(self, sim, env, spec) -> None:
-        self.prev_delta[env] = self._delta(sim)[env]
-        for counter in (self.speed_diff_sum, self.left_overtakes, self.right_passes, self.left_changes,
-                        self.right_changes, self.failures):
+        rules_start_env(sim.state.vehicle_f, sim.state.env_i, self.ref_length, np.int64(env), self.prev_delta,
+                        self.followed_lane)
+        self.rule_counts[env] = 0
+        self.travelled0[env] = sim.vehicles.travelled[env, 0]
+        for counter in (self.speed_diff_sum, self.left_changes, self.right_changes, self.failures):
             counter[env] = 0
 
     def before_step(self, sim, obs, cmd_lane, cmd_speed, running, steps) -> None:
         self.speed_diff_sum[running] += np.abs(obs.ego_speed[running] - obs.speed_limit[running])
 
     def after_step(self, sim, running, steps) -> None:
-        delta = self._delta(sim)
-        valid = sim.valid
-        valid[:, EGO] = False
-        passed = (self.prev_delta > 0.0) & (delta <= 0.0) & (self.prev_delta - delta < 0.25 * self.ref_length)
-        passed &= valid
-        passed[np.setdiff1d(np.arange(sim.n_envs), running)] = False
-        if passed.any():
-            lanes = self._lanes(sim)
-            ego_lane = lanes[:, :1]
-            self.left_overtakes += (passed & (ego_lane > lanes)).sum(axis=1)
-            self.right_passes += (passed & (ego_lane < lanes)).sum(axis=1)
-        self.prev_delta[running] = delta[running]
+        st = sim.state
+        rules_step_batch(st.vehicle_f, st.vehicle_i, st.env_i, self.lane_offset, self.ref_length,
+                         np.asarray(running, np.int64), self.prev_delta, self.followed_lane, self.congestion_speed,
+                         FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S,
+                         self.rule_counts)
         events = sim.episodes.events
         success = (events & EV_LC_SUCCESS) != 0
         self.left_changes += success & (sim.ego.ta_dir == CMD_LEFT)
@@ -85,17 +97,23 @@ class MetricsSink(Sink):
         collided = bool(ep.events[env] & EV_COLLISION)
         completed = bool(int(ep.done_reason[env]) == int(DONE_LAP))
         kind = int(ep.collision_kind[env])
+        overtakes, right_passes, keep_right_steps, rightmost_steps = (int(x) for x in self.rule_counts[env])
+        seconds = steps * sim.params.dt
         self.episodes.append({
             "policy": self.policy_name, "density": spec.density, "episode": spec.episode, "steps": steps,
             "traffic_vehicles": traffic,
             "speed_diff_mps": float(self.speed_diff_sum[env] / max(steps, 1)),
+            "mean_speed_mps": float((sim.vehicles.travelled[env, 0] - self.travelled0[env]) / max(seconds, 1e-9)),
             "completed": completed,
-            "time_to_finish_s": steps * sim.params.dt if completed else None,
-            "left_overtakes": int(self.left_overtakes[env]), "right_passes": int(self.right_passes[env]),
-            "left_overtake_ratio": float(self.left_overtakes[env] / traffic) if traffic else 0.0,
+            "time_to_finish_s": seconds if completed else None,
+            "left_overtakes": overtakes, "right_passes": right_passes,
+            "left_overtake_ratio": float(overtakes / traffic) if traffic else 0.0,
+            "keep_right_violation_share": float(keep_right_steps / max(steps, 1)),
+            "rightmost_lane_share": float(rightmost_steps / max(steps, 1)),
             "left_lane_changes": int(self.left_changes[env]), "right_lane_changes": int(self.right_changes[env]),
             "collision": collided, "ego_fault": collided and kind in EGO_FAULT_KINDS,
             "collision_kind": COLLISION_NAMES[kind], "ta_failures": int(self.failures[env]),
+            "final_state_sha256": final_state_sha256(sim, env),
         })
 
 
@@ -122,16 +140,19 @@ def _pm(stat: dict, digits: int = 2) -> str:
 
 
 def format_table(summary: list[dict]) -> str:
-    """The paper's Table 2 as Markdown: one row per policy and density, mean ± std over episodes."""
-    header = ("| Policy | Density (veh/km) | Speed diff (m/s) | Time to finish (s) | Completed | "
-              "Left overtake ratio | Left LC | Right LC | Collisions (ego fault) | TA failures |")
-    lines = [header, "|" + " --- |" * 10]
+    """The paper's Table 2 as Markdown, with our extra columns: one row per policy and density, mean ± std."""
+    header = ("| Policy | Density (veh/km) | Speed diff (m/s) | Mean speed (m/s) | Time to finish (s) | Completed | "
+              "Left overtake ratio | Right passes | Keep-right violations | Left LC | Right LC | "
+              "Collisions (ego fault) | TA failures |")
+    lines = [header, "|" + " --- |" * 13]
     for entry in sorted(summary, key=lambda e: (e["density"], e["policy"])):
         collisions = entry["collision"]["mean"] * entry["episodes"]
         fault = entry["ego_fault"]["mean"] * entry["episodes"]
         lines.append(
             f"| {entry['policy']} | {entry['density']:g} | {_pm(entry['speed_diff_mps'])} | "
-            f"{_pm(entry['time_to_finish_s'], 1)} | {entry['completed']['mean']:.0%} | "
-            f"{_pm(entry['left_overtake_ratio'], 3)} | {_pm(entry['left_lane_changes'], 1)} | "
-            f"{_pm(entry['right_lane_changes'], 1)} | {collisions:.0f} ({fault:.0f}) | {_pm(entry['ta_failures'], 1)} |")
+            f"{_pm(entry['mean_speed_mps'])} | {_pm(entry['time_to_finish_s'], 1)} | "
+            f"{entry['completed']['mean']:.0%} | {_pm(entry['left_overtake_ratio'], 3)} | "
+            f"{_pm(entry['right_passes'], 2)} | {_pm(entry['keep_right_violation_share'], 3)} | "
+            f"{_pm(entry['left_lane_changes'], 1)} | {_pm(entry['right_lane_changes'], 1)} | "
+            f"{collisions:.0f} ({fault:.0f}) | {_pm(entry['ta_failures'], 1)} |")
     return "\n".join(lines)

@@ -11,8 +11,9 @@ from hwysim.commands.checks import require_at_least
 def register(sub) -> None:
     p = sub.add_parser("eval", help="closed-loop evaluation of policies (the paper's Table 2)")
     p.add_argument("--checkpoint", action="append", default=[], help="a trained model (repeatable: one row each)")
-    p.add_argument("--policy", action="append", default=[], choices=["expert"],
-                   help="a built-in policy as a reference row (default when no --checkpoint: expert)")
+    p.add_argument("--policy", action="append", default=[],
+                   help="built-in policies as reference rows, comma-separated or repeated: expert, keep-lane, mobil, "
+                        "left-camper (default when no --checkpoint: expert)")
     p.add_argument("--densities", default="5,15,25", help="comma-separated vehicles/km, 0-60 (default: 5,15,25)")
     p.add_argument("--episodes", type=int, default=50, help="episodes per density (default: 50)")
     p.add_argument("--seed", type=int, default=0, help="seed; every policy drives the same episodes (default: 0)")
@@ -63,14 +64,14 @@ def write_atomic(path: Path, text: str) -> None:
 
 def run(args) -> int:
     from hwysim.errors import ConfigError
-    from hwysim.evaluate import evaluate_policies
+    from hwysim.evaluate import evaluate_policies, parse_policy_names
     from hwysim.track import load_track
 
     densities = parse_densities(args.densities)
     require_at_least(args, 1, "episodes", "envs", "max_steps")
     require_at_least(args, 0, "seed", "rrd")
     track = load_track(args.track)
-    policies = list(args.policy) + list(args.checkpoint)
+    policies = parse_policy_names(args.policy) + list(args.checkpoint)
     if not policies:
         policies = ["expert"]
     for name in args.checkpoint:

@@ -1,7 +1,13 @@
 """`hwysim record`: Rerun recordings (.rrd, one per episode) of a policy driving, or of a dataset episode.
 
     hwysim record --policy expert --track eval --episodes 2 --density 15 --steps 3000 --seed 0 --out DIR
+    hwysim record --policy expert --track eval --density 15 --episode ID --seed S --out DIR
+                                      # replays evaluation episode ID (from `hwysim eval`'s results.json)
     hwysim record --dataset DIR --episode N --out DIR          # replay stored samples, no simulation
+
+An evaluation episode is replayed bit for bit when policy, track, density, seed and --steps (eval's
+--max-steps; 20,000 by default with --episode) are those of the `hwysim eval` run; `--json` prints each
+episode's final_state_sha256, the fingerprint that eval's results.json holds for it.
 
 Files: DIR/episode-00000.rrd ... (viz.writer documents the layout); open them with `hwysim view FILE`.
 """
@@ -13,7 +19,8 @@ from pathlib import Path
 
 from hwysim.commands.checks import require_at_least
 
-POLICIES = ("expert",)  # model policies join here (see build_policy)
+POLICIES = ("expert", "keep-lane", "mobil", "left-camper")  # hwysim.evaluate.BUILTIN_POLICIES
+EVAL_STEPS = 20_000  # default --steps with --episode ID: `hwysim eval`'s default --max-steps
 SIMULATION_DEFAULTS = {"policy": "expert", "track": "eval", "episodes": 1, "density": 15.0, "steps": 3000}
 DEFAULT_LOG_EVERY = 5  # 10 Hz top-down scene: keeps the recording under ~10% of the rollout (viz.bench); 1 = 50 Hz
 
@@ -38,7 +45,10 @@ def register(sub) -> None:
                         f"1 = 50 Hz for a --dataset replay; 1 makes a simulated recording about 20%% slower); time "
                         f"series and events are logged every step")
     p.add_argument("--dataset", default=None, help="replay from this collected dataset instead of simulating")
-    p.add_argument("--episode", type=int, default=None, help="with --dataset: the episode id to replay")
+    p.add_argument("--episode", type=int, default=None,
+                   help="with --dataset: the dataset episode to replay; without: the one episode id to simulate "
+                        "(e.g. an evaluation episode id from `hwysim eval`'s results.json; --steps then defaults "
+                        f"to {EVAL_STEPS})")
     p.add_argument("--json", action="store_true", help="print the files written as one JSON object")
     p.set_defaults(run=run)
 
@@ -54,6 +64,10 @@ def build_policy(args, sim):
         from expert.rule_based import ExpertPolicy
 
         return ExpertPolicy(sim)
+    if args.policy in POLICIES:
+        from expert.reference import ReferencePolicy
+
+        return ReferencePolicy(sim, args.policy)
     from hwysim.errors import ConfigError
 
     raise ConfigError(f"--policy {args.policy!r} is not available; policies: {', '.join(POLICIES)}")
@@ -100,8 +114,13 @@ def _validate(args) -> None:
             raise ConfigError("--dataset needs --episode N (the episode id to replay)")
         require_at_least(args, 0, "episode")
     elif args.episode is not None:
-        raise ConfigError("--episode selects a dataset episode and needs --dataset DIR (to simulate, use "
-                          "--first-episode)")
+        require_at_least(args, 0, "episode")
+        if args.episodes not in (None, 1) or args.first_episode != 0:
+            raise ConfigError("--episode ID simulates that one episode; it cannot be combined with --episodes or "
+                              "--first-episode")
+        args.first_episode, args.episodes = args.episode, 1
+        if args.steps is None:
+            args.steps = EVAL_STEPS
     for flag, default in SIMULATION_DEFAULTS.items():
         if flag == "policy" and args.checkpoint is not None:
             continue
@@ -121,7 +140,7 @@ def run(args) -> int:
     else:
         written = _simulate(args)
     if args.json:
-        print(json.dumps({"files": [str(p) for p in written]}))
+        print(json.dumps({"files": [str(p) for p in written], "episodes": getattr(args, "episode_summaries", [])}))
     else:
         for path in written:
             print(f"record: wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
@@ -136,7 +155,14 @@ def _simulate(args) -> list:
     from hwysim.rollout import EpisodeSpec, run_episodes
     from hwysim.sim import DEFAULT_BEHAVIOUR_MIX, BatchSim
     from hwysim.track import load_track
+    from hwysim.evaluation import final_state_sha256
+    from hwysim.rollout import Sink
     from viz.recording import PredictionFeed, RerunSink
+
+    class Fingerprints(Sink):
+        def episode_ended(self, sim, env, spec) -> None:
+            summaries.append({"episode": spec.episode, "steps": int(sim.episodes.step[env]),
+                              "final_state_sha256": final_state_sha256(sim, env)})
 
     track = load_track(args.track)
     out = check_out_dir(args.out)
@@ -149,6 +175,9 @@ def _simulate(args) -> list:
                      meta={"policy": args.checkpoint or args.policy, "seed": args.seed, "track": track.name})
     policy = build_policy(args, sim)
     sinks = [PredictionFeed(policy, sink), sink] if hasattr(policy, "last_future_xy") else [sink]
+    summaries: list[dict] = []
+    args.episode_summaries = summaries
+    sinks.append(Fingerprints())
     try:
         run_episodes(sim, Observer(sim), policy, specs, args.seed, sinks)
     finally:

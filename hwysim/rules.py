@@ -1,0 +1,134 @@
+"""Per-step measures of the highway rules, shared by the evaluation metrics and (later) a Gymnasium reward.
+
+All in reference arc length s and in the lane under each vehicle's centre (the lane whose centre line is
+nearest to its lateral offset d), for one environment's packed rows vf = vehicle_f[e] (NF, N), vi = vehicle_i[e]:
+
+  pass            a traffic vehicle's signed distance to the ego along the road, in (-L/2, L/2], goes from
+                  ahead (> 0) to behind (<= 0) in one step, not across the half-lap seam: the ego got ahead of it
+  overtake        a pass of a vehicle that the ego was following in its lane (its nearest leader in that lane
+                  within `follow_range` m, bumper to bumper), with the ego now in a lane left of the vehicle and
+                  left of the lane it was following it in: the ego changed lanes to the left to pass it
+  right pass      a pass while the ego is in a lane to the right of the vehicle and faster than the
+                  congestion speed (European rule: no passing on the right above it)
+  keep-right violation   the ego is not in the rightmost lane and the lane to its right is free for the next
+                  `horizon` s at the ego's speed: nobody occupies it from `rear_gap` m behind the ego's rear
+                  bumper to v_ego * horizon m ahead of its front bumper, and no follower there closes in with a
+                  time to collision under `rear_ttc` s
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from hwysim.jit import hot_kernel
+from hwysim.state import EGO, EI_COUNT, F_D, F_KAPPA, F_LENGTH, F_S, F_V, I_LANE
+
+NO_LANE = np.int64(-1)
+FOLLOW_RANGE_M = 100.0  # [m] a leader farther than this (bumper to bumper) is not "followed" (the sensor range)
+KEEP_RIGHT_HORIZON_S = 10.0  # [s] the right lane must be free for this long at the ego's speed
+KEEP_RIGHT_REAR_GAP_M = 6.0  # [m] and nobody closer behind (the expert's rear safety gap)
+KEEP_RIGHT_REAR_TTC_S = 3.0  # [s] nor closing in faster than this time to collision
+
+
+@hot_kernel
+def centre_lane(lane_offset, d):
+    """Index of the lane whose centre is nearest to lateral offset d [m]."""
+    best, best_dist = 0, abs(d - lane_offset[0])
+    for k in range(1, lane_offset.shape[0]):
+        dist = abs(d - lane_offset[k])
+        if dist < best_dist:
+            best, best_dist = k, dist
+    return best
+
+
+@hot_kernel
+def signed_ahead(vf, ref_length, j):
+    """Reference distance [m] of slot j's centre ahead of the ego's, in (-L/2, L/2]."""
+    half = 0.5 * ref_length
+    delta = vf[F_S, j] - vf[F_S, EGO] + half
+    delta = delta - np.floor(delta / ref_length) * ref_length
+    return delta - half
+
+
+@hot_kernel
+def right_lane_free(vf, vi, lane_offset, ref_length, count, horizon, rear_gap, rear_ttc):
+    """True when the ego is left of the rightmost lane and the lane to its right is free (module docstring)."""
+    ego_lane = centre_lane(lane_offset, vf[F_D, EGO])
+    if ego_lane == 0:
+        return False
+    k = ego_lane - 1
+    v_ego = vf[F_V, EGO]
+    scale = 1.0 - vf[F_KAPPA, EGO] * lane_offset[k]  # reference -> lane k distance near the ego
+    for j in range(1, count):
+        if centre_lane(lane_offset, vf[F_D, j]) != k and vi[I_LANE, j] != k:
+            continue
+        centre = signed_ahead(vf, ref_length, j) * scale
+        half_lengths = 0.5 * (vf[F_LENGTH, EGO] + vf[F_LENGTH, j])
+        if centre >= 0.0:
+            if centre - half_lengths < v_ego * horizon:
+                return False
+        else:
+            gap = -centre - half_lengths
+            if gap < rear_gap:
+                return False
+            closing = vf[F_V, j] - v_ego
+            if closing > 0.0 and gap < rear_ttc * closing:
+                return False
+    return True
+
+
+@hot_kernel
+def rules_step_env(vf, vi, lane_offset, ref_length, count, prev_delta, followed_lane, congestion_speed,
+                   follow_range, horizon, rear_gap, rear_ttc, counts):
+    """One step of the rule measures for one environment, after the simulator step.
+
+    prev_delta (N,) [m] signed distances ahead at the previous step (updated here); followed_lane (N,) the ego's
+    lane when it last followed each slot, NO_LANE if it has not since the last pass (updated here).
+    counts (4,) int64 += [overtakes, right passes, keep-right violation (0/1), ego in the rightmost lane (0/1)]
+    of this step.
+    """
+    ego_lane = centre_lane(lane_offset, vf[F_D, EGO])
+    v_ego = vf[F_V, EGO]
+    quarter = 0.25 * ref_length
+    leader, leader_gap = -1, follow_range
+    for j in range(1, count):
+        delta = signed_ahead(vf, ref_length, j)
+        lane_j = centre_lane(lane_offset, vf[F_D, j])
+        before = prev_delta[j]
+        if before > 0.0 and delta <= 0.0 and before - delta < quarter:  # the ego got ahead of j
+            if ego_lane > lane_j and followed_lane[j] != NO_LANE and ego_lane > followed_lane[j]:
+                counts[0] += 1
+            if ego_lane < lane_j and v_ego > congestion_speed:
+                counts[1] += 1
+            followed_lane[j] = NO_LANE
+        prev_delta[j] = delta
+        if lane_j == ego_lane and delta > 0.0:
+            gap = delta - 0.5 * (vf[F_LENGTH, EGO] + vf[F_LENGTH, j])
+            if gap < leader_gap:
+                leader, leader_gap = j, gap
+    if leader >= 0:
+        followed_lane[leader] = ego_lane
+    if right_lane_free(vf, vi, lane_offset, ref_length, count, horizon, rear_gap, rear_ttc):
+        counts[2] += 1
+    if ego_lane == 0:
+        counts[3] += 1
+
+
+@njit(cache=True, parallel=True)
+def rules_step_batch(vehicle_f, vehicle_i, env_i, lane_offset, ref_length, running, prev_delta, followed_lane,
+                     congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts):
+    """rules_step_env for each environment e in running (R,); prev_delta (E, N), followed_lane (E, N),
+    counts (E, 4) int64 accumulated."""
+    for r in prange(running.shape[0]):
+        e = running[r]
+        rules_step_env(vehicle_f[e], vehicle_i[e], lane_offset, ref_length, env_i[e, EI_COUNT], prev_delta[e],
+                       followed_lane[e], congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts[e])
+
+
+@njit(cache=True)
+def rules_start_env(vehicle_f, env_i, ref_length, e, prev_delta, followed_lane):
+    """Reset the per-vehicle memory of environment e at the start of an episode."""
+    vf = vehicle_f[e]
+    for j in range(prev_delta.shape[1]):
+        prev_delta[e, j] = signed_ahead(vf, ref_length, j) if j < env_i[e, EI_COUNT] else 0.0
+        followed_lane[e, j] = NO_LANE
