@@ -1,7 +1,8 @@
 """The rule-based expert of the paper (SPEC section 3), batched over environments.
 
 It sees only its neighbours: the vehicles in front of and behind the ego in its lane and in the lanes to its
-left and right (and the leader two lanes left, for the no-passing-on-the-right rule), within the sensor range.
+left and right (and the leaders of all lanes to its left, for the no-passing-on-the-right rule), within the
+sensor range.
 A lane change is requested only when all four conditions hold:
   Safety        in the current lane AND in the target lane: bumper gaps >= safe_gap_front to the front vehicle
                 and >= safe_gap_rear to the rear vehicle, time to collision >= ttc to both (when closing);
@@ -19,9 +20,11 @@ Set speed (the ACC keeps the distance to the own leader), the smaller of:
                 zone_decel (<= 2 m/s2) to reach the lower limit zone_margin m before the zone start. The
                 profile is read ahead by the ACC's lag (1 / acc_speed_gain s at the ego's speed), so that the ACC,
                 which accelerates by acc_speed_gain x (set speed - speed), follows it instead of lagging behind;
-  no right pass the European rule: the ego does not go faster than the nearest leader in the lane to its left
+                over the last zone_margin m, the set speed that makes the ACC brake at the constant deceleration
+                reaching the lower limit zone_final_margin m before the zone start;
+  no right pass the European rule: the ego does not go faster than the nearest leader of any lane to its left
                 (scaled by the lane lengths on curves) unless the ego stays below the congestion speed
-                (params.congestion_speed, 60 km/h). It may close in on that leader at pass_decel until a bumper
+                (params.congestion_speed, 60 km/h). It may close in on such a leader at pass_decel until a bumper
                 gap of pass_gap m (the same look-ahead by the ACC's lag), then holds its speed.
 """
 from __future__ import annotations
@@ -56,7 +59,8 @@ class ExpertParams(NamedTuple):
     speed_gain_margin: float = 1.5  # [m/s] the left lane must be this much faster
     right_tolerance: float = 0.5  # [m/s] the right lane counts as "as fast" within this
     zone_decel: float = 1.5  # [m/s2] deceleration planned to meet a lower limit (comfortable: <= 2)
-    zone_margin: float = 25.0  # [m] the lower limit is planned to be met this far before the zone start
+    zone_margin: float = 30.0  # [m] the profile reaches the lower limit this far before the zone start ...
+    zone_final_margin: float = 5.0  # [m] ... and the final approach this far (exactly, by constant deceleration)
     pass_decel: float = 1.0  # [m/s2] deceleration planned to fall in behind a slower left-lane leader
     pass_gap: float = 3.0  # [m] bumper gap (along the left lane) kept behind a slower left-lane leader
     congestion_margin: float = 0.5  # [m/s] below the congestion speed, passing on the right is allowed
@@ -94,10 +98,19 @@ def zone_speed(zones, cells, ref_length, s, v_ego, params, lag):
     if limit_next >= limit:
         return limit
     x = distance - params.zone_margin - v_ego * lag
-    if x < 0.0:
-        x = 0.0
-    allowed = math.sqrt(limit_next * limit_next + 2.0 * params.zone_decel * x)
-    return allowed if allowed < limit else limit
+    if x > 0.0:
+        allowed = math.sqrt(limit_next * limit_next + 2.0 * params.zone_decel * x)
+        return allowed if allowed < limit else limit
+    if v_ego <= limit_next:
+        return limit_next
+    # final approach: the set speed that makes the ACC brake at the constant deceleration which reaches the
+    # lower limit zone_final_margin m before the zone start (no exponential tail of the ACC's speed tracking)
+    room = distance - params.zone_final_margin
+    if room < 1.0:
+        room = 1.0
+    required = (v_ego * v_ego - limit_next * limit_next) / (2.0 * room)
+    speed = v_ego - required * lag
+    return speed if speed > 0.0 else 0.0
 
 
 @hot_kernel
@@ -109,23 +122,25 @@ def lane_length_scale(vf, lane_offset, k_from, k_to):
 
 @hot_kernel
 def right_pass_cap(vf, vi, lane_offset, ref_length, count, lane, params, congestion_speed, lag):
-    """Highest speed [m/s] in `lane` that does not pass the nearest leader of the lane to its left.
+    """Highest speed [m/s] in `lane` that passes none of the nearest leaders of the lanes to its left.
 
     FAR when there is no such leader within the sensor range. Never below the congestion speed (less the
     margin): in congestion, lanes flow independently.
     """
-    if lane + 1 >= lane_offset.shape[0]:
-        return FAR
-    j, gap, v_left = find_leader(vf, vi, lane_offset, ref_length, count, EGO, lane + 1)
-    if j < 0 or not seen(gap, params.sensor_range):
-        return FAR
-    v_same = v_left * lane_length_scale(vf, lane_offset, lane + 1, lane)  # the same progress along the road
-    closing = vf[F_V, EGO] - v_same
-    x = gap - params.pass_gap - (closing * lag if closing > 0.0 else 0.0)
-    if x >= 0.0:
-        cap = v_same + math.sqrt(2.0 * params.pass_decel * x)
-    else:
-        cap = v_same + x / lag  # too close: fall back
+    cap = FAR
+    for k in range(lane + 1, lane_offset.shape[0]):
+        j, gap, v_left = find_leader(vf, vi, lane_offset, ref_length, count, EGO, k)
+        if j < 0 or not seen(gap, params.sensor_range):
+            continue
+        v_same = v_left * lane_length_scale(vf, lane_offset, k, lane)  # the same progress along the road
+        closing = vf[F_V, EGO] - v_same
+        x = gap - params.pass_gap - (closing * lag if closing > 0.0 else 0.0)
+        if x >= 0.0:
+            allowed = v_same + math.sqrt(2.0 * params.pass_decel * x)
+        else:
+            allowed = v_same + x / lag  # too close: fall back
+        if allowed < cap:
+            cap = allowed
     floor = congestion_speed - params.congestion_margin
     return cap if cap > floor else floor
 
@@ -155,13 +170,14 @@ def neighbour(vf, vi, lane_offset, ref_length, count, lane, front, params, v_abs
 
 @hot_kernel
 def lane_speed(vf, vi, lane_offset, ref_length, count, lane, limit, params, congestion_speed):
-    """Expected speed [m/s] of `lane`: its front vehicle within the look-ahead, and the left leader's cap."""
+    """Expected speed [m/s] of `lane`: its front vehicle within the look-ahead, capped by the leaders of the lanes
+    to its left within the look-ahead (no passing on the right above the congestion speed)."""
     gap, v = neighbour(vf, vi, lane_offset, ref_length, count, lane, True, params, limit)
     speed = expected_lane_speed(limit, gap, v, params.lookahead)
-    if lane + 1 < lane_offset.shape[0]:
-        gap_l, v_l = neighbour(vf, vi, lane_offset, ref_length, count, lane + 1, True, params, limit)
+    for k in range(lane + 1, lane_offset.shape[0]):
+        gap_l, v_l = neighbour(vf, vi, lane_offset, ref_length, count, k, True, params, limit)
         if gap_l < params.lookahead:
-            cap = v_l * lane_length_scale(vf, lane_offset, lane + 1, lane)
+            cap = v_l * lane_length_scale(vf, lane_offset, k, lane)
             if cap < congestion_speed:
                 cap = congestion_speed
             if cap < speed:

@@ -13,29 +13,56 @@ from hwysim.observe import Observer
 from hwysim.params import SimParams
 from hwysim.rollout import EpisodeSpec
 from hwysim.sim import BatchSim
-from hwysim.state import CMD_KEEP
+from hwysim.state import CMD_KEEP, CMD_LEFT, CMD_RIGHT
 
 SPEC = EpisodeSpec(episode=0, density=0.0, behaviour_mix=(0.3, 0.5, 0.2))
 
 
-def scripted_run(track, steps, params=None, **vehicles):
-    """Drive one scripted environment for `steps` steps (ego keeps its lane and set speed); episode metrics."""
-    sim = BatchSim(track, 1, max_density_per_km=5.0, params=params or SimParams(cut_in_share=0.0))
-    sim.set_vehicles(0, **vehicles)
+def scripted_runs(track, steps, scenes, params=None, command=None, trace=None):
+    """Drive scripted environments (one per scene: set_vehicles keywords) for `steps` steps; episode metrics.
+
+    The ego keeps its set speed; command(sim, t) -> (E,) CMD_* gives its lane requests (default: keep).
+    Traffic never changes lanes (cooldown forever), so the scenes stay as scripted. trace(sim) is called
+    after every step."""
+    sim = BatchSim(track, len(scenes), max_density_per_km=5.0, params=params or SimParams(cut_in_share=0.0))
+    for e, scene in enumerate(scenes):
+        sim.set_vehicles(e, **scene)
+    sim.vehicles.lc_cooldown[:, 1:] = 1.0e9
     observer = Observer(sim)
     sink = MetricsSink(sim, "scripted")
-    sink.episode_started(sim, 0, SPEC)
-    running = np.array([0])
-    for _ in range(steps):
-        if sim.episodes.done[0]:
+    for e in range(len(scenes)):
+        sink.episode_started(sim, e, SPEC)
+    ended: list[int] = []
+    for t in range(steps):
+        running = np.flatnonzero(sim.episodes.done == 0)
+        if running.size == 0:
             break
         obs = observer.observe()
-        cmd_lane, cmd_speed = np.array([CMD_KEEP]), sim.ego.cmd_speed.copy()
+        cmd_lane = np.full(len(scenes), CMD_KEEP) if command is None else command(sim, t)
+        cmd_speed = sim.ego.cmd_speed.copy()
         sink.before_step(sim, obs, cmd_lane, cmd_speed, running, sim.episodes.step[running].copy())
         sim.step(cmd_lane, cmd_speed)
         sink.after_step(sim, running, sim.episodes.step[running] - 1)
-    sink.episode_ended(sim, 0, SPEC)
-    return sink.episodes[0], sim
+        if trace is not None:
+            trace(sim)
+        for e in running[sim.episodes.done[running] != 0]:
+            sink.episode_ended(sim, int(e), SPEC)
+            ended.append(int(e))
+    order = [e for e in ended]
+    for e in range(len(scenes)):
+        if e not in ended:
+            sink.episode_ended(sim, e, SPEC)
+            order.append(e)
+    rows = [None] * len(scenes)
+    for e, row in zip(order, sink.episodes):  # episode_ended order -> scene order
+        rows[e] = row
+    return rows, sim
+
+
+def scripted_run(track, steps, params=None, command=None, **vehicles):
+    """scripted_runs for one scene."""
+    rows, sim = scripted_runs(track, steps, [vehicles], params=params, command=command)
+    return rows[0], sim
 
 
 def test_speed_difference_is_mean_abs_difference_to_the_limit(train_track):
@@ -53,20 +80,66 @@ def test_lap_time_of_a_lone_ego(train_track):
     assert row["left_overtakes"] == 0 and row["collision"] is False
 
 
-def test_scripted_left_overtake_is_counted_once(train_track):
-    # ego in the middle lane passes a stopped car in the right lane
+def test_a_pass_without_a_lane_change_is_not_an_overtake(train_track):
+    # ego in the middle lane passes a stopped car in the right lane: it never followed it, nor changed lanes
     row, _ = scripted_run(train_track, 600, s=[100.0, 150.0], lane=[1, 0], v=[15.0, 0.0],
                           speed_factor=[1.0, 0.0])
-    assert row["left_overtakes"] == 1
-    assert row["right_passes"] == 0
+    assert row["left_overtakes"] == 0 and row["right_passes"] == 0
+    assert row["left_lane_changes"] == 0
+
+
+def left_at_start(sim, t):
+    return np.full(sim.n_envs, CMD_LEFT if t == 0 else CMD_KEEP)
+
+
+def test_following_then_passing_after_a_left_change_is_an_overtake(train_track):
+    # ego behind a slow car in the right lane changes left and passes it: one overtake, counted once
+    row, _ = scripted_run(train_track, 1500, s=[100.0, 140.0], lane=[0, 0], v=[15.0, 8.0],
+                          speed_factor=[1.0, 8.0 / (80 / 3.6)], command=left_at_start)
+    assert row["left_lane_changes"] == 1
+    assert row["left_overtakes"] == 1 and row["right_passes"] == 0
     assert row["left_overtake_ratio"] == pytest.approx(1.0)  # one traffic vehicle on the track
 
 
-def test_pass_on_the_right_counts_as_right(train_track):
-    row, _ = scripted_run(train_track, 600, s=[100.0, 150.0], lane=[0, 1], v=[15.0, 0.0],
+def test_passing_a_followed_car_that_moved_right_is_not_an_overtake(train_track):
+    """The ego follows a slow car in the middle lane; the car moves to the right lane and the ego, keeping its
+    lane, passes it: it followed it, but passed it without a left change."""
+
+    def car_moves_right(sim, t):
+        if t == 100:  # a 3.5 s lateral motion from lane 1 to lane 0
+            v = sim.vehicles
+            v.lane[0, 1], v.lane_from[0, 1], v.lc_duration[0, 1], v.lc_elapsed[0, 1] = 0, 1, 3.5, 0.0
+        return np.array([CMD_KEEP])
+
+    row, sim = scripted_run(train_track, 1500, s=[100.0, 130.0], lane=[1, 1], v=[12.0, 8.0],
+                            speed_factor=[1.0, 8.0 / (80 / 3.6)], ego_set_speed=15.0, command=car_moves_right)
+    assert sim.vehicles.s[0, 0] > sim.vehicles.s[0, 1] + 20.0  # passed it
+    assert row["left_overtakes"] == 0 and row["right_passes"] == 0 and row["left_lane_changes"] == 0
+
+
+@pytest.mark.parametrize("v_ego, expected", [(20.0, 1), (15.0, 0)])
+def test_pass_on_the_right_counts_above_the_congestion_speed(train_track, v_ego, expected):
+    """The ego in the right lane passes a stopped car in the middle lane: a right pass at 72 km/h, none at 54 km/h
+    (below the congestion speed, 60 km/h, lanes flow independently)."""
+    row, _ = scripted_run(train_track, 900, s=[100.0, 200.0], lane=[0, 1], v=[v_ego, 0.0],
                           speed_factor=[1.0, 0.0])
-    assert row["right_passes"] == 1
+    assert row["right_passes"] == expected
     assert row["left_overtakes"] == 0
+
+
+@pytest.mark.parametrize("what, scene, share", [
+    ("middle lane, right lane empty", dict(s=[100.0], lane=[1], v=[15.0]), 1.0),
+    ("right lane", dict(s=[100.0], lane=[0], v=[15.0]), 0.0),
+    ("middle lane, a car 60 m ahead in the right lane at the same speed",
+     dict(s=[100.0, 160.0], lane=[1, 0], v=[15.0, 15.0], speed_factor=[1.0, 15.0 / (80 / 3.6)]), 0.0),
+    ("middle lane, a car 3 m behind the ego's rear bumper in the right lane",
+     dict(s=[100.0, 100.0 - 4.6 - 3.0], lane=[1, 0], v=[15.0, 15.0], speed_factor=[1.0, 15.0 / (80 / 3.6)]), 0.0),
+    ("middle lane, a car 250 m ahead in the right lane at the same speed (beyond 10 s x 15 m/s)",
+     dict(s=[100.0, 350.0], lane=[1, 0], v=[15.0, 15.0], speed_factor=[1.0, 15.0 / (80 / 3.6)]), 1.0),
+])
+def test_keep_right_violation_counted_when_the_right_lane_is_free(train_track, what, scene, share):
+    row, _ = scripted_run(train_track, 200, **scene)
+    assert row["keep_right_violation_share"] == pytest.approx(share), what
 
 
 def test_being_overtaken_is_not_a_pass(train_track):
@@ -93,12 +166,13 @@ def test_being_rear_ended_is_not_the_egos_fault(train_track):
 
 
 def test_summary_means_and_time_over_completed_only():
+    extra = {"mean_speed_mps": 15.0, "left_overtakes": 1, "right_passes": 0, "keep_right_violation_share": 0.1}
     rows = [{"policy": "p", "density": 5.0, "speed_diff_mps": 1.0, "time_to_finish_s": 100.0, "completed": True,
              "left_overtake_ratio": 0.5, "left_lane_changes": 2, "right_lane_changes": 1, "collision": False,
-             "ego_fault": False, "ta_failures": 0},
+             "ego_fault": False, "ta_failures": 0, **extra},
             {"policy": "p", "density": 5.0, "speed_diff_mps": 3.0, "time_to_finish_s": None, "completed": False,
              "left_overtake_ratio": 0.0, "left_lane_changes": 0, "right_lane_changes": 1, "collision": True,
-             "ego_fault": True, "ta_failures": 2}]
+             "ego_fault": True, "ta_failures": 2, **extra}]
     (entry,) = summarise(rows)
     assert entry["speed_diff_mps"]["mean"] == pytest.approx(2.0)
     assert entry["speed_diff_mps"]["std"] == pytest.approx(1.0)

@@ -240,3 +240,99 @@ def test_closed_loop_expert_drives_safely_and_deterministically(train_track):
     np.testing.assert_array_equal(trace2, trace)
     for name, array in sim.snapshot().items():
         np.testing.assert_array_equal(sim2.snapshot()[name], array, err_msg=name)
+
+
+# ---------------------------------------------------------------- issue 9: safety in both lanes, zones, right passes
+
+@pytest.mark.parametrize("what,car,expected", [
+    ("current-lane leader at bumper gap 7 m < 8 m", (S0 + HALF + 7.0, 0, 10.0), CMD_KEEP),
+    ("current-lane leader at bumper gap 9 m", (S0 + HALF + 9.0, 0, 10.0), CMD_LEFT),
+    ("current-lane follower at bumper gap 5 m < 6 m", (S0 - HALF - 5.0, 0, 10.0), CMD_KEEP),
+    ("current-lane follower at bumper gap 7 m", (S0 - HALF - 7.0, 0, 10.0), CMD_LEFT),
+    ("target-lane follower at bumper gap 5 m < 6 m", (S0 - HALF - 5.0, 1, 10.0), CMD_KEEP),
+    ("target-lane follower at bumper gap 7 m", (S0 - HALF - 7.0, 1, 10.0), CMD_LEFT),
+])
+def test_safety_gaps_in_both_lanes(train_track, what, car, expected):
+    """SPEC section 3: 8 m front / 6 m rear in the current lane as in the target lane (a slow leader 30 m ahead
+    gives the speed gain; the extra car drives at the ego's speed, so only its gap matters)."""
+    s, lane, v = car
+    if lane == 0 and s > S0:  # the close leader replaces the slow one
+        scene = ([S0, s], [0, 0], [10.0, v])
+        scene = with_car(scene, S0 + 45.0, 0, 8.0)
+    else:
+        scene = with_car(SLOW_AHEAD, s, lane, v)
+    cmd, _, _ = decide(train_track, [scene])
+    assert cmd[0] == expected, what
+
+
+def drive(track, steps, policy_cls=ExpertPolicy, **vehicles):
+    """One scripted environment driven by the expert; per-step (s, lane, v, accel) of every slot.
+
+    Traffic never changes lanes here (cooldown set to forever), so only the ego's decisions are tested."""
+    sim = BatchSim(track, 1, params=NO_CUT_INS)
+    sim.set_vehicles(0, **vehicles)
+    sim.vehicles.lc_cooldown[0, 1:] = 1.0e9
+    policy = policy_cls(sim)
+    trace = {"s": [], "lane": [], "v": [], "accel": [], "set": [], "ta": []}
+    for _ in range(steps):
+        if sim.episodes.done[0]:
+            break
+        cmd, speed = policy.act()
+        sim.step(cmd, speed)
+        trace["s"].append(sim.vehicles.s[0].copy())
+        trace["lane"].append(sim.vehicles.lane[0].copy())
+        trace["v"].append(sim.vehicles.v[0].copy())
+        trace["accel"].append(sim.vehicles.accel[0].copy())
+        trace["set"].append(float(speed[0]))
+        trace["ta"].append(int(sim.ego.ta_state[0]))
+    return {k: np.array(x) for k, x in trace.items()}, sim
+
+
+def test_expert_overtakes_a_slow_car_on_the_left_and_returns_right(train_track):
+    """A car at 12 m/s ahead in the right lane on the southern straight (80 km/h): the expert goes left,
+    passes it from the left lane, and returns to the right lane ahead of it."""
+    trace, sim = drive(train_track, 2500, s=[100.0, 160.0], lane=[0, 0], v=[20.0, 12.0],
+                       speed_factor=[1.0, 12.0 / LIMIT])
+    lanes, s = trace["lane"], trace["s"]
+    assert sim.episodes.done[0] == 0
+    went_left = np.flatnonzero(lanes[:, 0] == 1)
+    assert went_left.size, "no left change"
+    ahead = s[:, 0] - s[:, 1] > 0.0
+    passed = np.flatnonzero(ahead)[0]
+    assert lanes[passed, 0] == 1 and lanes[passed, 1] == 0  # passed while in the lane left of the car
+    back = np.flatnonzero((lanes[:, 0] == 0) & ahead)
+    assert back.size and back[0] > passed  # then back in the right lane, ahead of it
+    assert lanes[-1, 0] == 0 and s[-1, 0] - s[-1, 1] > 20.0
+
+
+def test_expert_reaches_a_lower_limit_by_the_zone_start(train_track):
+    """Train track: 80 km/h from s = 1750, 40 km/h from s = 2150 (northern straight). The lone ego at 80 km/h
+    crosses into the 40 km/h zone at 40 km/h, having braked no harder than 2 m/s2."""
+    trace, _ = drive(train_track, 2500, s=[1760.0], lane=[0], v=[LIMIT])
+    s, v, accel = trace["s"][:, 0], trace["v"][:, 0], trace["accel"][:, 0]
+    at_zone = np.flatnonzero(s >= 2150.0)[0]
+    assert v[at_zone] <= 40 / 3.6 + 0.05, v[at_zone] * 3.6
+    assert v[at_zone] >= 40 / 3.6 - 1.0  # not crawling either
+    assert accel.min() >= -2.0, accel.min()
+    assert v[np.flatnonzero(s >= 2000.0)[0]] > 40 / 3.6 + 2.0  # it did not brake all the way from the start
+
+
+def test_expert_does_not_pass_a_slower_left_lane_car_above_the_congestion_speed(train_track):
+    """A car at 18 m/s (65 km/h) in the middle lane 40 m ahead of the ego in the right lane at 20 m/s, the right
+    lane free: the expert lowers its set speed and stays behind (no passing on the right)."""
+    trace, _ = drive(train_track, 1500, s=[100.0, 140.0], lane=[0, 1], v=[20.0, 18.0],
+                     speed_factor=[1.0, 18.0 / LIMIT], ego_set_speed=LIMIT)
+    s = trace["s"]
+    assert np.all(s[:, 0] < s[:, 1])  # never got ahead of it
+    assert np.all(trace["lane"][:, 1] == 1)
+
+
+def test_expert_may_pass_on_the_right_in_congestion(train_track):
+    """Below the congestion speed lanes flow independently: behind nobody in the right lane, the ego passes a
+    left-lane car crawling at 5 m/s, at no more than 60 km/h."""
+    trace, _ = drive(train_track, 1500, s=[100.0, 140.0], lane=[0, 1], v=[10.0, 5.0],
+                     speed_factor=[1.0, 5.0 / LIMIT], ego_set_speed=10.0)
+    s, v = trace["s"], trace["v"][:, 0]
+    assert s[-1, 0] > s[-1, 1]
+    behind = s[:, 0] < s[:, 1]
+    assert v[behind].max() > 10.5 and v[behind].max() <= SimParams().congestion_speed
