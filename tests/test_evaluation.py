@@ -13,7 +13,7 @@ from hwysim.observe import Observer
 from hwysim.params import SimParams
 from hwysim.rollout import EpisodeSpec
 from hwysim.sim import BatchSim
-from hwysim.state import CMD_KEEP, CMD_LEFT, CMD_RIGHT
+from hwysim.state import CMD_KEEP, CMD_LEFT, CMD_RIGHT, TA_NONE
 
 SPEC = EpisodeSpec(episode=0, density=0.0, behaviour_mix=(0.3, 0.5, 0.2))
 
@@ -237,3 +237,206 @@ def test_eval_of_a_trained_checkpoint_beside_the_expert(tmp_path):
     rows = json.loads((out / "results.json").read_text())["episodes"]
     assert sorted(r["policy"].split(" ")[0] for r in rows) == ["expert", "swap_aux"]
     assert all(r["steps"] > 0 for r in rows)
+
+
+# ---------------------------------------------------------------- the rule measures against a plain reference
+
+def reference_rules(track, n_envs=4, steps=1500, density=25.0, seed=3, policy_name="expert"):
+    """hwysim.rules' counts recomputed in plain Python from the state after every step of a rollout."""
+    from hwysim.evaluate import make_policy
+    from hwysim.rules import FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S
+
+    sim = BatchSim(track, n_envs, max_density_per_km=density)
+    sim.reset(np.arange(n_envs), density, seed=seed)
+    policy, sink = make_policy(policy_name, sim, 0.1, "cpu")[0], MetricsSink(sim, policy_name)
+    for e in range(n_envs):
+        sink.episode_started(sim, e, SPEC)
+    L, offsets = sim.road.ref_length, sim.road.lane_offset
+    vcrit = sim.params.congestion_speed
+    counts = np.zeros((n_envs, 4), np.int64)
+
+    def deltas(e):
+        return [((sim.vehicles.s[e, j] - sim.vehicles.s[e, 0] + L / 2) % L) - L / 2 for j in range(n)]
+
+    def lane_of(e, j):
+        return int(np.argmin(np.abs(sim.vehicles.d[e, j] - offsets)))
+
+    n = sim.capacity
+    prev = [deltas(e) for e in range(n_envs)]
+    followed = [[None] * n for _ in range(n_envs)]
+    for _ in range(steps):
+        running = np.flatnonzero(sim.episodes.done == 0)
+        cmd, speed = policy.act()
+        sink.before_step(sim, Observer(sim).observe(), cmd, speed, running, sim.episodes.step[running].copy())
+        sim.step(cmd, speed)
+        sink.after_step(sim, running, None)
+        for e in running:
+            count, veh = int(sim.episodes.count[e]), sim.vehicles
+            now = deltas(e)
+            ego_lane, v_ego = lane_of(e, 0), veh.v[e, 0]
+            for j in range(1, count):
+                if prev[e][j] > 0 >= now[j] and prev[e][j] - now[j] < L / 4:
+                    lane_j = lane_of(e, j)
+                    if ego_lane > lane_j and followed[e][j] is not None and ego_lane > followed[e][j]:
+                        counts[e, 0] += 1
+                    if ego_lane < lane_j and v_ego > vcrit:
+                        counts[e, 1] += 1
+                    followed[e][j] = None
+            ahead = [j for j in range(1, count) if lane_of(e, j) == ego_lane and now[j] > 0
+                     and now[j] - 0.5 * (veh.length[e, 0] + veh.length[e, j]) < FOLLOW_RANGE_M]
+            if ahead:
+                leader = min(ahead, key=lambda j: now[j] - 0.5 * (veh.length[e, 0] + veh.length[e, j]))
+                followed[e][leader] = ego_lane
+            if ego_lane > 0:
+                k, free = ego_lane - 1, True
+                scale = 1.0 - veh.kappa[e, 0] * offsets[k]
+                for j in range(1, count):
+                    if lane_of(e, j) != k and veh.lane[e, j] != k:
+                        continue
+                    centre, half = now[j] * scale, 0.5 * (veh.length[e, 0] + veh.length[e, j])
+                    if centre >= 0:
+                        free &= centre - half >= v_ego * KEEP_RIGHT_HORIZON_S
+                    else:
+                        gap, closing = -centre - half, veh.v[e, j] - v_ego
+                        free &= gap >= KEEP_RIGHT_REAR_GAP_M and not (closing > 0 and gap < KEEP_RIGHT_REAR_TTC_S
+                                                                       * closing)
+                counts[e, 2] += free
+            counts[e, 3] += ego_lane == 0
+            prev[e] = now
+    return counts, sink.rule_counts
+
+
+@pytest.mark.parametrize("policy_name", ["expert", "mobil"])
+def test_rule_measures_match_a_plain_reference(train_track, policy_name):
+    expected, got = reference_rules(train_track, steps=2500, policy_name=policy_name)
+    np.testing.assert_array_equal(got, expected)
+    assert expected[:, 0].sum() > 0  # overtakes happened
+    assert expected[:, 2].sum() > 0 and expected[:, 3].sum() > 0  # the scene exercised the keep-right measures
+
+
+def test_exact_table_row_of_a_scripted_scene(train_track):
+    """Two scripted episodes, one Table 2 row. Episode 0: the ego (20 m/s, right lane) follows car A and changes
+    left at once, passes A (an overtake) and then car B in the right lane (never followed: no overtake), and asks
+    for a right change while B is alongside: Interrupted, Failed. Episode 1: the ego runs into a stopped car
+    (its fault). 2 + 1 traffic vehicles: ratios 1/2 and 0."""
+    from hwysim.evaluation import format_table
+
+    limit = 80 / 3.6
+    scenes = [dict(s=[100.0, 150.0, 260.0], lane=[0, 0, 0], v=[20.0, 10.0, 12.0],
+                   speed_factor=[1.0, 10.0 / limit, 12.0 / limit]),
+              dict(s=[100.0, 125.0], lane=[0, 0], v=[30.0, 0.0], speed_factor=[1.0, 0.0])]
+    asked_right = [False]
+
+    def command(sim, t):
+        cmd = np.full(2, CMD_KEEP)
+        if t == 0:
+            cmd[0] = CMD_LEFT
+        v = sim.vehicles
+        alongside = abs(v.s[0, 0] - v.s[0, 2]) < 1.0 and v.lane[0, 0] == 1
+        if alongside and not asked_right[0] and sim.ego.ta_state[0] == TA_NONE:
+            cmd[0] = CMD_RIGHT
+            asked_right[0] = True
+        return cmd
+
+    speeds = []
+
+    def trace(sim):
+        speeds.append(sim.vehicles.v[0, 0])
+
+    rows, sim = scripted_runs(train_track, 1500, scenes, command=command, trace=trace)
+    assert asked_right[0]
+    r0, r1 = rows
+    assert (r0["left_overtakes"], r0["right_passes"], r0["left_lane_changes"], r0["right_lane_changes"],
+            r0["ta_failures"], r0["collision"]) == (1, 0, 1, 0, 1, False)
+    assert r1["collision"] and r1["collision_kind"] == "ego_rear_end" and r1["steps"] < 100
+    (entry,) = summarise(rows)
+    row = format_table([entry]).splitlines()[2]
+    sd = np.array([r0["speed_diff_mps"], r1["speed_diff_mps"]])
+    ms = np.array([r0["mean_speed_mps"], r1["mean_speed_mps"]])
+    kr = np.array([r0["keep_right_violation_share"], 0.0])
+    assert r1["keep_right_violation_share"] == 0.0
+    assert 0.0 < kr[0] < 1.0  # in the middle lane with the right lane free for part of the time
+    expected = (f"| scripted | 0 | {sd.mean():.2f} ± {sd.std():.2f} | {ms.mean():.2f} ± {ms.std():.2f} | n/a | 0% | "
+                f"0.250 ± 0.250 | 0.00 ± 0.00 | {kr.mean():.3f} ± {kr.std():.3f} | 0.5 ± 0.5 | 0.0 ± 0.0 | "
+                f"1 (1) | 0.5 ± 0.5 |")
+    assert row == expected
+    # the speed figures themselves, from the trace: the speed difference to the 80 km/h limit of s 0..700
+    assert r0["speed_diff_mps"] == pytest.approx(np.mean(np.abs(limit - np.array([20.0] + speeds[:-1]))), rel=1e-9)
+    travelled = sim.vehicles.travelled[0, 0]
+    assert r0["mean_speed_mps"] == pytest.approx(travelled / (1500 * sim.params.dt))
+
+
+def test_expert_ranks_ahead_of_the_left_camper_at_every_density(eval_track):
+    """Table 2's new columns reward keeping right and real overtakes: at 5, 15 and 25 veh/km (3 laps each) the
+    expert has fewer keep-right violations and a higher left overtake ratio than the left-lane camper, and
+    passes (nearly) nobody on the right."""
+    from hwysim.evaluate import evaluate_policies
+
+    result = evaluate_policies(eval_track, ["expert", "left-camper"], [5.0, 15.0, 25.0], 3, 0, 20_000, 18,
+                               progress=False)
+    summary = {(e["policy"], e["density"]): e for e in result["json"]["summary"]}
+    for density in (5.0, 15.0, 25.0):
+        expert, camper = summary[("expert", density)], summary[("left-camper", density)]
+        assert expert["keep_right_violation_share"]["mean"] < camper["keep_right_violation_share"]["mean"], density
+        assert expert["left_overtake_ratio"]["mean"] > camper["left_overtake_ratio"]["mean"], density
+        assert expert["right_passes"]["mean"] <= 1 / 3, density  # at most one in the three episodes
+        assert expert["collision"]["mean"] == 0.0
+
+
+# ---------------------------------------------------------------- episodes named by what names them
+
+def test_evaluation_episode_ids_depend_on_the_density_value_only():
+    from hwysim.evaluate import evaluation_episode_id, evaluation_specs
+
+    alone = [s.episode for s in evaluation_specs([15.0], 4)]
+    among = [s.episode for s in evaluation_specs([5.0, 15.0, 25.0], 4) if s.density == 15.0]
+    assert alone == among == [evaluation_episode_id(15.0, k) for k in range(4)]
+    every = [s.episode for s in evaluation_specs([5.0, 15.0, 25.0, 15.5], 4)]
+    assert len(set(every)) == len(every)  # no two episodes of a run share an id
+
+
+def _spawn_is_capacity_independent(track) -> bool:
+    """Whether BatchSim gives the same episode whatever its capacity (spawn.py's part of issue 9)."""
+    states = []
+    for max_density in (15.0, 25.0):
+        sim = BatchSim(track, 1, max_density_per_km=max_density)
+        sim.reset([7], [15.0], seed=0)
+        count = int(sim.episodes.count[0])
+        states.append(sim.state.vehicle_f[0][:, :count].copy())
+    return states[0].shape == states[1].shape and np.array_equal(states[0], states[1])
+
+
+def _eval_rows(out, *args):
+    result = hwysim("eval", "--policy", "expert", "--episodes", "2", "--max-steps", "1000", "--out", str(out),
+                    "--no-progress", *args)
+    assert result.returncode == 0, result.stderr
+    return json.loads((out / "results.json").read_text())
+
+
+def test_eval_of_one_density_drives_the_episodes_of_that_density_in_a_list(tmp_path, eval_track):
+    if not _spawn_is_capacity_independent(eval_track):
+        pytest.skip("spawn.py still draws from the batch capacity (the traffic half of issue 9 fixes it)")
+    alone = _eval_rows(tmp_path / "alone", "--densities", "15")["episodes"]
+    among = [r for r in _eval_rows(tmp_path / "among", "--densities", "5,15,25")["episodes"] if r["density"] == 15.0]
+    assert alone == among
+
+
+@pytest.mark.parametrize("policy", ["expert", pytest.param("mobil", marks=pytest.mark.slow)])
+def test_record_replays_an_evaluation_episode_bit_for_bit(tmp_path, policy):
+    """`hwysim record --episode ID` with eval's policy, track, density, seed and step budget drives the very
+    episode that `hwysim eval` drove (same final state fingerprint), whichever environment slot eval used.
+    One density, so that both simulators have the same capacity before spawn.py's capacity fix."""
+    result = hwysim("eval", "--policy", policy, "--densities", "15", "--episodes", "3", "--max-steps", "1000",
+                    "--seed", "4", "--out", str(tmp_path / "eval"), "--no-progress")
+    assert result.returncode == 0, result.stderr
+    data = json.loads((tmp_path / "eval" / "results.json").read_text())
+    assert data["config"]["episode_ids"]["15"] == [r["episode"] for r in data["episodes"] if r["policy"] == policy]
+    row = data["episodes"][-1]
+    recorded = hwysim("record", "--policy", policy, "--track", "eval", "--density", "15", "--episode",
+                      str(row["episode"]), "--seed", "4", "--steps", "1000", "--json", "--out", str(tmp_path / "rec"))
+    assert recorded.returncode == 0, recorded.stderr
+    (episode,) = json.loads(recorded.stdout)["episodes"]
+    assert episode == {"episode": row["episode"], "steps": row["steps"],
+                       "final_state_sha256": row["final_state_sha256"]}
+    other = data["episodes"][0]
+    assert other["final_state_sha256"] != row["final_state_sha256"]  # the fingerprint tells episodes apart
