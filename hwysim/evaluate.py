@@ -43,7 +43,8 @@ def parse_policy_names(values: list[str]) -> list[str]:
             if not name:
                 continue
             if name not in BUILTIN_POLICIES:
-                raise ConfigError(f"--policy {name!r} is not a built-in policy; choose from {', '.join(BUILTIN_POLICIES)}")
+                raise ConfigError(f"--policy {name!r} is not a built-in policy; choose from "
+                                  f"{', '.join(BUILTIN_POLICIES)}")
             if name not in names:
                 names.append(name)
     return names
