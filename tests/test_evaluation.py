@@ -205,6 +205,7 @@ def test_eval_expert_protocol_is_reproducible(tmp_path):
     (("--densities", "a,b"), "densities"),
     (("--track", "nowhere"), "nowhere"),
     (("--episodes", "0"), "episodes"),
+    (("--policy", "expert,tailgater"), "tailgater"),
     (("--checkpoint", "/nonexistent/model.pt"), "checkpoint"),
     (("--out", "/proc/hwysim-cannot-write"), "not writable"),
 ])

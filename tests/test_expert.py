@@ -336,3 +336,43 @@ def test_expert_may_pass_on_the_right_in_congestion(train_track):
     assert s[-1, 0] > s[-1, 1]
     behind = s[:, 0] < s[:, 1]
     assert v[behind].max() > 10.5 and v[behind].max() <= SimParams().congestion_speed
+
+
+# ---------------------------------------------------------------- reference policies (expert/reference.py)
+
+def reference_driver(name):
+    from expert.reference import ReferencePolicy
+
+    return lambda sim: ReferencePolicy(sim, name)
+
+
+def test_keep_lane_never_changes_lanes_and_uses_the_expert_set_speed(train_track):
+    trace, _ = drive(train_track, 1500, policy_cls=reference_driver("keep-lane"), s=[100.0, 160.0],
+                     lane=[0, 0], v=[20.0, 12.0], speed_factor=[1.0, 12.0 / LIMIT])
+    assert np.all(trace["lane"][:, 0] == 0) and np.all(trace["ta"] == TA_NONE)
+    expert_trace, _ = drive(train_track, 1, s=[1760.0], lane=[0], v=[LIMIT])
+    keep_trace, _ = drive(train_track, 1, policy_cls=reference_driver("keep-lane"), s=[1760.0], lane=[0], v=[LIMIT])
+    assert keep_trace["set"][0] == expert_trace["set"][0]
+
+
+def test_left_camper_goes_left_once_and_stays(train_track):
+    trace, _ = drive(train_track, 2500, policy_cls=reference_driver("left-camper"), s=[100.0, 160.0],
+                     lane=[0, 0], v=[20.0, 12.0], speed_factor=[1.0, 12.0 / LIMIT])
+    lanes = trace["lane"][:, 0]
+    assert lanes[-1] == 1 and np.all(np.diff(lanes) >= 0)  # one change to the left, never back
+    assert np.count_nonzero(np.diff(lanes)) == 1
+
+
+def test_mobil_policy_passes_a_slow_car_like_traffic_would(train_track):
+    trace, _ = drive(train_track, 2500, policy_cls=reference_driver("mobil"), s=[100.0, 160.0],
+                     lane=[0, 0], v=[20.0, 12.0], speed_factor=[1.0, 12.0 / LIMIT])
+    lanes, s = trace["lane"], trace["s"]
+    assert np.any(lanes[:, 0] == 1)  # it went left, MOBIL's incentive behind a slow leader
+    assert s[-1, 0] > s[-1, 1]  # and got past it
+
+
+def test_unknown_reference_policy_is_refused(train_track):
+    from expert.reference import ReferencePolicy
+
+    with pytest.raises(ValueError, match="unknown reference policy"):
+        ReferencePolicy(BatchSim(train_track, 1), "tailgater")
