@@ -189,7 +189,8 @@ def test_request_then_step_keeps_while_the_travel_assist_is_busy(train_track):
     assert sim.vehicles.lane[0, 0] == 1  # the change happened
 
 
-def test_set_speed_is_the_local_limit(train_track):
+def test_set_speed_is_the_local_limit_away_from_lower_zones(train_track):
+    """Where no lower limit is near (and no slower car ahead to the left), the set speed is the local limit."""
     ss = [200.0, 720.0, 1200.0, 2200.0, 2350.0, 2450.0]  # 80, 70, 50, 40, 30, 60 km/h zones
     rows = [([s], [1], [15.0]) for s in ss]
     # one env keeps because of the minimum speed, one because of a car alongside: the set speed is still the limit
