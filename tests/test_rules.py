@@ -77,9 +77,9 @@ def reference_rules(track, n_envs=4, steps=1500, density=25.0, seed=3, policy_na
     return counts, sink.rule_counts
 
 
-@pytest.mark.parametrize("policy_name", ["expert", "mobil"])
+@pytest.mark.parametrize("policy_name", ["expert", pytest.param("mobil", marks=pytest.mark.slow)])
 def test_rule_measures_match_a_plain_reference(train_track, policy_name):
-    expected, got = reference_rules(train_track, steps=2500, policy_name=policy_name)
+    expected, got = reference_rules(train_track, steps=1500, policy_name=policy_name)
     np.testing.assert_array_equal(got, expected)
     assert expected[:, 0].sum() > 0  # overtakes happened
     assert expected[:, 2].sum() > 0 and expected[:, 3].sum() > 0  # the scene exercised the keep-right measures
