@@ -21,7 +21,10 @@ N_EGO = len(EGO_FIELDS)
 N_OBJ_FIELDS = len(OBJECT_FIELDS)
 
 
-def _box(shape, dtype=np.float32, low=-np.inf, high=np.inf):
+FLOAT_BOUND = 1.0e6  # float features are raw physical values (m, m/s, rad, codes), all far inside +/- 1e6
+
+
+def _box(shape, dtype=np.float32, low=-FLOAT_BOUND, high=FLOAT_BOUND):
     return spaces.Box(low=low, high=high, shape=shape, dtype=dtype)
 
 
