@@ -1,0 +1,144 @@
+"""HighwayVectorEnv: spaces, autoreset modes, and reset(seed=) determinism against BatchSim run directly."""
+
+import numpy as np
+import pytest
+
+gymnasium = pytest.importorskip("gymnasium")
+
+from gymnasium.vector import AutoresetMode  # noqa: E402
+
+from hwysim.gym import EnvConfig, HighwayEnv, HighwayVectorEnv  # noqa: E402
+from hwysim.gym.core import episode_densities  # noqa: E402
+from hwysim.observe import Observer  # noqa: E402
+from hwysim.sim import BatchSim  # noqa: E402
+from hwysim.state import CMD_KEEP  # noqa: E402
+from hwysim.track import load_track  # noqa: E402
+
+IDLE = 1
+
+
+def test_spaces_are_batched_and_contain_the_observations():
+    config = EnvConfig(observation=("ego", "objects", "lane_image", "history"), action="box")
+    envs = HighwayVectorEnv(3, config)
+    assert envs.observation_space["objects"].shape == (3, 20, 5)
+    assert envs.observation_space["lane_image"].shape == (3, 100, 50)
+    assert envs.observation_space["history_objects"].shape == (3, 6, 20, 5)
+    assert envs.action_space.shape == (3, 2) and envs.single_action_space.shape == (2,)
+    assert envs.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    obs, infos = envs.reset(seed=0)
+    assert envs.observation_space.contains(obs)
+    assert infos["episode_id"].tolist() == [0, 1, 2] and infos["_episode_id"].all()
+    envs.action_space.seed(0)
+    obs, rewards, terminated, truncated, infos = envs.step(envs.action_space.sample())
+    assert envs.observation_space.contains(obs)
+    assert rewards.shape == (3,) and terminated.dtype == bool and truncated.shape == (3,)
+    assert set(infos) >= {"progress_m", "keep_right_s", "right_passes", "lane_changes", "done_reason"}
+    # the object list is the simulator's, nearest first
+    d = np.hypot(obs["objects"][..., 1], obs["objects"][..., 2])
+    m = obs["objects_mask"].astype(bool)
+    assert all(np.all(np.diff(d[e][m[e]]) >= -1e-4) for e in range(3))
+
+
+def _run_to_budget(mode):
+    """3 envs, 0.5 s episodes (5 decisions of 0.1 s): every episode is truncated at the 5th step."""
+    envs = HighwayVectorEnv(3, EnvConfig(episode_s=0.5), autoreset_mode=mode)
+    envs.reset(seed=4)
+    for _ in range(4):
+        _, _, terminated, truncated, _ = envs.step(np.full(3, IDLE))
+        assert not terminated.any() and not truncated.any()
+    return envs, envs.step(np.full(3, IDLE))
+
+
+def _first_obs(episode, seed=4):
+    env = HighwayEnv(EnvConfig(episode_s=0.5))
+    obs, _ = env.reset(seed=seed, options={"episode": episode})
+    return obs
+
+
+def test_next_step_autoreset():
+    envs, (obs, rewards, terminated, truncated, infos) = _run_to_budget(AutoresetMode.NEXT_STEP)
+    assert truncated.all() and not terminated.any() and infos["sim_step"].tolist() == [25, 25, 25]
+    obs, rewards, terminated, truncated, infos = envs.step(np.full(3, IDLE))  # the reset step
+    assert rewards.tolist() == [0.0, 0.0, 0.0] and not terminated.any() and not truncated.any()
+    assert infos["episode_id"].tolist() == [3, 4, 5] and infos["sim_step"].tolist() == [0, 0, 0]
+    for e in range(3):  # environment e's second episode is episode e + E, the same as a single env's
+        for key, value in _first_obs(e + 3).items():
+            np.testing.assert_array_equal(obs[key][e], value)
+    _, _, _, _, infos = envs.step(np.full(3, IDLE))
+    assert infos["sim_step"].tolist() == [5, 5, 5]
+
+
+def test_same_step_autoreset():
+    envs, (obs, rewards, terminated, truncated, infos) = _run_to_budget(AutoresetMode.SAME_STEP)
+    assert truncated.all() and infos["_final_obs"].all()
+    assert infos["episode_id"].tolist() == [3, 4, 5] and infos["final_info"]["episode_id"].tolist() == [0, 1, 2]
+    assert infos["final_info"]["sim_step"].tolist() == [25, 25, 25]
+    for e in range(3):
+        for key, value in _first_obs(e + 3).items():
+            np.testing.assert_array_equal(obs[key][e], value)
+        assert not np.array_equal(infos["final_obs"][e]["ego"], obs["ego"][e])
+    assert np.all(rewards > 0)  # the reward of the step that ended the episode, not of the new one
+
+
+def test_disabled_autoreset_and_reset_mask():
+    envs, (_, _, _, truncated, _) = _run_to_budget(AutoresetMode.DISABLED)
+    assert truncated.all()
+    _, rewards, _, truncated, infos = envs.step(np.full(3, IDLE))
+    assert rewards.tolist() == [0.0] * 3 and not truncated.any() and infos["sim_step"].tolist() == [25] * 3
+    _, infos = envs.reset(options={"reset_mask": np.array([False, True, False])})
+    assert infos["episode_id"].tolist() == [0, 4, 2] and infos["sim_step"].tolist() == [25, 0, 25]
+
+
+def _direct_batchsim(episodes, seed, config, decisions):
+    """BatchSim driven directly as the env drives it with IDLE (keep, set speed = the local limit)."""
+    sim = BatchSim(load_track(config.track), len(episodes), max_density_per_km=config.density_max,
+                   params=config.sim_params())
+    densities = np.empty(len(episodes))
+    episode_densities(np.uint64(seed), np.asarray(episodes, np.int64), config.density_min, config.density_max,
+                      densities)
+    sim.reset(episodes, densities, seed=seed)
+    observer = Observer(sim)
+    keep = np.full(sim.n_envs, CMD_KEEP)
+    for _ in range(decisions):
+        cmd_speed = np.maximum(observer.observe().speed_limit, 0.0)
+        for _ in range(config.decision_steps):
+            sim.step(keep, cmd_speed)
+    return sim
+
+
+def test_reset_seed_determinism_against_batchsim_and_across_batch_sizes():
+    config = EnvConfig(density_min=10.0, density_max=30.0, decision_period_s=0.2)
+    envs = HighwayVectorEnv(3, config)
+    envs.reset(seed=7)
+    for _ in range(40):  # 8 s
+        envs.step(np.full(3, IDLE))
+    direct = _direct_batchsim([0, 1, 2], 7, config, 40)
+    for name, array in direct.snapshot().items():
+        np.testing.assert_array_equal(envs.sim.snapshot()[name], array, err_msg=name)
+    single = HighwayEnv(config)  # episode 2 alone, as environment 2 of 3 ran it
+    single.reset(seed=7, options={"episode": 2})
+    for _ in range(40):
+        single.step(IDLE)
+    for name in ("s", "d", "v", "lane"):
+        count = int(single.sim.episodes.count[0])
+        np.testing.assert_array_equal(getattr(single.sim.vehicles, name)[0, :count],
+                                      getattr(envs.sim.vehicles, name)[2, :count], err_msg=name)
+    # the same seed again: bit-identical; another seed: other traffic
+    again = HighwayVectorEnv(3, config)
+    obs_a, _ = again.reset(seed=7)
+    obs_b, _ = HighwayVectorEnv(3, config).reset(seed=7)
+    obs_c, _ = HighwayVectorEnv(3, config).reset(seed=8)
+    np.testing.assert_array_equal(obs_a["objects"], obs_b["objects"])
+    assert not np.array_equal(obs_a["objects"], obs_c["objects"])
+
+
+def test_reset_without_seed_goes_on_with_the_next_episodes():
+    envs = HighwayVectorEnv(2, EnvConfig())
+    _, infos = envs.reset(seed=1)
+    assert infos["episode_id"].tolist() == [0, 1]
+    _, infos = envs.reset()
+    assert infos["episode_id"].tolist() == [2, 3]
+    single = HighwayEnv()
+    single.reset(seed=1)
+    _, info = single.reset()
+    assert info["episode_id"] == 1
