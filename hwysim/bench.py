@@ -20,6 +20,8 @@ Figures (medians over repeats after warm-up; this machine is shared and noisy):
   rrd_logging_overhead_fraction      share of rollout time spent recording .rrd files (viz.bench), small planner
                                      deciding every 0.1 s (`hwysim eval --rrd`, `hwysim record --checkpoint`)
   rrd_logging_overhead_fraction_expert   the same with the expert, the cheapest policy: the worst case
+  gym_vector_env_steps_per_s / gym_vector_vehicle_updates_per_s / gym_single_env_steps_per_s
+                              the Gymnasium environments (hwysim.gym.bench; only with the `gym` extra)
 """
 from __future__ import annotations
 
@@ -243,6 +245,11 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results.update(measure_expert_episodes_per_min(n_episodes=50))
         results.update(measure_planner(quick=False))
         results["rrd_logging_overhead_fraction_expert"] = _rrd_overhead(repeats=7)
+    try:  # the Gymnasium environments, only with the `gym` extra installed
+        from hwysim.gym.bench import measure_gym
+    except ImportError:
+        return results
+    results.update(measure_gym(quick=quick, track_name=track_name))
     return results
 
 
