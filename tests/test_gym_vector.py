@@ -142,3 +142,44 @@ def test_reset_without_seed_goes_on_with_the_next_episodes():
     single.reset(seed=1)
     _, info = single.reset()
     assert info["episode_id"] == 1
+
+
+THREADS_SCRIPT = """
+import numba
+import numpy as np
+from hwysim.gym import EnvConfig, HighwayVectorEnv
+
+envs = HighwayVectorEnv(6, EnvConfig(action="box", observation=("ego", "objects", "lane_image"), episode_s=2.0))
+obs, _ = envs.reset(seed=11)
+envs.action_space.seed(0)
+arrays = {{}}
+for t in range(30):  # 3 s: every episode ends once (2 s budget) and is autoreset
+    obs, reward, terminated, truncated, infos = envs.step(envs.action_space.sample())
+    for key, value in obs.items():
+        arrays[f"{{key}}_{{t}}"] = value
+    arrays[f"reward_{{t}}"] = reward
+np.savez({out!r}, threads=numba.config.NUMBA_NUM_THREADS, **arrays)
+"""
+
+
+@pytest.mark.slow
+def test_identical_for_1_and_2_threads(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    results = {}
+    for threads in (1, 2):
+        out = tmp_path / f"threads{threads}.npz"
+        env = {**os.environ, "NUMBA_NUM_THREADS": str(threads), "PYTHONPATH": str(repo)}
+        done = subprocess.run([sys.executable, "-c", THREADS_SCRIPT.format(out=str(out))], env=env, cwd=repo,
+                              capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-3000:]
+        with np.load(out) as data:
+            results[threads] = {name: data[name] for name in data.files}
+        assert int(results[threads].pop("threads")) == threads
+    assert results[1].keys() == results[2].keys()
+    for name in results[1]:
+        np.testing.assert_array_equal(results[1][name], results[2][name], err_msg=name)
