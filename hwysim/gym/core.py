@@ -55,6 +55,14 @@ def episode_densities(seed, episodes, lo, hi, out):
         out[k] = lo + (hi - lo) * (float(bits >> np.uint64(11)) * (1.0 / 9007199254740992.0))
 
 
+def _ego_fault(kind: np.ndarray) -> np.ndarray:
+    """(E,) bool: the collision kind is one of the ego's fault (EGO_FAULT_KINDS)."""
+    fault = kind == EGO_FAULT_KINDS[0]
+    for k in EGO_FAULT_KINDS[1:]:
+        fault |= kind == k
+    return fault
+
+
 def check_seed(seed) -> int:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0 or seed >= 2 ** 63:
         raise ConfigError(f"seed must be a non-negative integer below 2**63, got {seed!r}")
@@ -200,7 +208,7 @@ class HighwayCore:
         reason = ep.done_reason
         ended = was & (ep.done != 0)
         collision = ended & (reason == DONE_COLLISION)
-        fault = np.isin(ep.collision_kind, EGO_FAULT_KINDS)
+        fault = _ego_fault(ep.collision_kind)
         reward = (w.progress * progress - w.speed_error * acc[:, T_SPEED_ERROR] - w.keep_right * acc[:, T_KEEP_RIGHT]
                   - w.right_pass * acc[:, T_RIGHT_PASS] - w.lane_change * acc[:, T_LC_STARTED]
                   - w.collision_ego_fault * (collision & fault) - w.collision_not_ego_fault * (collision & ~fault))
@@ -222,7 +230,7 @@ class HighwayCore:
         ep = self.sim.episodes
         out = {"episode_id": ep.episode.copy(), "sim_step": ep.step.copy(), "done_reason": ep.done_reason.copy(),
                "collision_kind": ep.collision_kind.copy(), "events": self.events.copy(),
-               "ego_fault": (ep.done_reason == DONE_COLLISION) & np.isin(ep.collision_kind, EGO_FAULT_KINDS)}
+               "ego_fault": (ep.done_reason == DONE_COLLISION) & _ego_fault(ep.collision_kind)}
         if terms is not None:
             out.update(terms)
         return out

@@ -84,6 +84,19 @@ def accumulate_step(vehicle_f, vehicle_i, env_i, zones, cells, lane_offset, lane
 
 
 @njit(cache=True)
+def accumulate_step_serial(vehicle_f, vehicle_i, env_i, zones, cells, lane_offset, lane_width, ref_length,
+                           congestion_speed, dt, envs, prev_delta, acc):
+    """accumulate_step on the calling thread (the same results; no thread hand-off for a few environments)."""
+    for k in range(envs.shape[0]):
+        e = envs[k]
+        _env_step(vehicle_f[e], vehicle_i[e], env_i[e], zones, cells, lane_offset, lane_width, ref_length,
+                  congestion_speed, dt, prev_delta[e], acc[e])
+
+
+SERIAL_BELOW_ENVS = 16
+
+
+@njit(cache=True)
 def start_episodes(vehicle_f, env_i, ref_length, envs, prev_delta):
     """prev_delta[e] = the signed distances of a fresh episode (nothing was passed yet)."""
     for k in range(envs.shape[0]):
@@ -110,7 +123,8 @@ class RuleMeasures:
 
     def after_step(self, envs) -> None:
         sim, r = self.sim, self.sim.road
-        accumulate_step(sim.state.vehicle_f, sim.state.vehicle_i, sim.state.env_i, r.zones, r.cells, r.lane_offset,
+        kernel = accumulate_step if len(envs) >= SERIAL_BELOW_ENVS else accumulate_step_serial
+        kernel(sim.state.vehicle_f, sim.state.vehicle_i, sim.state.env_i, r.zones, r.cells, r.lane_offset,
                         self.lane_width, r.ref_length, self.congestion_speed, float(sim.params.dt),
                         np.ascontiguousarray(envs, dtype=np.int64), self.prev_delta, self.acc)
 
