@@ -3,7 +3,8 @@
     python examples/train_ppo.py --minutes 15 --out ppo-run          # the full run (2 cores: ~15 min)
     python examples/train_ppo.py --iterations 2 --envs 8 --rollout 16 --eval-episodes 4 --out /tmp/x   # smoke
 
-A compact PPO in torch (clipped objective, GAE, one MLP actor and one MLP critic): no well-kept RL library
+A compact PPO in torch (clipped objective, GAE, one MLP actor and one MLP critic, learning rate annealed
+to 0 over the budget of iterations or minutes, whichever runs out first): no well-kept RL library
 takes Gymnasium's native VectorEnv as it is (stable-baselines3 wants its own VecEnv of single envs).
 Environment: HighwayVectorEnv, discrete meta-actions, ego tuple + object list, one decision every 0.5 s,
 60 s episodes at 5-25 veh/km, SAME_STEP autoreset (a truncated episode is bootstrapped from its final
@@ -124,6 +125,9 @@ def train(args) -> dict:
             rewards[t], dones[t] = torch.from_numpy(reward).float(), torch.from_numpy(ended).float()
             x = features(obs)
         env_steps += t_len * e
+        progress = max(iteration / args.iterations, (time.perf_counter() - start) / (60.0 * args.minutes))
+        for group in optimiser.param_groups:  # learning rate annealed linearly to 0 over the budget
+            group["lr"] = args.lr * max(1.0 - progress, 0.0)
         with torch.no_grad():
             next_value = critic(x)[:, 0]
         advantages = torch.zeros(t_len, e)

@@ -183,3 +183,17 @@ def test_identical_for_1_and_2_threads(tmp_path):
     assert results[1].keys() == results[2].keys()
     for name in results[1]:
         np.testing.assert_array_equal(results[1][name], results[2][name], err_msg=name)
+
+
+def test_hand_built_scene_inside_a_batch_and_rgb_frames():
+    envs = HighwayVectorEnv(3, EnvConfig(render_scale=2), render_mode="rgb_array")
+    envs.reset(seed=5)
+    envs.set_scene(1, s=[100.0], lane=[2], v=[80 / 3.6])  # alone in the left lane, the right lanes free
+    keep_right = 0.0
+    for _ in range(10):  # 1 s
+        _, _, _, _, infos = envs.step(np.full(3, IDLE))
+        keep_right += infos["keep_right_s"][1]
+    assert keep_right == pytest.approx(1.0)
+    assert int(envs.sim.episodes.count[1]) == 1 and int(envs.sim.episodes.count[0]) > 1
+    frames = envs.render()
+    assert len(frames) == 3 and all(f.shape == (200, 100, 3) and f.dtype == np.uint8 for f in frames)
