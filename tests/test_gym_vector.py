@@ -197,3 +197,17 @@ def test_hand_built_scene_inside_a_batch_and_rgb_frames():
     assert int(envs.sim.episodes.count[1]) == 1 and int(envs.sim.episodes.count[0]) > 1
     frames = envs.render()
     assert len(frames) == 3 and all(f.shape == (200, 100, 3) and f.dtype == np.uint8 for f in frames)
+
+
+@pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
+def test_gymnasium_vector_wrappers_see_the_episodes(mode):
+    from gymnasium.wrappers.vector import RecordEpisodeStatistics
+
+    envs = RecordEpisodeStatistics(HighwayVectorEnv(3, EnvConfig(episode_s=0.5), autoreset_mode=mode))
+    envs.reset(seed=0)
+    total = np.zeros(3)
+    for _ in range(5):
+        _, rewards, _, _, infos = envs.step(np.full(3, IDLE))
+        total += rewards
+    assert infos["episode"]["l"].tolist() == [5, 5, 5]
+    np.testing.assert_allclose(infos["episode"]["r"], total, rtol=1e-6)
