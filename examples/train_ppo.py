@@ -9,7 +9,7 @@ takes Gymnasium's native VectorEnv as it is (stable-baselines3 wants its own Vec
 Environment: HighwayVectorEnv, discrete meta-actions, ego tuple + object list, one decision every 0.5 s,
 60 s episodes at 5-25 veh/km, SAME_STEP autoreset (a truncated episode is bootstrapped from its final
 observation's value). Evaluation: the same `--eval-episodes` held-out episodes (seed 10,000 + seed) for the
-three policies; random = uniform meta-actions, keep-lane = IDLE (set speed at the limit, never a lane
+three policies (mean return and each reward term per episode); random = uniform meta-actions, keep-lane = IDLE (set speed at the limit, never a lane
 change), PPO = the greedy action.
 
 Writes OUT/curve.csv (iteration, env steps, seconds, mean training return of the episodes ended in the
@@ -35,6 +35,7 @@ from hwysim.gym import EnvConfig, HighwayVectorEnv
 IDLE = 1
 N_ACTIONS = 5
 EVAL_SEED_OFFSET = 10_000
+TERMS = ("progress_m", "speed_error_m", "keep_right_s", "right_passes", "lane_changes")  # reward terms (infos)
 # ego tuple fields used (EGO_FIELDS minus the track-specific world pose) and their scales
 EGO_USED = np.array([0, 1, 2, 3, 4, 5, 6, 7, 11])
 EGO_SCALE = np.array([30.0, 30.0, 3.0, 1.0, 1.0, 6.0, 2.0, 5.0, 30.0], np.float32)
@@ -69,13 +70,19 @@ def evaluate(args, act) -> dict:
     envs = make_envs(args.eval_episodes, args, "Disabled")
     obs, _ = envs.reset(seed=EVAL_SEED_OFFSET + args.seed)
     returns = np.zeros(envs.num_envs)
+    terms = {key: np.zeros(envs.num_envs) for key in TERMS}
     done = np.zeros(envs.num_envs, bool)
+    collisions = 0
     while not done.all():
-        obs, reward, terminated, truncated, _ = envs.step(act(obs))
+        obs, reward, terminated, truncated, infos = envs.step(act(obs))
         returns += np.where(done, 0.0, reward)
+        for key in TERMS:
+            terms[key] += np.where(done, 0.0, infos[key])
+        collisions += int((terminated & ~done & (infos["collision_kind"] > 0)).sum())
         done |= terminated | truncated
     envs.close()
-    return {"mean": float(returns.mean()), "std": float(returns.std()), "episodes": int(returns.size)}
+    return {"mean": float(returns.mean()), "std": float(returns.std()), "episodes": int(returns.size),
+            "collisions": collisions, **{f"{key}_per_episode": float(v.mean()) for key, v in terms.items()}}
 
 
 def baselines(args) -> dict:

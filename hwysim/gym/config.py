@@ -49,7 +49,7 @@ class RewardWeights:
 
     progress: float = 0.01  # [1/m] x metres driven along the road
     speed_error: float = 0.02  # [1/(m/s * s)] x time integral of |v - limit|
-    keep_right: float = 0.05  # [1/s] x seconds of keep-right violation
+    keep_right: float = 0.1  # [1/s] x seconds of keep-right violation
     right_pass: float = 0.5  # [-] x vehicles passed on the right above the congestion speed
     lane_change: float = 0.05  # [-] x lane changes started
     collision_ego_fault: float = 10.0  # [-] once, at a collision the ego caused
