@@ -124,3 +124,13 @@ def test_history_frames_are_one_second_apart_newest_first():
     for k in range(4):  # frame k = the observation k seconds (2 decisions) ago
         np.testing.assert_array_equal(obs["history_ego"][k], egos[6 - 2 * k])
     assert not obs["history_ego"][4:].any() and not obs["history_objects"][4:].any()
+
+
+def test_bench_keys():
+    import math
+
+    from hwysim.gym.bench import measure_gym
+
+    figures = measure_gym(quick=True)
+    for key in ("gym_vector_env_steps_per_s", "gym_vector_vehicle_updates_per_s", "gym_single_env_steps_per_s"):
+        assert math.isfinite(figures[key]) and figures[key] > 0, key
