@@ -33,13 +33,23 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    from hwysim.commands.checks import check_args
     from hwysim.track import TrackError
 
     try:
+        check_args(args)  # every flag, path and size estimate, before the command reads or writes anything
         return int(args.run(args) or 0)
     except (ConfigError, TrackError) as error:
         print(f"hwysim {args.command}: error: {error}", file=sys.stderr)
         return 2
+    except MemoryError:
+        print(f"hwysim {args.command}: error: out of memory (the estimates of hwysim/limits.py missed this run; "
+              f"use fewer environments or shorter episodes)", file=sys.stderr)
+        return 1
+    except OSError as error:  # disk full, a folder removed under us, ...: the environment, not the input
+        where = f": {error.filename}" if error.filename else ""
+        print(f"hwysim {args.command}: error: {error.strerror or error.__class__.__name__}{where}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"hwysim {args.command}: interrupted", file=sys.stderr)
         return 130

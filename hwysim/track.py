@@ -34,7 +34,8 @@ TOML format (one file per track; every key below is required unless marked optio
     limit_kmh = 80                # one of 30, 40, 50, 60, 70, 80 [km/h]
 
 The loop must close: total turning of +/-360 deg (within 1e-6 rad), the end point within 0.05 m of the
-start point and the end heading equal to the start heading (mod 360 deg).
+start point and the end heading equal to the start heading (mod 360 deg). The reference lap is at most
+MAX_LAP_LENGTH_M = 100 km long (it sizes the simulator's per-metre lookup and its vehicle slots).
 Angles are degrees in TOML, radians inside. Built-in tracks live in ``hwysim/tracks/<name>.toml``.
 """
 
@@ -61,6 +62,7 @@ MIN_LANE_SCALE = 0.5  # every lane edge must keep 1 - kappa*d above this
 TURNING_TOL_RAD = 1e-6
 CLOSURE_TOL_M = 0.05
 MAX_ARC_ANGLE_DEG = 360.0
+MAX_LAP_LENGTH_M = 100_000.0  # [m] longest reference lap (the built-in tracks: 3.4-3.5 km); sizes the simulator
 
 _TOP_KEYS_REQUIRED = ("name", "lanes", "lane_width_m", "segment", "zone")
 _TOP_KEYS_OPTIONAL = ("start_x_m", "start_y_m", "start_heading_deg")
@@ -393,6 +395,9 @@ def track_from_dict(data: dict, source: str) -> Track:
 
     segments = _parse_segments(data["segment"], source, lanes, lane_width)
     ref_length = sum(seg.length_m for seg in segments)
+    if ref_length > MAX_LAP_LENGTH_M:
+        _fail(source, "", f"the reference lap is {ref_length:,.0f} m long; allowed: at most {MAX_LAP_LENGTH_M:,.0f} m "
+                          f"(the documented maximum: it sizes the simulator's arrays)")
     zones = _parse_zones(data["zone"], source, ref_length)
 
     track = Track(

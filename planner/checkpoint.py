@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hwysim.atomic import temp_name
 from hwysim.errors import ConfigError
 
 CHECKPOINT_KIND = "hwysim-planner-checkpoint"
@@ -50,7 +51,7 @@ def save_checkpoint(path, payload: dict) -> None:
     """torch.save to a temporary file next to `path`, fsync, then rename over `path` (atomic)."""
     path = Path(path)
     payload = {"kind": CHECKPOINT_KIND, "format_version": CHECKPOINT_VERSION, **payload}
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = path.with_name(temp_name(path.name))  # .checkpoint.pt.tmp-<host>-<pid>: removed by the next run if killed
     try:
         with open(tmp, "wb") as handle:
             torch.save(payload, handle)

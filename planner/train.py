@@ -53,6 +53,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hwysim.atomic import remove_stale_temporaries, temp_name
 from hwysim.dataset.reader import Dataset
 from hwysim.dataset.storage import DatasetError
 from hwysim.errors import ConfigError
@@ -212,7 +213,7 @@ def _json_safe(value):
 
 # ---------------------------------------------------------------------------------------------- outputs
 def write_metrics_jsonl(path: Path, history: list[dict]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = path.with_name(temp_name(path.name))
     with open(tmp, "w") as handle:
         for record in history:
             handle.write(json.dumps({k: _json_safe(v) for k, v in record.items()}, sort_keys=True) + "\n")
@@ -227,7 +228,7 @@ def write_rerun(path: Path, curves: dict, history: list[dict], recording_id: str
         import rerun as rr
     except ImportError:
         return False
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = path.with_name(temp_name(path.name))
     rec = rr.RecordingStream("hwysim-train", recording_id=recording_id)
     rec.save(str(tmp))
     for name, points in curves.items():
@@ -417,6 +418,7 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
             source = out / CHECKPOINT_NAME if opts.resume == "auto" else opts.resume
             print(f"resume: epoch {epoch + 1}, batch {batch_in_epoch}, step {global_step} from {source}")
         out.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(out)  # what a run killed while saving left (.checkpoint.pt.tmp-<host>-<pid>)
     if world > 1:
         import torch.distributed as dist
 

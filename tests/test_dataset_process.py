@@ -24,9 +24,10 @@ DT = 0.02  # [s] one step
 
 
 def test_schema_constants_match_the_spec():
-    # 50 Hz: futures every 0.5 s, augmentation 0.4 s, 5 s before a collision, the last 2.5 s
+    # 50 Hz: futures every 0.5 s, augmentation 12 steps (13 labelled per command), 5 s before a collision,
+    # the last 2.5 s
     assert STEPS_PER_FUTURE * DT == pytest.approx(0.5)
-    assert AUGMENT_STEPS == 20
+    assert AUGMENT_STEPS == 12
     assert PRE_COLLISION_STEPS * DT == pytest.approx(5.0)
     assert END_STEPS * DT == pytest.approx(2.5)
     assert END_STEPS == STEPS_PER_FUTURE * N_FUTURE  # the longest future fits exactly
@@ -138,7 +139,7 @@ def test_future_points_on_a_straight_and_a_curvy_path():
 
 
 # --------------------------------------------------------------------------- labels
-def reference_labels(command, ta_state, ta_dir, moving):
+def reference_labels(command, ta_state, ta_dir, moving, augment_steps=AUGMENT_STEPS, label_signalling=False):
     """label_t by the definition, one step at a time."""
     n = command.shape[0]
     labels = np.full(n, LABEL_KEEP)
@@ -146,8 +147,8 @@ def reference_labels(command, ta_state, ta_dir, moving):
         if moving[t]:
             labels[t] = LABEL_TRANSITION
             continue
-        window = command[t:t + AUGMENT_STEPS + 1]
-        signalling = ta_state[t] in (TA_INSTANTIATED, TA_READY_TO_CHANGE)
+        window = command[t:t + augment_steps + 1]
+        signalling = label_signalling and ta_state[t] in (TA_INSTANTIATED, TA_READY_TO_CHANGE)
         if (window == CMD_RIGHT).any() or (signalling and ta_dir[t] == CMD_RIGHT):
             labels[t] = LABEL_RIGHT
         elif (window == CMD_LEFT).any() or (signalling and ta_dir[t] == CMD_LEFT):
@@ -181,16 +182,19 @@ def controller_episode(n=1200):
 
 
 def test_step_labels_follow_the_controller_states():
+    """SPEC section 4's wording: 20 steps before a command and the signalling steps carry its label."""
     command, ta_state, ta_dir, moving = controller_episode()
-    labels = step_labels(command.astype(np.int8), ta_state.astype(np.int8), ta_dir.astype(np.int8), moving)
+    window = 20
+    labels = step_labels(command.astype(np.int8), ta_state.astype(np.int8), ta_dir.astype(np.int8), moving,
+                         augment_steps=window, label_signalling=True)
     assert labels.dtype == np.int8
-    np.testing.assert_array_equal(labels, reference_labels(command, ta_state, ta_dir, moving))
+    np.testing.assert_array_equal(labels, reference_labels(command, ta_state, ta_dir, moving, window, True))
     # the augmentation window [c - 20, c] and nothing before it
-    assert np.all(labels[300 - AUGMENT_STEPS:301] == LABEL_LEFT)
-    assert labels[300 - AUGMENT_STEPS - 1] == LABEL_KEEP
-    assert np.all(labels[700 - AUGMENT_STEPS:701] == LABEL_RIGHT) and labels[700 - AUGMENT_STEPS - 1] == LABEL_KEEP
-    assert np.all(labels[1000 - AUGMENT_STEPS:1001] == LABEL_RIGHT)
-    assert labels[1000 - AUGMENT_STEPS - 1] == LABEL_KEEP and labels[1001] == LABEL_KEEP
+    assert np.all(labels[300 - window:301] == LABEL_LEFT)
+    assert labels[300 - window - 1] == LABEL_KEEP
+    assert np.all(labels[700 - window:701] == LABEL_RIGHT) and labels[700 - window - 1] == LABEL_KEEP
+    assert np.all(labels[1000 - window:1001] == LABEL_RIGHT)
+    assert labels[1000 - window - 1] == LABEL_KEEP and labels[1001] == LABEL_KEEP
     assert np.all(labels[0:6] == LABEL_LEFT) and labels[6] == LABEL_KEEP
     # Instantiated / Ready-to-change carry the direction being signalled
     assert np.all(labels[301:361] == LABEL_LEFT)
@@ -222,6 +226,30 @@ def test_future_labels_are_the_labels_25_steps_apart():
     # e.g. 2.0 s before the command at 300 the last future label already says left
     assert out["future_label"][300 - 100, N_FUTURE - 1] == LABEL_LEFT
     assert out["future_label"][300 - 100, 0] == LABEL_KEEP
+
+
+def test_default_augmentation_labels_13_step0_samples_per_command():
+    """The default window (the paper's 69,119 / 5,147 = 13.4 labelled samples per command): the command's step
+    and the 12 before it, nothing while the controller signals. Hand-built: two accepted commands (left at 300,
+    right at 700), one refused (right at 1000), one ignored during a lateral move (450), one at step 5."""
+    command, ta_state, ta_dir, moving = controller_episode()
+    raw = raw_episode(command.shape[0], command=command, ta_state=ta_state, ta_dir=ta_dir, moving=moving)
+    label0 = process_episode(raw, collided=False)["future_label"][:, 0]
+    np.testing.assert_array_equal(label0, reference_labels(command, ta_state, ta_dir, moving)[:label0.shape[0]])
+    assert np.all(label0[300 - 12:301] == LABEL_LEFT) and label0[300 - 13] == LABEL_KEEP
+    assert np.all(label0[301:361] == LABEL_KEEP)  # signalling: keep by default
+    assert np.all(label0[700 - 12:701] == LABEL_RIGHT) and label0[700 - 13] == LABEL_KEEP
+    assert np.all(label0[1000 - 12:1001] == LABEL_RIGHT) and label0[1001] == LABEL_KEEP
+    assert np.all(label0[0:6] == LABEL_LEFT) and label0[6] == LABEL_KEEP  # clipped at the episode start
+    # 13 labelled step-0 samples per full command (left 300, right 700 and 1000), 6 for the clipped one; the
+    # command at 450 is inside a transition and labels 450 - 361 = 89 > 12 steps of it: none of its own
+    assert int((label0 == LABEL_LEFT).sum()) == 13 + 6
+    assert int((label0 == LABEL_RIGHT).sum()) == 13 + 13
+    # a wider window and the signalling steps are parameters: SPEC's wording gives 20 + 1 + 60 per command
+    wide = process_episode(raw, collided=False, augment_steps=20, label_signalling=True)["future_label"][:, 0]
+    assert int((wide[280:361] == LABEL_LEFT).sum()) == 21 + 60
+    with pytest.raises(ValueError, match="augment_steps"):
+        step_labels(command, ta_state, ta_dir, moving, augment_steps=-1)
 
 
 # --------------------------------------------------------------------------- dropped steps

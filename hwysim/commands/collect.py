@@ -18,6 +18,11 @@ def register(sub) -> None:
     p.add_argument("--episodes-per-shard", type=int, default=16, help="episodes per shard (default: 16)")
     p.add_argument("--shard-index", type=int, default=0, help="this machine's index (default: 0)")
     p.add_argument("--num-shards", type=int, default=1, help="machines sharing the work (default: 1)")
+    p.add_argument("--augment-steps", type=int, default=12,
+                   help="steps before a command that carry its label (default: 12, i.e. 13 labelled samples per "
+                        "command, the paper's 69,119 / 5,147; dataset/process.py)")
+    p.add_argument("--label-signalling", action="store_true",
+                   help="also label the steps while the Travel Assist signals the change (SPEC section 4's wording)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -29,7 +34,8 @@ def run(args) -> int:
 
     config = CollectConfig(track=args.track, episodes=args.episodes, steps_per_episode=args.steps_per_episode,
                            seed=args.seed, density_min=args.density_min, density_max=args.density_max,
-                           episodes_per_shard=args.episodes_per_shard)
+                           episodes_per_shard=args.episodes_per_shard, augment_steps=args.augment_steps,
+                           label_signalling=args.label_signalling)
     summary = collect(args.out, config, n_envs=args.envs, shard_index=args.shard_index,
                       num_shards=args.num_shards, resume=args.resume, progress=not args.no_progress)
     if args.json:

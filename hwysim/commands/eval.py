@@ -5,7 +5,7 @@ import json
 import os
 from pathlib import Path
 
-from hwysim.commands.checks import require_at_least
+from hwysim.commands.checks import check_model_inputs, require_at_least
 
 
 def register(sub) -> None:
@@ -56,9 +56,9 @@ def prepare_out(path: str) -> Path:
 
 
 def write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    from hwysim.atomic import write_text_atomic
+
+    write_text_atomic(path, text)
 
 
 def run(args) -> int:
@@ -76,6 +76,7 @@ def run(args) -> int:
     for name in args.checkpoint:
         if not Path(name).is_file():
             raise ConfigError(f"--checkpoint {name}: no such file")
+    check_model_inputs(args.checkpoint, args.device)  # every input is good before --out is created
     out = prepare_out(args.out)
     result = evaluate_policies(track, policies, densities, args.episodes, args.seed, args.max_steps, args.envs,
                                decision_period=args.decision_period, device=args.device,

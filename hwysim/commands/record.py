@@ -11,7 +11,7 @@ import json
 import os
 from pathlib import Path
 
-from hwysim.commands.checks import require_at_least
+from hwysim.commands.checks import check_model_inputs, require_at_least
 
 POLICIES = ("expert",)  # model policies join here (see build_policy)
 SIMULATION_DEFAULTS = {"policy": "expert", "track": "eval", "episodes": 1, "density": 15.0, "steps": 3000}
@@ -91,6 +91,7 @@ def _validate(args) -> None:
         raise ConfigError("give either --policy or --checkpoint, not both")
     if args.checkpoint is not None and not Path(args.checkpoint).is_file():
         raise ConfigError(f"--checkpoint {args.checkpoint}: no such file")
+    check_model_inputs(args.checkpoint, args.device)  # before --out is created
     if args.dataset is not None:
         simulation_flags = [flag for flag, value in simulation_flags.items() if value is not None]
         if simulation_flags:

@@ -14,11 +14,15 @@ from pathlib import Path
 import numpy as np
 
 from hwysim.dataset.process import process_episode
-from hwysim.dataset.schema import EPISODE_COLUMNS, RAW_COLUMNS
+from hwysim.dataset.schema import AUGMENT_STEPS, EPISODE_COLUMNS, RAW_COLUMNS
 from hwysim.dataset.storage import (
-    DatasetError, completed_shards, read_manifest, remove_stale_temporaries, shard_name, write_manifest, write_shard,
+    DatasetError, completed_shards, is_effectively_empty, read_manifest, remove_stale_temporaries, shard_name,
+    write_manifest, write_shard,
 )
 from hwysim.errors import ConfigError
+from hwysim.limits import (
+    MAX_ENVS, MAX_EPISODES, MAX_SEED, MAX_STEPS_PER_EPISODE, collect_bytes, format_bytes, memory_limit_bytes, sim_bytes,
+)
 from hwysim.observe import Observer
 from hwysim.rollout import EpisodeSpec, Sink, run_episodes
 from hwysim.params import SimParams
@@ -36,14 +40,19 @@ class CollectConfig:
     density_min: float = 5.0  # [veh/km]
     density_max: float = 35.0  # [veh/km]
     episodes_per_shard: int = 16
+    augment_steps: int = AUGMENT_STEPS  # steps before a command that carry its label (dataset/process.py)
+    label_signalling: bool = False  # also label the steps while the Travel Assist signals the change
 
     def validate(self) -> None:
-        if self.episodes < 1:
-            raise ConfigError(f"--episodes must be at least 1, got {self.episodes}")
-        if self.steps_per_episode < 200:
-            raise ConfigError(f"--steps-per-episode must be at least 200 (4 s), got {self.steps_per_episode}")
-        if self.seed < 0:
-            raise ConfigError(f"--seed must be non-negative, got {self.seed}")
+        if not 1 <= self.episodes <= MAX_EPISODES:
+            raise ConfigError(f"--episodes must be at least 1 and at most {MAX_EPISODES:,}, got {self.episodes}")
+        if not 200 <= self.steps_per_episode <= MAX_STEPS_PER_EPISODE:
+            raise ConfigError(f"--steps-per-episode must be at least 200 (4 s) and at most "
+                              f"{MAX_STEPS_PER_EPISODE:,}, got {self.steps_per_episode}")
+        if not 0 <= self.seed <= MAX_SEED:
+            raise ConfigError(f"--seed must be non-negative (at most 2**63 - 1), got {self.seed}")
+        if not 0 <= self.augment_steps <= 500:
+            raise ConfigError(f"--augment-steps must be between 0 and 500, got {self.augment_steps}")
         for name in ("density_min", "density_max"):
             value = getattr(self, name)
             if not 0.0 <= value <= MAX_DENSITY_PER_KM:
@@ -52,7 +61,7 @@ class CollectConfig:
         if self.density_min > self.density_max:
             raise ConfigError(f"--density-min ({self.density_min:g}) must not exceed --density-max "
                               f"({self.density_max:g})")
-        if self.episodes_per_shard < 1:
+        if not 1 <= self.episodes_per_shard <= MAX_EPISODES:
             raise ConfigError(f"--episodes-per-shard must be at least 1, got {self.episodes_per_shard}")
 
     @property
@@ -109,8 +118,11 @@ def prepare_output(out: Path, config: CollectConfig, resume: bool, shard_index: 
                                f"to continue it")
         remove_stale_temporaries(out)  # what killed runs of this host left half-written
         return done
-    if out.exists() and any(out.iterdir()):
+    if out.exists() and not out.is_dir():
+        raise DatasetError(f"--out {out} exists and is not a folder")
+    if out.exists() and not is_effectively_empty(out):
         raise DatasetError(f"{out} is not empty and holds no hwysim dataset; choose another --out")
+    remove_stale_temporaries(out)  # a run killed inside its first manifest write left only these
     out.mkdir(parents=True, exist_ok=True)
     write_manifest(out, config_dict)
     return []
@@ -122,11 +134,18 @@ def collect(out, config: CollectConfig, n_envs: int = 64, shard_index: int = 0, 
     from expert.rule_based import ExpertPolicy  # hwysim core never imports expert at module level
 
     config.validate()
-    if n_envs < 1:
-        raise ConfigError(f"--envs must be at least 1, got {n_envs}")
+    if not 1 <= n_envs <= MAX_ENVS:
+        raise ConfigError(f"--envs must be at least 1 and at most {MAX_ENVS:,}, got {n_envs}")
     if not (num_shards >= 1 and 0 <= shard_index < num_shards):
         raise ConfigError(f"--shard-index must be in [0, --num-shards - 1], got {shard_index} of {num_shards}")
     track = load_track(config.track)
+    n_held = min(n_envs, config.episodes)
+    estimate = sim_bytes(n_held, config.density_max, track.ref_length_m) + collect_bytes(
+        n_held, min(config.episodes_per_shard, config.episodes), config.steps_per_episode)
+    if estimate > memory_limit_bytes():
+        raise ConfigError(f"--envs {n_envs} x --steps-per-episode {config.steps_per_episode:,} needs about "
+                          f"{format_bytes(estimate)} of memory, over the limit of {format_bytes(memory_limit_bytes())}"
+                          f" (hwysim/limits.py); use fewer environments or shorter episodes")
     out = Path(out)
     done = set(prepare_output(out, config, resume, shard_index, num_shards))
     units = [u for u in range(config.n_units) if u % num_shards == shard_index and shard_name(u) not in done]
@@ -178,7 +197,9 @@ class DatasetSink(Sink):
     def episode_ended(self, sim, env, spec) -> None:
         n_raw = int(sim.episodes.step[env])
         raw = self.recorder.episode(env, n_raw)
-        samples = process_episode(raw, bool(sim.episodes.done_reason[env] == DONE_COLLISION))
+        samples = process_episode(raw, bool(sim.episodes.done_reason[env] == DONE_COLLISION),
+                                  augment_steps=self.config.augment_steps,
+                                  label_signalling=self.config.label_signalling)
         mix = spec.behaviour_mix
         info = {"episode": spec.episode, "density": spec.density, "share_slow": mix[0], "share_normal": mix[1],
                 "share_fast": mix[2], "samples": samples["step"].shape[0], "raw_steps": n_raw,

@@ -7,8 +7,14 @@
     future_speed[t, i] = v_{t+25(i+1)}
     future_label[t, i] = label_{t+25 i}, i = 0..4   (t, t+0.5 s, ... t+2.0 s)
     label_t = TRANSITION while the Travel Assist moves the ego laterally; else the direction of a command
-              issued at t or within AUGMENT_STEPS after t, or of the change being signalled
-              (Instantiated / Ready-to-change); else KEEP.
+              issued at t or within `augment_steps` steps after t (and, with label_signalling, of the change
+              being signalled: Instantiated / Ready-to-change); else KEEP.
+
+Augmentation window. The paper turns 5,147 raw commands into 69,119 labelled samples, 13.4 per command. The
+default, augment_steps = AUGMENT_STEPS = 12 without the signalling steps, labels 13 samples per command (the
+command's step and the 12 before it, 0.24 s). SPEC section 4's wording (about 20 steps before the command
+plus the 1 s of signalling) is augment_steps = 20, label_signalling = True: about 72 per command. Both are
+`hwysim collect` flags (--augment-steps, --label-signalling) and are stored in the dataset's manifest.
 """
 from __future__ import annotations
 
@@ -21,17 +27,20 @@ from hwysim.dataset.schema import (
 from hwysim.state import CMD_LEFT, CMD_RIGHT, TA_INSTANTIATED, TA_READY_TO_CHANGE
 
 
-def step_labels(command: np.ndarray, ta_state: np.ndarray, ta_dir: np.ndarray,
-                moving_laterally: np.ndarray) -> np.ndarray:
+def step_labels(command: np.ndarray, ta_state: np.ndarray, ta_dir: np.ndarray, moving_laterally: np.ndarray,
+                augment_steps: int = AUGMENT_STEPS, label_signalling: bool = False) -> np.ndarray:
     """(T,) int8 lane-change class of every raw step (see the module docstring)."""
+    if augment_steps < 0:
+        raise ValueError(f"augment_steps must be non-negative, got {augment_steps}")
     n = command.shape[0]
     labels = np.full(n, LABEL_KEEP, np.int8)
     for direction, label in ((CMD_LEFT, LABEL_LEFT), (CMD_RIGHT, LABEL_RIGHT)):
         issued = np.flatnonzero(command == direction)
         for t in issued:  # a handful per episode
-            labels[max(0, t - AUGMENT_STEPS):t + 1] = label
-        signalling = ((ta_state == TA_INSTANTIATED) | (ta_state == TA_READY_TO_CHANGE)) & (ta_dir == direction)
-        labels[signalling] = label
+            labels[max(0, t - augment_steps):t + 1] = label
+        if label_signalling:
+            signalling = ((ta_state == TA_INSTANTIATED) | (ta_state == TA_READY_TO_CHANGE)) & (ta_dir == direction)
+            labels[signalling] = label
     labels[moving_laterally] = LABEL_TRANSITION
     return labels
 
@@ -42,10 +51,12 @@ def kept_steps(n_raw: int, collided: bool) -> int:
     return max(0, end - END_STEPS)
 
 
-def process_episode(raw: dict[str, np.ndarray], collided: bool) -> dict[str, np.ndarray]:
+def process_episode(raw: dict[str, np.ndarray], collided: bool, augment_steps: int = AUGMENT_STEPS,
+                    label_signalling: bool = False) -> dict[str, np.ndarray]:
     """Samples of one episode: the raw columns of the kept steps plus future_xy / future_speed / future_label.
 
-    raw: each RAW_COLUMNS column for steps 0..T-1 of one episode, in step order.
+    raw: each RAW_COLUMNS column for steps 0..T-1 of one episode, in step order. augment_steps,
+    label_signalling: the augmentation window (module docstring).
     """
     n_raw = raw["step"].shape[0]
     n = kept_steps(n_raw, collided)
@@ -62,7 +73,8 @@ def process_episode(raw: dict[str, np.ndarray], collided: bool) -> dict[str, np.
     future_xy[:, :, 1] = -sin_h * dx + cos_h * dy  # left
     out["future_xy"] = future_xy
     out["future_speed"] = raw["ego_speed"][future].astype(np.float32)
-    labels = step_labels(raw["command"], raw["ta_state"], raw["ta_dir"], raw["ego_moving_laterally"])
+    labels = step_labels(raw["command"], raw["ta_state"], raw["ta_dir"], raw["ego_moving_laterally"],
+                         augment_steps, label_signalling)
     label_times = t[:, None] + STEPS_PER_FUTURE * np.arange(N_FUTURE)[None, :]  # (n, F): t, t+0.5 s, ...
     out["future_label"] = labels[label_times]
     return out

@@ -1,6 +1,6 @@
 """Reading a dataset (numpy only): samples, episodes, 6-frame histories, images and car networks on demand.
 
-    ds = Dataset("data/")                      # checks the manifest and schema version
+    ds = Dataset("data/")                      # checks the manifest, schema version and structure (integrity.py)
     ds.column("ego_speed")                     # (n,) all samples, shards concatenated
     rows, valid = ds.history_rows(idx)         # (B, 6): t, t-1 s, ... t-5 s, newest first, same episode only
     images = ds.images(idx, track)             # (B, 6, 100, 50) uint8, rendered now
@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from hwysim.dataset.schema import COLUMNS, EPISODE_COLUMNS, N_OBJECTS
-from hwysim.dataset.storage import SHARDS, DatasetError, read_manifest, read_shard_meta, verify_shard
+from hwysim.dataset.integrity import check_contents, check_episode_table, check_structure
+from hwysim.dataset.storage import SHARDS, DatasetError, read_manifest, verify_shard
 
 HISTORY_FRAMES = 6
 HISTORY_SPACING_STEPS = 50  # 1 s at 50 Hz
@@ -26,16 +27,20 @@ class Dataset:
         self.root = Path(root)
         self.manifest = read_manifest(self.root)
         self.config = self.manifest["config"]
-        self.shard_names = [s["name"] for s in self.manifest["shards"]]
+        metas = check_structure(self.root, self.manifest)  # every reader: sizes, headers, manifest vs shards
+        self.shard_names = [m["name"] for m in metas]
         if not self.shard_names:
             raise DatasetError(f"{self.root}: the dataset has no completed shards yet")
         if verify:
             for name in self.shard_names:
                 verify_shard(self.root, name)
         self._columns: dict[str, list[np.ndarray]] = {}
-        self.shard_samples = np.array([read_shard_meta(self.root, n)["samples"] for n in self.shard_names])
+        self.shard_samples = np.array([m["samples"] for m in metas], dtype=np.int64)
         self.shard_start = np.concatenate([[0], np.cumsum(self.shard_samples)[:-1]]).astype(np.int64)
+        check_episode_table(self)
         self.episodes = self._episode_table()
+        if verify:
+            check_contents(self)
         # (n,) global row of the first sample of each sample's episode
         self.episode_start_of_row = np.repeat(self.episodes["start_row"], self.episodes["samples"])
 

@@ -15,7 +15,6 @@ import hashlib
 import json
 import os
 import shutil
-import socket
 from pathlib import Path
 
 import numpy as np
@@ -45,43 +44,13 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-TEMP_MARK = ".tmp-"
-
-
-def temp_name(name: str) -> str:
-    """The temporary name of file or folder `name` for this process: .<name>.tmp-<host>-<pid>."""
-    return f".{name}{TEMP_MARK}{socket.gethostname()}-{os.getpid()}"
-
-
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # alive, another user's
-        return True
-    return True
+from hwysim.atomic import TEMP_MARK, is_effectively_empty, temp_name  # noqa: F401  (re-exported)
+from hwysim.atomic import remove_stale_temporaries as _remove_stale
 
 
 def remove_stale_temporaries(root: Path) -> list[Path]:
     """Remove the temporaries in root and root/shards left by dead processes of this host; returns them."""
-    host = socket.gethostname()
-    removed = []
-    for folder in (root, root / SHARDS):
-        if not folder.is_dir():
-            continue
-        for path in folder.iterdir():
-            if not path.name.startswith(".") or TEMP_MARK not in path.name:
-                continue
-            owner, _, pid = path.name.rsplit(TEMP_MARK, 1)[1].rpartition("-")
-            if owner != host or not pid.isdigit() or _process_alive(int(pid)):
-                continue
-            if path.is_dir():
-                shutil.rmtree(path, ignore_errors=True)
-            else:
-                path.unlink(missing_ok=True)
-            removed.append(path)
-    return removed
+    return _remove_stale(root, root / SHARDS)
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
