@@ -31,7 +31,7 @@ BAD_FLAGS = [
     (["--envs", "0"], "--envs must be at least 1"),
     (["--shard-index", "2", "--num-shards", "2"], "--shard-index"),
     (["--shard-index", "-1"], "--shard-index"),
-    (["--num-shards", "0"], "--shard-index"),
+    (["--num-shards", "0"], "--num-shards must be at least 1"),
     (["--steps-per-episode", "50"], "--steps-per-episode must be at least 200"),
     (["--episodes-per-shard", "0"], "--episodes-per-shard must be at least 1"),
     (["--seed", "-3"], "--seed must be non-negative"),
@@ -127,7 +127,9 @@ def test_stats_json_agrees_with_manifest_and_files(dataset):
     assert set(stats["speed_limits_kmh"]) <= {30, 40, 50, 60, 70, 80}
     assert 0 <= stats["ego_speed_min_mps"] < stats["ego_speed_max_mps"] <= 80 / 3.6 + 1
     # augmentation makes more labelled samples than commands: 13 per command by default (the paper's 13.4)
-    assert stats["lane_change_samples_processed_left"] >= 13 * 1
+    # (here two of the three commands come at step 0, where the window is clipped to the command's own step)
+    assert stats["lane_change_samples_processed_left"] >= stats["lane_change_commands_raw_left"]
+    assert stats["lane_change_samples_processed_right"] >= stats["lane_change_commands_raw_right"]
     commands = stats["lane_change_commands_raw_left"] + stats["lane_change_commands_raw_right"]
     labelled = stats["lane_change_samples_processed_left"] + stats["lane_change_samples_processed_right"]
     assert stats["labelled_step0_samples_per_command"] == pytest.approx(labelled / commands)
