@@ -79,6 +79,12 @@ def inputs(planner_tiny_dataset, tmp_path_factory):
 
     meta["files"]["episodes.raw_steps.npy"]["sha256"] = file_sha256(shard / "episodes.raw_steps.npy")
     (shard / "shard.json").write_text(json.dumps(meta))
+    incomplete = copy("incomplete")  # a manifest without its config
+    manifest = json.loads((incomplete / "manifest.json").read_text())
+    del manifest["config"]
+    (incomplete / "manifest.json").write_text(json.dumps(manifest))
+    lost = copy("lost_shard")  # a shard folder the manifest lists is gone
+    shutil.rmtree(lost / "shards" / "shard-00001")
     garbage_ckpt = base / "garbage.pt"
     garbage_ckpt.write_bytes(b"not a checkpoint at all" * 10)
     blocker = base / "a-file"
@@ -86,6 +92,7 @@ def inputs(planner_tiny_dataset, tmp_path_factory):
     huge = base / "huge.toml"
     huge.write_text(STRAIGHT_1E12)
     return {"data": data, "truncated": truncated, "totals": totals, "entry": entry, "forged": forged,
+            "incomplete": incomplete, "lost": lost,
             "ckpt": garbage_ckpt, "file": blocker, "huge": huge}
 
 
@@ -142,6 +149,9 @@ CASES = [
     ("train edited totals", "train --data {totals} --out {out} --model mlp", "totals samples", {}),
     ("record edited totals", "record --out {out} --dataset {totals} --episode 0", "totals samples", {}),
     ("stats verify forged table", "stats {forged} --verify", "do not follow from its", {}),
+    ("stats incomplete manifest", "stats {incomplete}", "incomplete manifest (no config", {}),
+    ("stats lost shard", "stats {lost}", "shard-00001/shard.json: unreadable shard metadata", {}),
+    ("train lost shard", "train --data {lost} --out {out} --model mlp", "shard-00001/shard.json", {}),
     # 5. flags whose meaning is checked: ranges with NaN, choices naming the flag
     ("eval decision period 0", "eval --out {out} --decision-period 0", "--decision-period must be between 0.02", {}),
     ("eval decision period -1", "eval --out {out} --decision-period -1", "--decision-period", {}),
@@ -238,7 +248,7 @@ def test_each_class_has_several_cases():
     ids = [c[0] for c in CASES]
     assert sum(("1e" in i or "memory" in i or "huge" in i or "2**64" in i) for i in ids) >= 10
     assert sum("out" in i for i in ids) >= 6
-    assert sum(i.startswith("stats") for i in ids) >= 6
+    assert sum(i.startswith("stats") for i in ids) >= 8
     assert sum(("decision" in i or "device" in i or "nan" in i) for i in ids) >= 10
 
 

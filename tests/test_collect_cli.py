@@ -126,16 +126,16 @@ def test_stats_json_agrees_with_manifest_and_files(dataset):
     assert len(stats["speed_limits_kmh"]) >= 2
     assert set(stats["speed_limits_kmh"]) <= {30, 40, 50, 60, 70, 80}
     assert 0 <= stats["ego_speed_min_mps"] < stats["ego_speed_max_mps"] <= 80 / 3.6 + 1
-    # augmentation makes more labelled samples than commands: 13 per command by default (the paper's 13.4)
+    # augmentation makes more labelled samples than commands: up to 14 per command by default (the paper: 13.4)
     # (here two of the three commands come at step 0, where the window is clipped to the command's own step)
     assert stats["lane_change_samples_processed_left"] >= stats["lane_change_commands_raw_left"]
     assert stats["lane_change_samples_processed_right"] >= stats["lane_change_commands_raw_right"]
     commands = stats["lane_change_commands_raw_left"] + stats["lane_change_commands_raw_right"]
     labelled = stats["lane_change_samples_processed_left"] + stats["lane_change_samples_processed_right"]
     assert stats["labelled_step0_samples_per_command"] == pytest.approx(labelled / commands)
-    # at most 13: fewer where a window is clipped at the start or a command lies in the dropped tail
-    assert 0 < stats["labelled_step0_samples_per_command"] <= 13
-    assert stats["augment_steps"] == 12 and not stats["label_signalling"]
+    # at most 14: fewer where a window is clipped at the start or a command lies in the dropped tail
+    assert 0 < stats["labelled_step0_samples_per_command"] <= 14
+    assert stats["augment_steps"] == 13 and not stats["label_signalling"]
     assert 5 <= stats["density_min_veh_per_km"] <= stats["density_max_veh_per_km"] <= 35
     assert stats["collision_episodes"] == 0
 
@@ -173,7 +173,7 @@ def test_stats_prints_table1_rows(dataset):
     assert "8,970,692 / 8,206,442" in done.stdout and "900 (834)" in done.stdout
     for quoted in ("10,000 / 9,839", "2,648 / 2,499", "35,859 / 33,260", "69,119 / 5,147 = 13.4"):
         assert quoted in done.stdout, quoted
-    assert rows["Labelled step-0 samples per command"].endswith("(window 12 steps)")
+    assert rows["Labelled step-0 samples per command"].endswith("(window 13 steps)")
     # --verify on an intact dataset prints the same table
     verified = hwysim("stats", root, "--verify")
     assert verified.returncode == 0 and verified.stdout == done.stdout

@@ -24,10 +24,10 @@ DT = 0.02  # [s] one step
 
 
 def test_schema_constants_match_the_spec():
-    # 50 Hz: futures every 0.5 s, augmentation 12 steps (13 labelled per command), 5 s before a collision,
+    # 50 Hz: futures every 0.5 s, augmentation 13 steps (14 labelled per command), 5 s before a collision,
     # the last 2.5 s
     assert STEPS_PER_FUTURE * DT == pytest.approx(0.5)
-    assert AUGMENT_STEPS == 12
+    assert AUGMENT_STEPS == 13
     assert PRE_COLLISION_STEPS * DT == pytest.approx(5.0)
     assert END_STEPS * DT == pytest.approx(2.5)
     assert END_STEPS == STEPS_PER_FUTURE * N_FUTURE  # the longest future fits exactly
@@ -228,23 +228,24 @@ def test_future_labels_are_the_labels_25_steps_apart():
     assert out["future_label"][300 - 100, 0] == LABEL_KEEP
 
 
-def test_default_augmentation_labels_13_step0_samples_per_command():
-    """The default window (the paper's 69,119 / 5,147 = 13.4 labelled samples per command): the command's step
-    and the 12 before it, nothing while the controller signals. Hand-built: two accepted commands (left at 300,
+def test_default_augmentation_labels_14_step0_samples_per_command():
+    """The default window (the paper's 69,119 / 5,147 = 13.4 labelled samples per command, a little less than 14
+    because some commands come at an episode's start): the command's step and the 13 before it, nothing while
+    the controller signals. Hand-built: two accepted commands (left at 300,
     right at 700), one refused (right at 1000), one ignored during a lateral move (450), one at step 5."""
     command, ta_state, ta_dir, moving = controller_episode()
     raw = raw_episode(command.shape[0], command=command, ta_state=ta_state, ta_dir=ta_dir, moving=moving)
     label0 = process_episode(raw, collided=False)["future_label"][:, 0]
     np.testing.assert_array_equal(label0, reference_labels(command, ta_state, ta_dir, moving)[:label0.shape[0]])
-    assert np.all(label0[300 - 12:301] == LABEL_LEFT) and label0[300 - 13] == LABEL_KEEP
+    assert np.all(label0[300 - 13:301] == LABEL_LEFT) and label0[300 - 14] == LABEL_KEEP
     assert np.all(label0[301:361] == LABEL_KEEP)  # signalling: keep by default
-    assert np.all(label0[700 - 12:701] == LABEL_RIGHT) and label0[700 - 13] == LABEL_KEEP
-    assert np.all(label0[1000 - 12:1001] == LABEL_RIGHT) and label0[1001] == LABEL_KEEP
+    assert np.all(label0[700 - 13:701] == LABEL_RIGHT) and label0[700 - 14] == LABEL_KEEP
+    assert np.all(label0[1000 - 13:1001] == LABEL_RIGHT) and label0[1001] == LABEL_KEEP
     assert np.all(label0[0:6] == LABEL_LEFT) and label0[6] == LABEL_KEEP  # clipped at the episode start
-    # 13 labelled step-0 samples per full command (left 300, right 700 and 1000), 6 for the clipped one; the
-    # command at 450 is inside a transition and labels 450 - 361 = 89 > 12 steps of it: none of its own
-    assert int((label0 == LABEL_LEFT).sum()) == 13 + 6
-    assert int((label0 == LABEL_RIGHT).sum()) == 13 + 13
+    # 14 labelled step-0 samples per full command (left 300, right 700 and 1000), 6 for the clipped one; the
+    # command at 450 is inside a transition and labels 450 - 361 = 89 > 13 steps of it: none of its own
+    assert int((label0 == LABEL_LEFT).sum()) == 14 + 6
+    assert int((label0 == LABEL_RIGHT).sum()) == 14 + 14
     # a wider window and the signalling steps are parameters: SPEC's wording gives 20 + 1 + 60 per command
     wide = process_episode(raw, collided=False, augment_steps=20, label_signalling=True)["future_label"][:, 0]
     assert int((wide[280:361] == LABEL_LEFT).sum()) == 21 + 60

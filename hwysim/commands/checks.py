@@ -18,7 +18,6 @@ Flags left at None (not given, no default) are skipped.
 from __future__ import annotations
 
 import math
-import os
 import re
 from pathlib import Path
 
@@ -211,7 +210,9 @@ def check_out_dir(path, flag: str = "--out") -> Path:
         parent = parent.parent
     if not parent.is_dir():
         raise ConfigError(f"{flag} {out} is not writable ({parent} is not a folder)")
-    probe = parent / f".hwysim-write-test-{os.getpid()}"
+    from hwysim.atomic import temp_name
+
+    probe = parent / temp_name("hwysim-write-test")  # a dead one is removed like any dead temporary
     try:
         probe.write_bytes(b"")
         probe.unlink()

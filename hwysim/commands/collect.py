@@ -18,9 +18,11 @@ def register(sub) -> None:
     p.add_argument("--episodes-per-shard", type=int, default=16, help="episodes per shard (default: 16)")
     p.add_argument("--shard-index", type=int, default=0, help="this machine's index (default: 0)")
     p.add_argument("--num-shards", type=int, default=1, help="machines sharing the work (default: 1)")
-    p.add_argument("--augment-steps", type=int, default=12,
-                   help="steps before a command that carry its label (default: 12, i.e. 13 labelled samples per "
-                        "command, the paper's 69,119 / 5,147; dataset/process.py)")
+    from hwysim.dataset.schema import AUGMENT_STEPS
+
+    p.add_argument("--augment-steps", type=int, default=AUGMENT_STEPS,
+                   help="steps before a command that carry its label (default: 13: 13.3 labelled samples per "
+                        "command over 10,000-step episodes, the paper's 69,119 / 5,147 = 13.4; dataset/process.py)")
     p.add_argument("--label-signalling", action="store_true",
                    help="also label the steps while the Travel Assist signals the change (SPEC section 4's wording)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")

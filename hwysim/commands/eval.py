@@ -52,6 +52,9 @@ def prepare_out(path: str) -> Path:
         probe.unlink()
     except OSError as error:
         raise ConfigError(f"--out {path} is not writable ({error.strerror})") from None
+    from hwysim.atomic import remove_stale_temporaries
+
+    remove_stale_temporaries(out)  # what a killed evaluation left (.results.json.tmp-<host>-<pid>)
     return out
 
 

@@ -11,8 +11,9 @@
               being signalled: Instantiated / Ready-to-change); else KEEP.
 
 Augmentation window. The paper turns 5,147 raw commands into 69,119 labelled samples, 13.4 per command. The
-default, augment_steps = AUGMENT_STEPS = 12 without the signalling steps, labels 13 samples per command (the
-command's step and the 12 before it, 0.24 s). SPEC section 4's wording (about 20 steps before the command
+default, augment_steps = AUGMENT_STEPS = 13 without the signalling steps, labels the command's step and the
+13 before it (0.26 s): 14 per command, fewer for a command at the episode start (the expert often commands
+at step 0) or in the dropped tail, so 13.3 per command over 32 episodes of the paper's 10,000 steps. SPEC section 4's wording (about 20 steps before the command
 plus the 1 s of signalling) is augment_steps = 20, label_signalling = True: about 72 per command. Both are
 `hwysim collect` flags (--augment-steps, --label-signalling) and are stored in the dataset's manifest.
 """

@@ -12,7 +12,7 @@ SCHEMA_VERSION = 1
 N_OBJECTS = 20
 N_FUTURE = 5
 STEPS_PER_FUTURE = 25  # 0.5 s at 50 Hz
-AUGMENT_STEPS = 12  # steps before a command that carry its label (0.24 s): 13 per command, the paper's 13.4
+AUGMENT_STEPS = 13  # steps before a command that carry its label (0.26 s); see dataset/process.py
 PRE_COLLISION_STEPS = 250  # 5 s dropped before a collision
 END_STEPS = 125  # 2.5 s dropped at the end (the longest future)
 

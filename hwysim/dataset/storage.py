@@ -127,11 +127,14 @@ def read_manifest(root: Path) -> dict:
             manifest = json.load(handle)
     except (OSError, json.JSONDecodeError) as error:
         raise DatasetError(f"{path}: unreadable manifest ({error.__class__.__name__})") from None
-    if manifest.get("kind") != DATASET_KIND:
+    if not isinstance(manifest, dict) or manifest.get("kind") != DATASET_KIND:
         raise DatasetError(f"{path}: not a hwysim dataset manifest")
     version = manifest.get("schema_version")
     if version != SCHEMA_VERSION:
         raise DatasetError(f"{root}: dataset schema version {version}, this hwysim reads version {SCHEMA_VERSION}")
+    for key, kind in (("config", dict), ("shards", list), ("totals", dict)):
+        if not isinstance(manifest.get(key), kind):
+            raise DatasetError(f"{path}: incomplete manifest (no {key}; corrupt manifest)")
     return manifest
 
 

@@ -1,0 +1,119 @@
+"""Fault injection (issue 11): SIGKILL at the worst moments, then recovery without user action.
+
+A small driver runs the real CLI in a subprocess with one library call wrapped so that the process kills
+itself (SIGKILL, as `kill -9`) at the chosen moment:
+- `hwysim collect` inside its very first manifest write (the temporary exists, 0 bytes, nothing else);
+- `hwysim train` inside a checkpoint save (the temporary holds the bytes, the rename never happens), at the
+  first save (no checkpoint yet) and at the second (epoch 1's checkpoint is there).
+Then the plain command (or --resume) runs in the same folder and must succeed, leave no temporary behind and
+give what an uninterrupted run gives.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from hwysim.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
+DRIVER = r"""
+import json, os, signal, sys
+where, nth = sys.argv[1], int(sys.argv[2])
+calls = [0]
+if where == "manifest":
+    real_dump = json.dump
+    def dump(obj, handle, **kw):  # inside write_json_atomic, after open(): the temporary is empty
+        if ".manifest.json.tmp-" in getattr(handle, "name", ""):
+            calls[0] += 1
+            if calls[0] == nth:
+                os.kill(os.getpid(), signal.SIGKILL)
+        return real_dump(obj, handle, **kw)
+    json.dump = dump
+else:
+    import torch
+    real_save = torch.save
+    def save(obj, f, *a, **k):  # inside save_checkpoint: the bytes are written, the rename not yet done
+        real_save(obj, f, *a, **k)
+        calls[0] += 1
+        if calls[0] == nth:
+            f.flush()
+            os.kill(os.getpid(), signal.SIGKILL)
+    torch.save = save
+from hwysim.cli import main
+sys.exit(main(sys.argv[3:]))
+"""
+COLLECT = ["collect", "--episodes", "2", "--steps-per-episode", "300", "--envs", "2", "--episodes-per-shard", "1",
+           "--no-progress"]
+TRAIN = ["train", "--model", "mlp", "--batch-size", "4", "--epochs", "2", "--limit-train-batches", "1",
+         "--limit-val-batches", "0", "--val-fraction", "0.25", "--no-progress", "--no-rerun", "--device", "cpu"]
+
+
+def killed_run(where: str, nth: int, argv: list[str]) -> subprocess.CompletedProcess:
+    done = subprocess.run([sys.executable, "-c", DRIVER, where, str(nth), *map(str, argv)], cwd=REPO,
+                          capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "NUMBA_NUM_THREADS": "1", "PYTHONPATH": str(REPO)})
+    assert done.returncode == -signal.SIGKILL, (done.returncode, done.stderr)
+    return done
+
+
+def tree(root: Path) -> dict:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def temporaries(root: Path) -> list[str]:
+    return sorted(p.name for p in root.rglob("*") if ".tmp-" in p.name)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    out = tmp_path_factory.mktemp("kill") / "reference"
+    assert main([*COLLECT, "--out", str(out)]) == 0
+    return out
+
+
+@pytest.mark.parametrize("resume", [False, True], ids=["fresh", "resume"])
+def test_collect_killed_in_its_first_manifest_write_recovers(reference, tmp_path, resume, capsys):
+    out = tmp_path / "data"
+    killed_run("manifest", 1, [*COLLECT, "--out", out])
+    left = sorted(out.iterdir())
+    assert len(left) == 1 and left[0].name.startswith(".manifest.json.tmp-") and left[0].stat().st_size == 0
+    # the folder holds only this program's dead temporary: it is an empty folder, for a fresh run and --resume
+    assert main([*COLLECT, "--out", str(out), *(["--resume"] if resume else [])]) == 0, capsys.readouterr().err
+    assert temporaries(out) == []
+    assert tree(out) == tree(reference)
+
+
+def test_train_killed_in_its_first_checkpoint_save_recovers(planner_tiny_dataset, tmp_path, capsys):
+    run = tmp_path / "run"
+    argv = [*TRAIN, "--data", planner_tiny_dataset, "--out", run]
+    killed_run("checkpoint", 1, argv)
+    assert [p.name for p in run.iterdir()] == [temporaries(run)[0]]  # only the dead temporary, with bytes
+    assert temporaries(run)[0].startswith(".checkpoint.pt.tmp-") and next(run.iterdir()).stat().st_size > 0
+    assert main([str(a) for a in argv]) == 0, capsys.readouterr().err  # the same command again, no --resume
+    assert temporaries(run) == []
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "metrics.jsonl"]
+
+
+def test_train_killed_in_its_second_checkpoint_save_resumes(planner_tiny_dataset, tmp_path, capsys):
+    argv = [*TRAIN, "--data", planner_tiny_dataset]
+    full = tmp_path / "full"
+    assert main([str(a) for a in [*argv, "--out", full]]) == 0
+    run = tmp_path / "run"
+    killed_run("checkpoint", 2, [*argv, "--out", run])
+    assert len(temporaries(run)) == 1 and (run / "checkpoint.pt").is_file()  # epoch 1's checkpoint survived
+    capsys.readouterr()
+    assert main([str(a) for a in [*argv, "--out", run, "--resume"]]) == 0, capsys.readouterr().err
+    assert temporaries(run) == []
+    resumed = torch.load(run / "checkpoint.pt", weights_only=True)
+    uninterrupted = torch.load(full / "checkpoint.pt", weights_only=True)
+    assert resumed["global_step"] == uninterrupted["global_step"] == 2
+    for key, value in uninterrupted["model_state"].items():
+        assert torch.equal(resumed["model_state"][key], value), key
