@@ -7,6 +7,7 @@ line that names the flag, the estimate and the limit (hwysim/commands/checks.py 
     MAX_EPISODES             1,000,000 episodes in one collection or evaluation (the paper: 900)
     MAX_STEPS_PER_EPISODE    1,000,000 steps of 20 ms = 20,000 s (the paper: 10,000 = 200 s)
     MAX_SEED                 2**63 - 1 (seeds are hashed as unsigned 64-bit counters)
+    MAX_EPISODE_ID           2**62 (episode ids are int64; ids are offset by at most MAX_EPISODES)
     MAX_BATCH_SIZE           65,536 samples per training batch
     MAX_WORKERS              256 DataLoader workers
     memory limit             HWYSIM_MEMORY_LIMIT_GB if set, else 80 % of the machine's physical memory
@@ -22,6 +23,7 @@ MAX_ENVS = 65_536
 MAX_EPISODES = 1_000_000
 MAX_STEPS_PER_EPISODE = 1_000_000
 MAX_SEED = 2 ** 63 - 1
+MAX_EPISODE_ID = 2 ** 62
 MAX_BATCH_SIZE = 65_536
 MAX_WORKERS = 256
 MAX_SHARDS = 1_000_000

@@ -266,3 +266,16 @@ def test_out_in_a_folder_without_write_permission(tmp_path, capsys):
             assert list(locked.iterdir()) == []
     finally:
         locked.chmod(0o700)
+
+
+def test_cuda_device_that_torch_does_not_have(inputs, tmp_path, capsys):
+    """--device cuda / cuda:N is refused before --out exists when torch has no such device (a model needs it)."""
+    torch = pytest.importorskip("torch")
+    count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+    device = f"cuda:{count}"  # one past the last device: absent on every machine
+    out = tmp_path / "out"
+    for command in ("eval", "record"):
+        code = main([command, "--out", str(out), "--checkpoint", str(inputs["ckpt"]), "--device", device])
+        captured = capsys.readouterr()
+        check_one_line(code, captured.err, captured.out, command, f"--device {device}: torch sees {count} CUDA")
+        assert not out.exists()

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hwysim.atomic import temp_name
 from hwysim.state import (
     BEHAVIOUR_NAMES, CMD_LEFT, CMD_NAMES, CMD_RIGHT, COLLISION_NAMES, DONE_NAMES, EV_COLLISION, EV_LAP,
     EV_LC_FAILED, EV_LC_IGNORED, EV_LC_INTERRUPTED, EV_LC_REFUSED, EV_LC_REQUESTED, EV_LC_STARTED, EV_LC_SUCCESS,
@@ -59,7 +60,7 @@ def write_episode_rrd(path, track, trace: EpisodeTrace, recording_id: str | None
     from viz.blueprint import default_blueprint
 
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(temp_name(path.name))  # .<name>.tmp-<host>-<pid>: removed by the next run if killed
     recording_id = f"{recording_id or path.stem}-{uuid.uuid4().hex[:8]}"
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id)
     try:

@@ -35,7 +35,9 @@ def run(args) -> int:
 
     settings = SETTINGS["quick" if args.quick else "default"]
     out = Path(args.out)
-    if out.exists() and any(out.iterdir()):
+    from hwysim.atomic import is_effectively_empty
+
+    if out.exists() and not is_effectively_empty(out):
         if not args.overwrite:
             raise ConfigError(f"--out {out} exists and is not empty; pass --overwrite or choose another --out")
         shutil.rmtree(out)

@@ -78,6 +78,9 @@ def check_out_dir(out) -> Path:
         probe.unlink()
     except OSError as error:
         raise ConfigError(f"--out {out} is not writable ({error.strerror or error.__class__.__name__})") from None
+    from hwysim.atomic import remove_stale_temporaries
+
+    remove_stale_temporaries(out)  # .rrd files a killed run left half-written
     return out
 
 
