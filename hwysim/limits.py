@@ -72,6 +72,15 @@ def collect_bytes(n_envs: int, episodes_per_shard: int, steps_per_episode: int) 
     return episodes_held * int(steps_per_episode) * bytes_per_sample()
 
 
+def record_bytes(n_envs: int, steps: int, log_every: int, max_density_per_km: float, ref_length_m: float) -> int:
+    """[B] estimated memory of `hwysim record`'s buffers at the end of an episode of `steps` steps: the scene
+    (x, y, heading float32 of every slot, every log_every steps) and 12 float64 time series every step
+    (viz/recording.py), per environment."""
+    capacity = sim_capacity(max(max_density_per_km, 1.0), ref_length_m)
+    per_env = -(-int(steps) // max(int(log_every), 1)) * 3 * 4 * capacity + int(steps) * 12 * 8
+    return int(n_envs) * per_env
+
+
 def train_bytes(batch_size: int, workers: int) -> int:
     """[B] estimated memory of the training batches in flight (main process + 2 prefetched per worker)."""
     return int(batch_size) * TRAIN_BYTES_PER_SAMPLE * (1 + 2 * int(workers))

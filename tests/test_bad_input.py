@@ -118,6 +118,8 @@ CASES = [
     ("eval envs memory", "eval --out {out} --envs 60000", "--envs 60000 on track eval needs about", GB_1),
     ("record steps 1e9", "record --out {out} --steps 1000000000", "--steps must be at most", {}),
     ("record envs 1e6", "record --out {out} --envs 1000000", "--envs must be at most", {}),
+    ("record memory", "record --out {out} --episodes 8 --steps 1000000 --log-every 1 --density 60",
+     "--envs 8 x --steps 1,000,000 (--log-every 1) on track eval needs about", GB_1),
     ("train batch 1e6", "train --data {data} --out {out} --model mlp --batch-size 1000000",
      "--batch-size must be at most 65,536", {}),
     ("train batch memory", "train --data {data} --out {out} --model mlp --batch-size 60000 --workers 8",

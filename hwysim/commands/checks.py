@@ -167,7 +167,7 @@ def _estimate_collect(args) -> None:
 
 
 def _estimate_eval(args) -> None:
-    n_densities = max(1, len([part for part in str(args.densities or "").split(",") if part.strip()]))
+    n_densities = max(1, len([part for part in str(getattr(args, "densities", "") or "").split(",") if part.strip()]))
     if args.episodes * n_densities > limits.MAX_EPISODES:
         raise ConfigError(f"--episodes {args.episodes:,} x {n_densities} densities is {args.episodes * n_densities:,} "
                           f"episodes, over the documented maximum of {limits.MAX_EPISODES:,}")
@@ -176,11 +176,19 @@ def _estimate_eval(args) -> None:
 
 
 def _estimate_record(args) -> None:
-    if getattr(args, "dataset", None) is not None or args.envs is None:
+    if getattr(args, "dataset", None) is not None:
         return
-    length = _track_length_m(args.track or "eval")
-    check_estimate(f"--envs {args.envs} on track {args.track or 'eval'}",
-                   limits.sim_bytes(args.envs, DENSITY_MAX, length))
+    track = getattr(args, "track", None) or "eval"  # record's defaults (commands/record.py)
+    density = getattr(args, "density", None)
+    density = 15.0 if density is None else density
+    steps = getattr(args, "steps", None) or 3000
+    episodes = getattr(args, "episodes", None) or 1
+    envs = getattr(args, "envs", None) or min(episodes, 8)
+    log_every = getattr(args, "log_every", None) or 5
+    length = _track_length_m(track)
+    check_estimate(f"--envs {envs} x --steps {steps:,} (--log-every {log_every}) on track {track}",
+                   limits.sim_bytes(envs, density, length) + limits.record_bytes(envs, steps, log_every, density, length),
+                   "use fewer environments, fewer --steps or a larger --log-every")
 
 
 def _estimate_train(args) -> None:
