@@ -187,7 +187,8 @@ def _estimate_record(args) -> None:
     log_every = getattr(args, "log_every", None) or 5
     length = _track_length_m(track)
     check_estimate(f"--envs {envs} x --steps {steps:,} (--log-every {log_every}) on track {track}",
-                   limits.sim_bytes(envs, density, length) + limits.record_bytes(envs, steps, log_every, density, length),
+                   limits.sim_bytes(envs, density, length)
+                   + limits.record_bytes(envs, steps, log_every, density, length),
                    "use fewer environments, fewer --steps or a larger --log-every")
 
 

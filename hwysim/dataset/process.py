@@ -13,9 +13,10 @@
 Augmentation window. The paper turns 5,147 raw commands into 69,119 labelled samples, 13.4 per command. The
 default, augment_steps = AUGMENT_STEPS = 13 without the signalling steps, labels the command's step and the
 13 before it (0.26 s): 14 per command, fewer for a command at the episode start (the expert often commands
-at step 0) or in the dropped tail, so 13.3 per command over 32 episodes of the paper's 10,000 steps. SPEC section 4's wording (about 20 steps before the command
-plus the 1 s of signalling) is augment_steps = 20, label_signalling = True: about 72 per command. Both are
-`hwysim collect` flags (--augment-steps, --label-signalling) and are stored in the dataset's manifest.
+at step 0) or in the dropped tail, so 13.3 per command over 32 episodes of the paper's 10,000 steps.
+SPEC section 4's wording (about 20 steps before the command plus the 1 s of signalling) is augment_steps =
+20, label_signalling = True: 70.5 per command over the same episodes. Both are `hwysim collect` flags (--augment-steps,
+--label-signalling) and are stored in the dataset's manifest.
 """
 from __future__ import annotations
 
