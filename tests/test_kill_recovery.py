@@ -18,9 +18,10 @@ import sys
 from pathlib import Path
 
 import pytest
-import torch
 
 from hwysim.cli import main
+
+torch = pytest.importorskip("torch")
 
 REPO = Path(__file__).resolve().parents[1]
 DRIVER = r"""
