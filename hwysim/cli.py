@@ -46,6 +46,11 @@ def main(argv=None) -> int:
         print(f"hwysim {args.command}: error: out of memory (the estimates of hwysim/limits.py missed this run; "
               f"use fewer environments or shorter episodes)", file=sys.stderr)
         return 1
+    except BrokenPipeError:  # the reader of stdout went away (`hwysim stats DIR | head`): stop quietly
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        return 141
     except OSError as error:  # disk full, a folder removed under us, ...: the environment, not the input
         where = f": {error.filename}" if error.filename else ""
         print(f"hwysim {args.command}: error: {error.strerror or error.__class__.__name__}{where}", file=sys.stderr)

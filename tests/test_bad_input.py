@@ -142,6 +142,8 @@ CASES = [
     ("record bad checkpoint", "record --out {out} --checkpoint {ckpt}", "unreadable or truncated checkpoint", {}),
     ("train bad dataset", "train --data {truncated} --out {out} --model mlp", "obj_length.npy", {}),
     ("collect bad track", "collect --out {out} --track nowhere", "unknown track 'nowhere'", {}),
+    ("collect resume onto a truncated shard", "collect --out {truncated} --episodes 4 --steps-per-episode 600 "
+     "--episodes-per-shard 2 --seed 0 --resume", "obj_length.npy has", {}),
     # 4. integrity: every reader runs the same structural check; --verify checks what stats prints
     ("stats truncated column", "stats {truncated}", "shard-00001: file obj_length.npy has", {}),
     ("stats verify truncated", "stats {truncated} --verify", "obj_length.npy", {}),

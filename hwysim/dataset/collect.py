@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hwysim.dataset.integrity import check_shard
 from hwysim.dataset.process import process_episode
 from hwysim.dataset.schema import AUGMENT_STEPS, EPISODE_COLUMNS, RAW_COLUMNS
 from hwysim.dataset.storage import (
@@ -111,6 +112,12 @@ def prepare_output(out: Path, config: CollectConfig, resume: bool, shard_index: 
             raise DatasetError(f"{out} holds a different dataset (differs in: {', '.join(differing)}); "
                                f"choose another --out")
         done = completed_shards(out)
+        for name in done:  # a damaged shard is named with its remedy, not built upon
+            try:
+                check_shard(out, name)
+            except DatasetError as error:
+                raise DatasetError(f"{error}; delete {out / 'shards' / name} and run again with --resume to "
+                                   f"collect it anew") from None
         mine = {shard_name(u) for u in range(config.n_units) if u % num_shards == shard_index}
         own_done = [name for name in done if name in mine]
         if own_done and not resume:

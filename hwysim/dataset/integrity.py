@@ -70,6 +70,15 @@ def check_structure(root, manifest: dict) -> list[dict]:
     return metas
 
 
+def check_shard(root, name: str) -> None:
+    """One shard's structure on its own (shard.json, then every file's size and header)."""
+    meta = read_shard_meta(root, name)
+    if not isinstance(meta, dict) or not isinstance(meta.get("files"), dict) or \
+            not all(isinstance(meta.get(k), int) for k in ("samples", "episodes")):
+        raise DatasetError(f"shard {name}: shard.json lacks its samples, episodes or files (corrupt shard)")
+    _check_files(root, name, meta)
+
+
 def _check_files(root, name: str, meta: dict) -> None:
     folder = root / SHARDS / name
     files = meta["files"]
