@@ -5,7 +5,7 @@ import json
 import os
 from pathlib import Path
 
-from hwysim.commands.checks import require_at_least
+from hwysim.commands.checks import check_model_inputs, require_at_least
 
 
 def register(sub) -> None:
@@ -53,13 +53,16 @@ def prepare_out(path: str) -> Path:
         probe.unlink()
     except OSError as error:
         raise ConfigError(f"--out {path} is not writable ({error.strerror})") from None
+    from hwysim.atomic import remove_stale_temporaries
+
+    remove_stale_temporaries(out)  # what a killed evaluation left (.results.json.tmp-<host>-<pid>)
     return out
 
 
 def write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    from hwysim.atomic import write_text_atomic
+
+    write_text_atomic(path, text)
 
 
 def run(args) -> int:
@@ -77,6 +80,7 @@ def run(args) -> int:
     for name in args.checkpoint:
         if not Path(name).is_file():
             raise ConfigError(f"--checkpoint {name}: no such file")
+    check_model_inputs(args.checkpoint, args.device)  # every input is good before --out is created
     out = prepare_out(args.out)
     result = evaluate_policies(track, policies, densities, args.episodes, args.seed, args.max_steps, args.envs,
                                decision_period=args.decision_period, device=args.device,

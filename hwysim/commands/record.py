@@ -17,7 +17,7 @@ import json
 import os
 from pathlib import Path
 
-from hwysim.commands.checks import require_at_least
+from hwysim.commands.checks import check_model_inputs, require_at_least
 
 POLICIES = ("expert", "keep-lane", "mobil", "left-camper")  # hwysim.evaluate.BUILTIN_POLICIES
 EVAL_STEPS = 20_000  # default --steps with --episode ID: `hwysim eval`'s default --max-steps
@@ -92,6 +92,9 @@ def check_out_dir(out) -> Path:
         probe.unlink()
     except OSError as error:
         raise ConfigError(f"--out {out} is not writable ({error.strerror or error.__class__.__name__})") from None
+    from hwysim.atomic import remove_stale_temporaries
+
+    remove_stale_temporaries(out)  # .rrd files a killed run left half-written
     return out
 
 
@@ -105,6 +108,7 @@ def _validate(args) -> None:
         raise ConfigError("give either --policy or --checkpoint, not both")
     if args.checkpoint is not None and not Path(args.checkpoint).is_file():
         raise ConfigError(f"--checkpoint {args.checkpoint}: no such file")
+    check_model_inputs(args.checkpoint, args.device)  # before --out is created
     if args.dataset is not None:
         simulation_flags = [flag for flag, value in simulation_flags.items() if value is not None]
         if simulation_flags:
