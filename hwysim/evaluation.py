@@ -26,10 +26,7 @@ import hashlib
 import numpy as np
 
 from hwysim.rollout import Sink
-from hwysim.rules import (
-    FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S, rules_start_env,
-    rules_step_batch,
-)
+from hwysim.rules import C_KEEP_RIGHT, C_OVERTAKES, C_RIGHT_PASSES, C_RIGHTMOST, RuleCounter
 from hwysim.state import (
     CMD_LEFT, CMD_RIGHT, COLLISION_NAMES, DONE_LAP, EGO_FAULT_KINDS, EV_COLLISION, EV_LC_FAILED, EV_LC_SUCCESS,
 )
@@ -52,14 +49,8 @@ def final_state_sha256(sim, env: int) -> str:
 class MetricsSink(Sink):
     def __init__(self, sim, policy_name: str):
         self.policy_name = policy_name
-        e, n = sim.n_envs, sim.capacity
-        self.ref_length = float(sim.road.ref_length)
-        self.lane_offset = sim.road.lane_offset
-        self.congestion_speed = float(sim.params.congestion_speed)
-        self.prev_delta = np.zeros((e, n))  # [m] signed distance ahead of the ego at the last step
-        self.followed_lane = np.full((e, n), -1, np.int64)  # ego lane when it last followed the slot
-        # overtakes, right passes, keep-right violation steps, steps in the rightmost lane
-        self.rule_counts = np.zeros((e, 4), np.int64)
+        e = sim.n_envs
+        self.rules = RuleCounter(sim)  # overtakes, right passes, keep-right violation and rightmost-lane steps
         self.speed_diff_sum = np.zeros(e)
         self.travelled0 = np.zeros(e)
         self.left_changes = np.zeros(e, np.int64)
@@ -68,9 +59,7 @@ class MetricsSink(Sink):
         self.episodes: list[dict] = []
 
     def episode_started(self, sim, env, spec) -> None:
-        rules_start_env(sim.state.vehicle_f, sim.state.env_i, self.ref_length, np.int64(env), self.prev_delta,
-                        self.followed_lane)
-        self.rule_counts[env] = 0
+        self.rules.start(np.array([env], np.int64))
         self.travelled0[env] = sim.vehicles.travelled[env, 0]
         for counter in (self.speed_diff_sum, self.left_changes, self.right_changes, self.failures):
             counter[env] = 0
@@ -79,11 +68,7 @@ class MetricsSink(Sink):
         self.speed_diff_sum[running] += np.abs(obs.ego_speed[running] - obs.speed_limit[running])
 
     def after_step(self, sim, running, steps) -> None:
-        st = sim.state
-        rules_step_batch(st.vehicle_f, st.vehicle_i, st.env_i, self.lane_offset, self.ref_length,
-                         np.asarray(running, np.int64), self.prev_delta, self.followed_lane, self.congestion_speed,
-                         FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S,
-                         self.rule_counts)
+        self.rules.step(running)
         events = sim.episodes.events
         success = (events & EV_LC_SUCCESS) != 0
         self.left_changes += success & (sim.ego.ta_dir == CMD_LEFT)
@@ -97,7 +82,8 @@ class MetricsSink(Sink):
         collided = bool(ep.events[env] & EV_COLLISION)
         completed = bool(int(ep.done_reason[env]) == int(DONE_LAP))
         kind = int(ep.collision_kind[env])
-        overtakes, right_passes, keep_right_steps, rightmost_steps = (int(x) for x in self.rule_counts[env])
+        overtakes, right_passes, keep_right_steps, rightmost_steps = (
+            int(self.rules.counts[env, c]) for c in (C_OVERTAKES, C_RIGHT_PASSES, C_KEEP_RIGHT, C_RIGHTMOST))
         seconds = steps * sim.params.dt
         self.episodes.append({
             "policy": self.policy_name, "density": spec.density, "episode": spec.episode, "steps": steps,

@@ -1,4 +1,5 @@
-"""Per-step measures of the highway rules, shared by the evaluation metrics and (later) a Gymnasium reward.
+"""Per-step measures of the highway rules: the one definition behind the evaluation metrics (hwysim.evaluation,
+Table 2) and the Gymnasium reward (hwysim.gym.rules_reward).
 
 All in reference arc length s and in the lane under each vehicle's centre (the lane whose centre line is
 nearest to its lateral offset d), for one environment's packed rows vf = vehicle_f[e] (NF, N), vi = vehicle_i[e]:
@@ -28,6 +29,13 @@ FOLLOW_RANGE_M = 100.0  # [m] a leader farther than this (bumper to bumper) is n
 KEEP_RIGHT_HORIZON_S = 10.0  # [s] the right lane must be free for this long at the ego's speed
 KEEP_RIGHT_REAR_GAP_M = 6.0  # [m] and nobody closer behind (the expert's rear safety gap)
 KEEP_RIGHT_REAR_TTC_S = 3.0  # [s] nor closing in faster than this time to collision
+# columns of the counts (E, N_COUNTS) int64, per step: += 1 per event, or 0/1 per step
+C_OVERTAKES = 0
+C_RIGHT_PASSES = 1
+C_KEEP_RIGHT = 2  # steps of keep-right violation
+C_RIGHTMOST = 3  # steps with the ego in the rightmost lane
+N_COUNTS = 4
+SERIAL_BELOW_ENVS = 16  # RuleCounter.step with fewer running environments: the serial kernel (no thread hand-off)
 
 
 @hot_kernel
@@ -84,8 +92,8 @@ def rules_step_env(vf, vi, lane_offset, ref_length, count, prev_delta, followed_
 
     prev_delta (N,) [m] signed distances ahead at the previous step (updated here); followed_lane (N,) the ego's
     lane when it last followed each slot, NO_LANE if it has not since the last pass (updated here).
-    counts (4,) int64 += [overtakes, right passes, keep-right violation (0/1), ego in the rightmost lane (0/1)]
-    of this step.
+    counts (N_COUNTS,) int64 += this step's [overtakes, right passes, keep-right violation (0/1), ego in the
+    rightmost lane (0/1)] (columns C_*).
     """
     ego_lane = centre_lane(lane_offset, vf[F_D, EGO])
     v_ego = vf[F_V, EGO]
@@ -97,9 +105,9 @@ def rules_step_env(vf, vi, lane_offset, ref_length, count, prev_delta, followed_
         before = prev_delta[j]
         if before > 0.0 and delta <= 0.0 and before - delta < quarter:  # the ego got ahead of j
             if ego_lane > lane_j and followed_lane[j] != NO_LANE and ego_lane > followed_lane[j]:
-                counts[0] += 1
+                counts[C_OVERTAKES] += 1
             if ego_lane < lane_j and v_ego > congestion_speed:
-                counts[1] += 1
+                counts[C_RIGHT_PASSES] += 1
             followed_lane[j] = NO_LANE
         prev_delta[j] = delta
         if lane_j == ego_lane and delta > 0.0:
@@ -109,16 +117,16 @@ def rules_step_env(vf, vi, lane_offset, ref_length, count, prev_delta, followed_
     if leader >= 0:
         followed_lane[leader] = ego_lane
     if right_lane_free(vf, vi, lane_offset, ref_length, count, horizon, rear_gap, rear_ttc):
-        counts[2] += 1
+        counts[C_KEEP_RIGHT] += 1
     if ego_lane == 0:
-        counts[3] += 1
+        counts[C_RIGHTMOST] += 1
 
 
 @njit(cache=True, parallel=True)
 def rules_step_batch(vehicle_f, vehicle_i, env_i, lane_offset, ref_length, running, prev_delta, followed_lane,
                      congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts):
-    """rules_step_env for each environment e in running (R,); prev_delta (E, N), followed_lane (E, N),
-    counts (E, 4) int64 accumulated."""
+    """rules_step_env for each environment e in running (R,) int64, in parallel; prev_delta (E, N) float64,
+    followed_lane (E, N) int64, counts (E, N_COUNTS) int64 accumulated."""
     for r in prange(running.shape[0]):
         e = running[r]
         rules_step_env(vehicle_f[e], vehicle_i[e], lane_offset, ref_length, env_i[e, EI_COUNT], prev_delta[e],
@@ -126,9 +134,51 @@ def rules_step_batch(vehicle_f, vehicle_i, env_i, lane_offset, ref_length, runni
 
 
 @njit(cache=True)
-def rules_start_env(vehicle_f, env_i, ref_length, e, prev_delta, followed_lane):
-    """Reset the per-vehicle memory of environment e at the start of an episode."""
-    vf = vehicle_f[e]
-    for j in range(prev_delta.shape[1]):
-        prev_delta[e, j] = signed_ahead(vf, ref_length, j) if j < env_i[e, EI_COUNT] else 0.0
-        followed_lane[e, j] = NO_LANE
+def rules_step_serial(vehicle_f, vehicle_i, env_i, lane_offset, ref_length, running, prev_delta, followed_lane,
+                      congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts):
+    """rules_step_batch on the calling thread: the same counts, without a parallel region for a few environments."""
+    for r in range(running.shape[0]):
+        e = running[r]
+        rules_step_env(vehicle_f[e], vehicle_i[e], lane_offset, ref_length, env_i[e, EI_COUNT], prev_delta[e],
+                       followed_lane[e], congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts[e])
+
+
+@njit(cache=True)
+def rules_start_envs(vehicle_f, env_i, ref_length, envs, prev_delta, followed_lane, counts):
+    """Reset the per-vehicle memory and the counts of environments envs (n,) int64 at the start of an episode."""
+    for k in range(envs.shape[0]):
+        e = envs[k]
+        vf = vehicle_f[e]
+        for j in range(prev_delta.shape[1]):
+            prev_delta[e, j] = signed_ahead(vf, ref_length, j) if j < env_i[e, EI_COUNT] else 0.0
+            followed_lane[e, j] = NO_LANE
+        counts[e, :] = 0
+
+
+class RuleCounter:
+    """The rule measures of one BatchSim's environments, with the module's constants: counts (E, N_COUNTS) int64
+    accumulate over steps (columns C_*); start() zeroes an environment's, callers may zero them at any time."""
+
+    def __init__(self, sim):
+        e, n = sim.n_envs, sim.capacity
+        self.sim = sim
+        self.ref_length = float(sim.road.ref_length)
+        self.congestion_speed = float(sim.params.congestion_speed)  # [m/s] no right pass counted at or below it
+        self.prev_delta = np.zeros((e, n))  # [m] each slot's signed distance ahead of the ego after the last step
+        self.followed_lane = np.full((e, n), NO_LANE)  # the ego's lane when it last followed the slot
+        self.counts = np.zeros((e, N_COUNTS), np.int64)
+
+    def start(self, envs) -> None:
+        """Episodes just started in environments envs (n,): nothing passed or followed yet, counts zeroed."""
+        st = self.sim.state
+        rules_start_envs(st.vehicle_f, st.env_i, self.ref_length, np.ascontiguousarray(envs, dtype=np.int64),
+                         self.prev_delta, self.followed_lane, self.counts)
+
+    def step(self, running) -> None:
+        """After one simulator step: add its measures for `running` (R,), the environments running before it."""
+        st = self.sim.state
+        running = np.ascontiguousarray(running, dtype=np.int64)
+        kernel = rules_step_batch if running.shape[0] >= SERIAL_BELOW_ENVS else rules_step_serial
+        kernel(st.vehicle_f, st.vehicle_i, st.env_i, self.sim.road.lane_offset, self.ref_length, running,
+               self.prev_delta, self.followed_lane, self.congestion_speed, FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S,
+               KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S, self.counts)

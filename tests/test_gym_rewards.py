@@ -1,14 +1,19 @@
 """Reward terms on hand-built scenes (train track, straight from s = 0 to 750 m, limit 80 km/h to 700 m), and
-the rule-measure kernel against its slow reference."""
+the per-step terms against plain references (the rule terms: hwysim.rules', as in the evaluation's Table 2)."""
 
 import numpy as np
 import pytest
 
 pytest.importorskip("gymnasium")
 
+from rules_reference import deltas, reference_step  # noqa: E402
+
+import hwysim.rules  # noqa: E402
 from hwysim.gym import EnvConfig, HighwayEnv, RewardWeights  # noqa: E402
-from hwysim.gym.rules_reward import N_TERMS, RuleMeasures, reference_step  # noqa: E402
+from hwysim.gym.rules_reward import RuleMeasures  # noqa: E402
+from hwysim.rules import C_KEEP_RIGHT, C_RIGHT_PASSES, N_COUNTS  # noqa: E402
 from hwysim.sim import BatchSim  # noqa: E402
+from hwysim.state import EV_LC_STARTED  # noqa: E402
 from hwysim.state import CMD_NAMES, COLLISION_EGO_REAR_END  # noqa: E402
 
 LIMIT = 80 / 3.6  # [m/s]
@@ -55,20 +60,23 @@ def test_speed_error_integrates_the_difference_to_the_limit():
     assert total(infos, "speed_error_m") == pytest.approx(5.0, rel=1e-3)
 
 
-@pytest.mark.parametrize("lane, traffic_ahead_m, expected_s", [
-    (1, None, 2.0),  # middle lane, the right lane empty: every second counts
-    (2, None, 2.0),  # left lane
-    (0, None, 0.0),  # the rightmost lane never violates
-    (1, 120.0, 0.0),  # someone in the right lane within 10 s at 22 m/s (222 m): not free
-    (1, -5.0, 0.0),  # someone alongside, just behind: not free
-    (1, 400.0, 2.0),  # far beyond the 10 s horizon: free
+@pytest.mark.parametrize("lane, traffic_ahead_m, traffic_dv, expected_s", [
+    (1, None, 0.0, 2.0),  # middle lane, the right lane empty: every second counts
+    (2, None, 0.0, 2.0),  # left lane
+    (0, None, 0.0, 0.0),  # the rightmost lane never violates
+    (1, 120.0, 0.0, 0.0),  # someone in the right lane within 10 s at 22 m/s (222 m): not free
+    (1, -5.0, 0.0, 0.0),  # someone alongside, just behind: not free
+    (1, 400.0, 0.0, 2.0),  # far beyond the 10 s horizon: free
+    (1, -40.0, 0.0, 2.0),  # a follower 35.5 m behind (bumpers), as fast as the ego: free
+    (1, -40.0, 15.0, 0.0),  # the same follower closing in at 15 m/s: time to collision 2.4 s < 3 s, not free
 ])
-def test_keep_right_violation_time(lane, traffic_ahead_m, expected_s):
+def test_keep_right_violation_time(lane, traffic_ahead_m, traffic_dv, expected_s):
     if traffic_ahead_m is None:
         env = scene(s=[100.0], lane=[lane], v=[LIMIT])
     else:
-        env = scene(s=[100.0, 100.0 + traffic_ahead_m], lane=[lane, lane - 1], v=[LIMIT, LIMIT],
-                    speed_factor=[1.0, 1.0])
+        v = LIMIT + traffic_dv
+        env = scene(s=[100.0, 100.0 + traffic_ahead_m], lane=[lane, lane - 1], v=[LIMIT, v],
+                    speed_factor=[1.0, v / LIMIT])
     infos = run(env, IDLE, 20)
     assert total(infos, "keep_right_s") == pytest.approx(expected_s, abs=1e-9)
     w = RewardWeights()
@@ -114,27 +122,38 @@ def test_collision_ego_fault_terminates_with_its_penalty(weights):
     assert last["reward"] == pytest.approx(rest - weights.collision_ego_fault, rel=1e-9)
 
 
-def test_rule_kernel_matches_the_reference(train_track):
-    """Dense random traffic plus a scripted right pass, every 20 ms step, every environment."""
+@pytest.mark.parametrize("serial_below", [hwysim.rules.SERIAL_BELOW_ENVS, 0])  # serial / parallel kernel
+def test_step_terms_match_the_references(train_track, monkeypatch, serial_below):
+    """Dense random traffic plus a scripted right pass, every 20 ms step, every environment: the rule terms are
+    hwysim.rules' plain reference (tests/rules_reference.py), speed error and lane changes recomputed here."""
+    monkeypatch.setattr(hwysim.rules, "SERIAL_BELOW_ENVS", serial_below)
     sim = BatchSim(train_track, 4, max_density_per_km=35.0)
     sim.reset(np.arange(4), [35.0, 25.0, 15.0, 5.0], seed=3)
     sim.set_vehicles(3, s=[100.0, 103.0, 300.0], lane=[0, 1, 0], v=[LIMIT, 12.0, 10.0],
                      speed_factor=[1.0, 0.55, 0.45])
-    rules = RuleMeasures(sim)
-    rules.start(np.arange(4))
-    prev = [{i: d for i, d in enumerate(rules.prev_delta[e])} for e in range(4)]
+    measures = RuleMeasures(sim)
+    measures.start(np.arange(4))
+    prev = [deltas(sim, e) for e in range(4)]
+    followed = [[None] * sim.capacity for _ in range(4)]
+    zones, dt = sim.road.zones, sim.params.dt
     rng = np.random.default_rng(0)
-    seen = np.zeros(N_TERMS)
+    seen = dict.fromkeys(("keep_right_s", "right_passes", "lane_changes"), 0.0)
     for step in range(600):
         running = np.flatnonzero(sim.episodes.done == 0)
         cmd = rng.choice(3, 4, p=[0.98, 0.01, 0.01]) if step % 10 == 0 else np.zeros(4, np.int64)
         sim.step(cmd, np.full(4, LIMIT))
-        rules.acc[:] = 0.0
-        rules.after_step(running)
+        measures.clear()
+        measures.after_step(running)
+        terms = measures.terms()
         for e in running:
-            ref = reference_step(sim, int(e), prev[e])
-            got = rules.acc[e]
-            assert got[0] == pytest.approx(ref["speed_error_m"], abs=1e-12)
-            assert (got[1], got[2], got[3]) == (ref["keep_right_s"], ref["right_passes"], ref["lc_started"])
-        seen += rules.acc.sum(axis=0)
-    assert seen[1] > 0 and seen[2] >= 1 and seen[3] >= 1  # every measure happened at least once
+            counts = np.zeros(N_COUNTS, np.int64)
+            prev[e] = reference_step(sim, e, prev[e], followed[e], counts)
+            ego_s, ego_v = sim.vehicles.s[e, 0], sim.vehicles.v[e, 0]
+            limit = zones[np.searchsorted(zones[:, 0], ego_s, side="right") - 1, 1]
+            assert terms["speed_error_m"][e] == pytest.approx(abs(ego_v - limit) * dt, abs=1e-12)
+            assert terms["keep_right_s"][e] == counts[C_KEEP_RIGHT] * dt
+            assert terms["right_passes"][e] == counts[C_RIGHT_PASSES]
+            assert terms["lane_changes"][e] == int(bool(sim.episodes.events[e] & EV_LC_STARTED))
+        for key in seen:
+            seen[key] += terms[key].sum()
+    assert min(seen.values()) > 0  # every rule term and lane changes happened at least once

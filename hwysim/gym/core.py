@@ -2,14 +2,14 @@
 
 One env step = one decision: the actions become the Travel Assist command (sent at the first 20 ms step only)
 and the ACC set speed, then the simulator runs `config.decision_steps` steps of 20 ms, one call per step,
-and after each step hwysim.gym.rules_reward adds that step's rule measures. Finished environments are left
-alone by the kernel, so an environment that ends early in a decision simply stops there.
+and after each step hwysim.gym.rules_reward adds that step's terms. Finished environments are left alone by
+the kernel, so an environment that ends early in a decision simply stops there.
 
 Reward of a decision step (weights w = config.rewards, all >= 0):
     r =   w.progress   * progress_m            metres driven along the road (reference line) in the step
         - w.speed_error * speed_error_m        integral of |v - local limit| dt over the step [m/s * s]
-        - w.keep_right * keep_right_s          seconds of keep-right violation (rules_reward)
-        - w.right_pass * right_passes          vehicles passed on the right above the congestion speed
+        - w.keep_right * keep_right_s          seconds of keep-right violation (hwysim.rules, as Table 2)
+        - w.right_pass * right_passes          vehicles passed on the right above the congestion speed (same)
         - w.lane_change * lane_changes         Travel Assist lane changes started (the ego began to move)
         - w.collision_ego_fault                once, if the step ended in a collision the ego caused
         - w.collision_not_ego_fault            once, if it ended in a collision another vehicle caused
@@ -27,9 +27,7 @@ from numba import njit
 from hwysim.errors import ConfigError
 from hwysim.gym.config import EnvConfig
 from hwysim.gym.observation import ObservationBuilder
-from hwysim.gym.rules_reward import (
-    T_KEEP_RIGHT, T_LC_STARTED, T_RIGHT_PASS, T_SPEED_ERROR, RuleMeasures,
-)
+from hwysim.gym.rules_reward import RuleMeasures
 from hwysim.observe import Observer
 from hwysim.rng import episode_key, splitmix64
 from hwysim.rollout import EpisodeSpec
@@ -170,12 +168,11 @@ class HighwayCore:
             self.cmd_speed[:] = np.maximum(limit + a[:, 1] * c.box_speed_range_mps, 0.0)
 
     # ------------------------------------------------------------------ stepping
-    def advance(self) -> tuple[np.ndarray, np.ndarray]:
+    def advance(self) -> tuple[np.ndarray, dict]:
         """One decision for the running environments with self.cmd_lane / cmd_speed.
-        Returns (stepped (n,) the environments that were running, acc (E, N_TERMS) their rule measures)."""
+        Returns (stepped (n,) the environments that were running, their reward terms: RuleMeasures.terms())."""
         sim, ep = self.sim, self.sim.episodes
-        acc = self.rules.acc
-        acc[:] = 0.0
+        self.rules.clear()
         self.events[:] = 0
         stepped = np.flatnonzero(ep.done == 0)
         self.travelled0 = sim.vehicles.travelled[:, 0].copy()
@@ -191,13 +188,13 @@ class HighwayCore:
             self.events[running] |= ep.events[running]
             if self.recorder is not None:
                 self.recorder.after_step(sim, running, steps)
-        return stepped, acc
+        return stepped, self.rules.terms()
 
     def observe(self):
         self.obs = self.observer.observe()
         return self.obs
 
-    def outcome(self, stepped: np.ndarray, acc: np.ndarray):
+    def outcome(self, stepped: np.ndarray, terms: dict):
         """(reward (E,), terminated (E,), truncated (E,), terms dict of (E,)) of the decision just advanced;
         environments not in `stepped` get zeros and False."""
         sim, ep, w = self.sim, self.sim.episodes, self.config.rewards
@@ -209,14 +206,13 @@ class HighwayCore:
         ended = was & (ep.done != 0)
         collision = ended & (reason == DONE_COLLISION)
         fault = _ego_fault(ep.collision_kind)
-        reward = (w.progress * progress - w.speed_error * acc[:, T_SPEED_ERROR] - w.keep_right * acc[:, T_KEEP_RIGHT]
-                  - w.right_pass * acc[:, T_RIGHT_PASS] - w.lane_change * acc[:, T_LC_STARTED]
+        terms = dict(progress_m=progress, **terms)
+        reward = (w.progress * progress - w.speed_error * terms["speed_error_m"]
+                  - w.keep_right * terms["keep_right_s"] - w.right_pass * terms["right_passes"]
+                  - w.lane_change * terms["lane_changes"]
                   - w.collision_ego_fault * (collision & fault) - w.collision_not_ego_fault * (collision & ~fault))
         terminated = ended & ((reason == DONE_COLLISION) | (reason == DONE_LAP))
         truncated = ended & (reason == DONE_TIMEOUT)
-        terms = {"progress_m": progress, "speed_error_m": acc[:, T_SPEED_ERROR].copy(),
-                 "keep_right_s": acc[:, T_KEEP_RIGHT].copy(), "right_passes": acc[:, T_RIGHT_PASS].astype(np.int64),
-                 "lane_changes": acc[:, T_LC_STARTED].astype(np.int64)}
         if self.recorder is not None:
             self._end_recordings(np.flatnonzero(ended))
         return reward, terminated, truncated, terms

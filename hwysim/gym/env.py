@@ -66,8 +66,8 @@ class HighwayEnv(gymnasium.Env):
     def step(self, action):
         core = self.core
         core.decode(np.asarray(action)[None])
-        stepped, acc = core.advance()
-        reward, terminated, truncated, terms = core.outcome(stepped, acc)
+        stepped, terms = core.advance()
+        reward, terminated, truncated, terms = core.outcome(stepped, terms)
         core.observe()
         obs = core.build(np.empty(0, np.int64), stepped)
         return single(obs, 0), float(reward[0]), bool(terminated[0]), bool(truncated[0]), _scalars(core.infos(terms))

@@ -109,8 +109,8 @@ class HighwayVectorEnv(VectorEnv):
     def step(self, actions):
         core = self.core
         core.decode(actions)
-        stepped, acc = core.advance()
-        reward, terminated, truncated, terms = core.outcome(stepped, acc)
+        stepped, terms = core.advance()
+        reward, terminated, truncated, terms = core.outcome(stepped, terms)
         ended = np.flatnonzero(terminated | truncated)
         started = np.empty(0, np.int64)
         if self.autoreset_mode == AutoresetMode.NEXT_STEP and self.needs_reset.any():
