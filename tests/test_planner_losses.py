@@ -157,9 +157,14 @@ def test_total_is_sum_of_pieces(variant):
 def test_non_aux_variants_need_no_aux_targets():
     outputs, targets = random_outputs(2), random_targets(2)
     main_only = {k: targets[k] for k in ("lane_change", "speed")}
-    for variant in VARIANTS:
-        if not uses_aux(variant):
-            planner_loss(outputs, main_only, variant)
+    non_aux = [v for v in VARIANTS if not uses_aux(v)]
+    assert len(non_aux) == 3
+    for variant in non_aux:
+        pieces = planner_loss(outputs, main_only, variant)
+        assert set(pieces) == {"lane_change", "speed", "total"}
+        assert pieces["total"].item() == pytest.approx((pieces["lane_change"] + pieces["speed"]).item(), rel=1e-6)
+        with_aux = planner_loss(outputs, targets, variant)  # aux targets present but unused
+        assert pieces["total"].item() == pytest.approx(with_aux["total"].item(), rel=1e-6)
     with pytest.raises(KeyError):
         planner_loss(outputs, main_only, "swap_aux")
 

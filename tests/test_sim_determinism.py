@@ -131,20 +131,27 @@ def test_reset_overwrites_everything_of_the_previous_episode(train_track):
     assert_same(fresh.snapshot(), used.snapshot(), "reset after use")
 
 
-@pytest.mark.parametrize("n_substeps", [1, 10])
+@pytest.mark.parametrize("n_substeps", [2, 10])
 def test_substeps_equal_single_steps(train_track, n_substeps):
+    """step(n_substeps=k) equals k single steps, and its events are the OR of their events."""
     a = BatchSim(train_track, 3)
     b = BatchSim(train_track, 3)
     for sim in (a, b):
         sim.reset(np.arange(3), 20.0, seed=8)
     lane = np.array([CMD_LEFT, CMD_KEEP, CMD_RIGHT])
     speed = np.array([15.0, 20.0, 25.0])
-    for _ in range(40 // n_substeps):
+    events = int(EI_EVENTS)
+    differs_from_last = 0
+    for _ in range(400 // n_substeps):
         a.step(lane, speed, n_substeps=n_substeps)
-    for _ in range(40):
-        b.step(lane, speed)
-    sa, sb = a.snapshot(), b.snapshot()
-    for name in ("vehicle_f", "vehicle_i", "env_f", "key"):
-        assert np.array_equal(sa[name], sb[name]), name
-    events = int(EI_EVENTS)  # the OR over the substeps vs the last step's bits
-    assert np.array_equal(np.delete(sa["env_i"], events, axis=1), np.delete(sb["env_i"], events, axis=1))
+        ored = np.zeros(3, np.int64)
+        for _ in range(n_substeps):
+            b.step(lane, speed)
+            ored |= b.episodes.events
+        sa, sb = a.snapshot(), b.snapshot()
+        for name in ("vehicle_f", "vehicle_i", "env_f", "key"):
+            assert np.array_equal(sa[name], sb[name]), name
+        assert np.array_equal(np.delete(sa["env_i"], events, axis=1), np.delete(sb["env_i"], events, axis=1))
+        assert np.array_equal(a.episodes.events, ored)
+        differs_from_last += int(np.any(ored != b.episodes.events))
+    assert differs_from_last > 0  # some step's bits were not raised by the last substep: the OR was checked

@@ -277,12 +277,18 @@ def test_bad_behaviour_mix(train_track, mix):
 
 def test_good_behaviour_mixes(train_track):
     sim = BatchSim(train_track, 2)
-    traffic = sim.valid.copy()
-    traffic[:, 0] = False
+
+    def traffic():  # (E, N) bool: traffic slots in use, taken after the reset that filled them
+        mask = sim.valid.copy()
+        mask[:, 0] = False
+        assert mask.sum(axis=1).min() >= 20  # 10 veh/km on 3.47 km: both environments have traffic
+        return mask
+
     sim.reset(np.arange(2), 10.0, behaviour_mix=[1, 0, 0])
-    assert np.all(sim.vehicles.behaviour[traffic] == 0)
+    assert np.all(sim.vehicles.behaviour[traffic()] == 0)
     sim.reset(np.arange(2), 10.0, behaviour_mix=np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]]))
-    cars = traffic & (sim.vehicles.length < 8.0)
+    cars = traffic() & (sim.vehicles.length < 8.0)
+    assert cars.sum(axis=1).min() >= 10
     assert np.all(sim.vehicles.behaviour[0][cars[0]] == 2) and np.all(sim.vehicles.behaviour[1][cars[1]] == 1)
 
 

@@ -274,17 +274,33 @@ def test_traffic_lane_changes_in_dense_traffic_are_lateral_motions(train_track):
 # ---------------------------------------------------------------- safety in dense traffic
 
 def test_no_traffic_collisions_at_35_veh_per_km_with_cut_ins(train_track):
+    """Every environment counts for all 3000 steps: one whose episode ends (an ego collision freezes it) is
+    reset with a fresh episode, its traffic-collision count kept, so no environment stops counting."""
     p = SimParams()
     assert p.cut_in_share > 0.0
-    n = 8
+    n, steps = 8, 3000  # 60 s
     sim = BatchSim(train_track, n, params=p)
     sim.reset(np.arange(n), 35.0, seed=7)
     started = 0
-    for _ in range(3000):  # 60 s
+    traffic_collisions = 0  # of episodes already ended
+    vehicle_steps = np.zeros(n, np.int64)  # traffic vehicles x steps really simulated, per environment
+    stepped = np.zeros(n, np.int64)
+    next_episode = n
+    for _ in range(steps):
         before = sim.vehicles.lc_duration > 0.0
+        running = sim.episodes.done == 0
+        assert running.all()
+        vehicle_steps += sim.episodes.count - 1
+        step_before = sim.episodes.step.copy()
         sim.step(np.full(n, CMD_KEEP))  # the ego keeps its lane, ACC at the limit where it spawned
+        stepped += sim.episodes.step - step_before
         started += int(((~before) & (sim.vehicles.lc_duration > 0.0)).sum())
+        for e in np.flatnonzero(sim.episodes.done):
+            traffic_collisions += int(sim.episodes.traffic_collisions[e])
+            sim.reset([next_episode], [35.0], seed=7, env_ids=[e])
+            next_episode += 1
+    traffic_collisions += int(sim.episodes.traffic_collisions.sum())
+    assert np.all(stepped == steps)  # every environment was simulated on every step
+    assert vehicle_steps.min() >= 100 * steps  # with about 120 traffic vehicles each
     assert started > 100  # plenty of traffic lane changes happened
-    assert np.all(sim.episodes.traffic_collisions == 0)
-    survived = ~sim.episodes.done.astype(bool)
-    assert survived.sum() >= 1
+    assert traffic_collisions == 0

@@ -119,11 +119,17 @@ def test_requests_outside_none_are_ignored(train_track):
 
 
 def test_a_held_request_is_ignored_until_none_then_accepted_again(train_track):
+    """A request held on every step: accepted once, ignored through the whole change, accepted again on the
+    first step the Travel Assist is back in None (a second change, to lane 2)."""
     sim = make(train_track, s=[100.0], lane=[0], v=[20.0])
-    sim.step(np.array([CMD_LEFT]))
-    rec = drive(sim, 20, {t: CMD_LEFT for t in range(20)})
-    assert np.all(rec["state"] == TA_INSTANTIATED)
-    assert np.all(rec["events"] & int(EV_LC_IGNORED))
+    n = 400
+    rec = drive(sim, n, {t: CMD_LEFT for t in range(n)})
+    back_in_none = int(np.nonzero(rec["state"] == TA_NONE)[0][0])  # the first change's hold ended here
+    assert rec["lane"][back_in_none] == 1
+    assert steps_with(rec, EV_LC_REQUESTED) == [0, back_in_none + 1]
+    assert steps_with(rec, EV_LC_IGNORED) == [t for t in range(1, n) if t != back_in_none + 1]
+    assert rec["state"][back_in_none + 1] == TA_INSTANTIATED and rec["target"][back_in_none + 1] == 2
+    assert rec["lane"][-1] == 2  # the second change went through as well
 
 
 @pytest.mark.parametrize("lane, cmd", [(0, CMD_RIGHT), (2, CMD_LEFT)])
