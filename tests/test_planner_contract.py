@@ -1,0 +1,62 @@
+"""What the README promises about the planner, written against the model's public forward only (so a torso
+rewrite keeps these tests): the presets' parameter counts, and that the lane-ID images matter."""
+
+import pytest
+import torch
+
+from planner.model import VARIANTS, Planner, make_config
+
+T, F, V = 6, 106, 20
+
+# THE ONE PLACE to update when the architecture changes (and the README's "Presets" sentence with it):
+# swap_aux, the SwapTransformer; the other attention variants have the same layout.
+PARAMETER_COUNTS = {"paper": 14_240_154, "small": 390_906}
+README_FIGURES = {"paper": "14.2 M", "small": "0.39 M"}
+
+
+def test_parameter_counts_of_the_presets_are_pinned():
+    for preset, expected in PARAMETER_COUNTS.items():
+        n = Planner(make_config("swap_aux", preset)).num_parameters()
+        assert n == expected, f"{preset}: {n} parameters; update PARAMETER_COUNTS and the README"
+        digits = 1 if preset == "paper" else 2
+        assert f"{n / 1e6:.{digits}f} M" == README_FIGURES[preset]
+    for variant in VARIANTS:
+        if variant != "mlp":
+            assert Planner(make_config(variant, "small")).num_parameters() == PARAMETER_COUNTS["small"]
+
+
+def inputs(B=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    objects = torch.randn(B, T, F, generator=g)  # (B, T, F)
+    frame_mask = torch.ones(B, T, dtype=torch.bool)  # (B, T)
+    object_mask = torch.rand(B, T, V, generator=g) > 0.5  # (B, T, 20)
+    images = torch.rand(B, T, 100, 50, generator=g)  # (B, T, 100, 50)
+    return objects, frame_mask, object_mask, images
+
+
+@pytest.mark.parametrize("variant, preset", [(v, "small") for v in VARIANTS] + [("swap_aux", "paper")])
+def test_images_matter_only_to_their_own_sample(variant, preset):
+    """Perturb sample 1's images: every output of sample 1 moves, samples 0 and 2 do not (eval mode, so no
+    batch statistics mix samples); the gradient of sample 1's outputs reaches its images and the image
+    encoder, and nobody else's images."""
+    torch.manual_seed(0)
+    model = Planner(make_config(variant, preset)).eval()
+    objects, frame_mask, object_mask, images = inputs()
+    perturbed = images.clone()
+    perturbed[1] = torch.rand(perturbed[1].shape, generator=torch.Generator().manual_seed(7))
+    with torch.no_grad():
+        before = model(objects, frame_mask, object_mask, images)
+        after = model(objects, frame_mask, object_mask, perturbed)
+    for key in before:
+        assert not torch.allclose(before[key][1], after[key][1], rtol=0, atol=1e-6), key
+        for other in (0, 2):
+            assert torch.allclose(before[key][other], after[key][other], rtol=0, atol=1e-6), (key, other)
+
+    images = images.clone().requires_grad_(True)
+    out = model(objects, frame_mask, object_mask, images)
+    sum(value[1].sum() for value in out.values()).backward()
+    assert images.grad[1].abs().sum() > 0
+    assert images.grad[0].abs().sum() == 0 and images.grad[2].abs().sum() == 0
+    encoder_grads = [p.grad for p in model.image_encoder.parameters()]
+    assert encoder_grads and all(g is not None for g in encoder_grads)
+    assert sum(g.abs().sum() for g in encoder_grads) > 0
