@@ -19,8 +19,15 @@ def test_demo_quick_runs_end_to_end(tmp_path):
     assert (out / "run" / "checkpoint.pt").is_file()
     table = (out / "eval" / "table.md").read_text()
     assert "expert" in table and "swap_aux" in table
+    assert table.strip() in result.stdout  # the table the demo prints is the one it writes
     rows = json.loads((out / "eval" / "results.json").read_text())["episodes"]
     assert len(rows) == 6  # 2 policies x 3 densities x 1 episode
+    # --quick: 600-step episodes, too short for a lap; they end by the step budget or a collision
+    for row in rows:
+        assert not row["completed"] and (row["collision"] or row["steps"] == 600), row
+    expert = [row for row in rows if row["policy"] == "expert"]
+    assert len(expert) == 3 and not any(row["collision"] for row in expert)
+    assert sorted(row["density"] for row in expert) == [5.0, 15.0, 25.0]
     assert len(list((out / "eval" / "recordings").rglob("*.rrd"))) == 6
 
     again = subprocess.run([sys.executable, "-m", "hwysim.cli", "demo", "--quick", "--out", str(out)],
