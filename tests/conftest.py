@@ -1,18 +1,19 @@
-"""Shared fixtures: the built-in tracks and a tiny planner dataset, built once per test session."""
+"""Shared fixtures: the built-in tracks and a tiny planner dataset, built once per test session (the shared
+helper functions are in tests/helpers.py)."""
 
 import pytest
 
-from hwysim.track import load_track
+from helpers import track
 
 
 @pytest.fixture(scope="session")
 def train_track():
-    return load_track("train")
+    return track("train")
 
 
 @pytest.fixture(scope="session")
 def eval_track():
-    return load_track("eval")
+    return track("eval")
 
 
 @pytest.fixture(scope="session")

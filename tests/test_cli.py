@@ -3,24 +3,10 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 
 import pytest
 
-
-def hwysim(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "hwysim.cli", *args], capture_output=True, text=True,
-                          timeout=timeout)
-
-
-def assert_one_line_error(result, *fragments):
-    assert result.returncode == 2, (result.returncode, result.stdout, result.stderr)
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
-    assert "Traceback" not in result.stderr
-    for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
+from helpers import assert_one_line_error, hwysim
 
 
 def test_help_lists_the_commands():
@@ -77,7 +63,7 @@ def test_simulate_bad_arguments(args, fragment):
 
 @pytest.mark.slow
 def test_bench_quick_json_has_the_keys():
-    result = hwysim("bench", "--quick", "--json", timeout=600)
+    result = hwysim("bench", "--quick", "--json", threads=None, timeout=600)  # threads as a user runs it
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout)
     for key in ("sim_vehicle_updates_per_s", "sim_env_steps_per_s", "compile_cold_s", "compile_cached_s",

@@ -2,23 +2,12 @@
 and exit 2; the stats figures (the paper's Table 1 rows) agree with the manifest and the shard files."""
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from helpers import assert_one_line_error, hwysim
 from hwysim.dataset.schema import LABEL_LEFT, LABEL_RIGHT, LABEL_TRANSITION
-
-REPO = Path(__file__).resolve().parents[1]
-
-
-def hwysim(*args, timeout=120):
-    env = {**os.environ, "NUMBA_NUM_THREADS": "1"}
-    return subprocess.run([sys.executable, "-m", "hwysim.cli", *map(str, args)], env=env, cwd=REPO,
-                          capture_output=True, text=True, timeout=timeout)
 
 
 BAD_FLAGS = [
@@ -45,12 +34,7 @@ def test_bad_flag_gives_one_line_and_exit_2(tmp_path, flags, message):
     out = tmp_path / "out"
     done = hwysim("collect", "--out", out, "--episodes", "2", "--steps-per-episode", "300", "--envs", "2",
                   "--no-progress", *flags)
-    assert done.returncode == 2, (done.stdout, done.stderr)
-    assert "Traceback" not in done.stderr
-    lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1, done.stderr
-    assert lines[0].startswith("hwysim collect: error: "), lines[0]
-    assert message in lines[0], lines[0]
+    assert_one_line_error(done, message, prefix="hwysim collect: error: ")
     assert done.stdout == ""
     assert not out.exists()  # checked before anything is created
 
@@ -58,10 +42,7 @@ def test_bad_flag_gives_one_line_and_exit_2(tmp_path, flags, message):
 def test_missing_out_and_unknown_option():
     for args, message in ((["collect", "--episodes", "2"], "--out"), (["collect", "--out", "x", "--bogus"], "--bogus"),
                           (["stats"], "dir")):
-        done = hwysim(*args)
-        assert done.returncode == 2 and "Traceback" not in done.stderr
-        lines = done.stderr.strip().splitlines()
-        assert len(lines) == 1 and message in lines[0], done.stderr
+        assert_one_line_error(hwysim(*args), message)
 
 
 # --------------------------------------------------------------------------- stats
@@ -169,7 +150,4 @@ def test_stats_prints_table1_rows(dataset):
 
 
 def test_stats_of_a_non_dataset_is_one_line(tmp_path):
-    done = hwysim("stats", tmp_path)
-    assert done.returncode == 2 and "Traceback" not in done.stderr
-    lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("hwysim stats: error: ") and "not a hwysim dataset" in lines[0]
+    assert_one_line_error(hwysim("stats", tmp_path), "not a hwysim dataset", prefix="hwysim stats: error: ")

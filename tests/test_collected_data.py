@@ -24,7 +24,7 @@ from hwysim.state import (
     EV_LC_SUCCESS, TA_FAILED, TA_INSTANTIATED, TA_INTERRUPTED, TA_NONE, TA_READY_TO_CHANGE, TA_START_MOVEMENT,
     TA_SUCCESS,
 )
-from hwysim.track import load_track
+from helpers import track as load_track  # built once per session
 from planner.data import INPUT_KEYS, PlannerData
 from planner.normalise import Normaliser
 from planner.policy import ModelPolicy

@@ -7,6 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
+from helpers import wrap_angle
 from hwysim.dataset.collect import CollectConfig, collect
 from hwysim.dataset.process import kept_steps, process_episode, step_labels
 from hwysim.dataset.reader import HISTORY_FRAMES, HISTORY_SPACING_STEPS, Dataset
@@ -64,7 +65,7 @@ def arc_episode(n, radius, speed, turn, x0=100.0, y0=-50.0, heading0=2.5):
         cy = y0 + turn * radius * np.cos(heading0)
         x = cx + turn * radius * np.sin(heading)
         y = cy - turn * radius * np.cos(heading)
-    heading = np.angle(np.exp(1j * heading))  # wrap
+    heading = wrap_angle(heading)
     return raw_episode(n, x=x, y=y, heading=heading, speed=np.full(n, speed))
 
 
@@ -121,7 +122,7 @@ def test_future_points_on_a_straight_and_a_curvy_path():
     heading = np.pi - 0.3 + np.cumsum(v * DT * kappa)
     x = 3.0 + np.cumsum(v * DT * np.cos(heading))
     y = -7.0 + np.cumsum(v * DT * np.sin(heading))
-    raw = raw_episode(n_raw, x=x, y=y, heading=np.angle(np.exp(1j * heading)), speed=v)
+    raw = raw_episode(n_raw, x=x, y=y, heading=wrap_angle(heading), speed=v)
     raw["obj_x"][:] = rng.normal(size=raw["obj_x"].shape)  # carried through unchanged
     out = process_episode(raw, collided=False)
     n = n_raw - END_STEPS

@@ -17,21 +17,16 @@ from pathlib import Path
 
 import pytest
 
+from helpers import REPO, hwysim
+from helpers import assert_one_line_error as one_line_error
 from hwysim.dataset.reader import Dataset
 from hwysim.dataset.schema import COLUMNS, EPISODE_COLUMNS
 from hwysim.dataset.storage import DatasetError, verify_shard
 
-REPO = Path(__file__).resolve().parents[1]
 DATASET = ["--episodes", "4", "--steps-per-episode", "400", "--seed", "21", "--episodes-per-shard", "1"]
 N_SHARDS = 4
 SHARD_NAMES = [f"shard-{u:05d}" for u in range(N_SHARDS)]
 FILES_PER_SHARD = len(COLUMNS) + len(EPISODE_COLUMNS) + 1  # columns, episode table, shard.json
-
-
-def hwysim(*args, threads=1, timeout=120):
-    env = {**os.environ, "NUMBA_NUM_THREADS": str(threads)}
-    return subprocess.run([sys.executable, "-m", "hwysim.cli", *map(str, args)], env=env, cwd=REPO,
-                          capture_output=True, text=True, timeout=timeout)
 
 
 def collect(out, *extra, envs=2, threads=1, dataset=DATASET):
@@ -43,17 +38,6 @@ def collected(out, *extra, **kw):
     done = collect(out, *extra, **kw)
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout)
-
-
-def one_line_error(done, *needles):
-    """Exit 2, exactly one line on stderr (no traceback) that contains every needle."""
-    assert done.returncode == 2, (done.returncode, done.stdout, done.stderr)
-    assert "Traceback" not in done.stderr
-    lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1, done.stderr
-    for needle in needles:
-        assert needle in lines[0], (needle, lines[0])
-    return lines[0]
 
 
 def dataset_files(root):

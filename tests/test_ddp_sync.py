@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from hwysim.dataset.reader import Dataset
-from hwysim.track import load_track
+from helpers import track as load_track  # built once per session
 from planner.checkpoint import load_checkpoint
 from planner.data import INPUT_KEYS, TARGET_KEYS, EpochBatchSampler, PlannerData, class_counts, split_episodes
 from planner.losses import inverse_frequency_weights, planner_loss

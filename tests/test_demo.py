@@ -2,17 +2,16 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import pytest
+
+from helpers import assert_one_line_error, hwysim
 
 
 @pytest.mark.slow
 def test_demo_quick_runs_end_to_end(tmp_path):
     out = tmp_path / "demo"
-    result = subprocess.run([sys.executable, "-m", "hwysim.cli", "demo", "--quick", "--out", str(out)],
-                            capture_output=True, text=True, timeout=900)
+    result = hwysim("demo", "--quick", "--out", out, threads=None, timeout=900)  # threads as a user runs it
     assert result.returncode == 0, result.stderr[-2000:]
     assert "| Policy |" in result.stdout and "Everything is in" in result.stdout
     assert (out / "data" / "manifest.json").is_file()
@@ -30,6 +29,4 @@ def test_demo_quick_runs_end_to_end(tmp_path):
     assert sorted(row["density"] for row in expert) == [5.0, 15.0, 25.0]
     assert len(list((out / "eval" / "recordings").rglob("*.rrd"))) == 6
 
-    again = subprocess.run([sys.executable, "-m", "hwysim.cli", "demo", "--quick", "--out", str(out)],
-                           capture_output=True, text=True, timeout=60)
-    assert again.returncode == 2 and "--overwrite" in again.stderr
+    assert_one_line_error(hwysim("demo", "--quick", "--out", out, timeout=60), "--overwrite")

@@ -2,39 +2,37 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
+from helpers import assert_one_line_error, hwysim, run_scripted
 from hwysim.evaluation import MetricsSink, summarise
-from hwysim.observe import Observer
 from hwysim.params import SimParams
-from hwysim.rollout import EpisodeSpec
 from hwysim.sim import BatchSim
 from hwysim.state import CMD_KEEP
 
-SPEC = EpisodeSpec(episode=0, density=0.0, behaviour_mix=(0.3, 0.5, 0.2))
+
+class KeepLaneAndSetSpeed:
+    """The ego keeps its lane and the set speed its scene gave it."""
+
+    def __init__(self, sim):
+        self.sim = sim
+
+    def reset(self, env_ids):
+        pass
+
+    def act(self, obs):
+        return np.full(self.sim.n_envs, CMD_KEEP), self.sim.ego.cmd_speed.copy()
 
 
 def scripted_run(track, steps, params=None, **vehicles):
-    """Drive one scripted environment for `steps` steps (ego keeps its lane and set speed); episode metrics."""
-    sim = BatchSim(track, 1, max_density_per_km=5.0, params=params or SimParams(cut_in_share=0.0))
-    sim.set_vehicles(0, **vehicles)
-    observer = Observer(sim)
+    """One scripted episode through the rollout loop, at most `steps` steps (ego keeps its lane and set
+    speed); returns its metrics row and the simulator."""
+    params = (params or SimParams(cut_in_share=0.0))._replace(max_steps=steps)
+    sim = BatchSim(track, 1, max_density_per_km=5.0, params=params)
     sink = MetricsSink(sim, "scripted")
-    sink.episode_started(sim, 0, SPEC)
-    running = np.array([0])
-    for _ in range(steps):
-        if sim.episodes.done[0]:
-            break
-        obs = observer.observe()
-        cmd_lane, cmd_speed = np.array([CMD_KEEP]), sim.ego.cmd_speed.copy()
-        sink.before_step(sim, obs, cmd_lane, cmd_speed, running, sim.episodes.step[running].copy())
-        sim.step(cmd_lane, cmd_speed)
-        sink.after_step(sim, running, sim.episodes.step[running] - 1)
-    sink.episode_ended(sim, 0, SPEC)
+    run_scripted(sim, KeepLaneAndSetSpeed(sim), [sink], vehicles)
     return sink.episodes[0], sim
 
 
@@ -107,10 +105,6 @@ def test_summary_means_and_time_over_completed_only():
     assert entry["collision"]["mean"] == pytest.approx(0.5)
 
 
-def hwysim(*args):
-    return subprocess.run([sys.executable, "-m", "hwysim.cli", *args], capture_output=True, text=True, timeout=600)
-
-
 def test_eval_expert_protocol_is_reproducible(tmp_path):
     figures = []
     for k in range(2):
@@ -135,11 +129,7 @@ def test_eval_expert_protocol_is_reproducible(tmp_path):
     (("--out", "/proc/hwysim-cannot-write"), "not writable"),
 ])
 def test_eval_bad_input_is_one_line(args, fragment):
-    result = hwysim("eval", *args, "--no-progress")
-    assert result.returncode == 2, result.stderr
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in result.stderr
-    assert fragment in lines[0]
+    assert_one_line_error(hwysim("eval", *args, "--no-progress"), fragment)
 
 
 @pytest.mark.slow
@@ -151,10 +141,9 @@ def test_eval_of_a_trained_checkpoint_beside_the_expert(tmp_path):
     collect(data, CollectConfig(episodes=2, steps_per_episode=600, episodes_per_shard=2), n_envs=2,
             progress=False)
     run = tmp_path / "run"
-    trained = subprocess.run([sys.executable, "-m", "hwysim.cli", "train", "--data", str(data), "--out", str(run),
-                              "--model", "swap_aux", "--preset", "small", "--epochs", "1", "--max-steps", "3",
-                              "--batch-size", "16", "--val-fraction", "0.5", "--no-progress", "--no-rerun"],
-                             capture_output=True, text=True, timeout=600)
+    trained = hwysim("train", "--data", data, "--out", run, "--model", "swap_aux", "--preset", "small", "--epochs",
+                     "1", "--max-steps", "3", "--batch-size", "16", "--val-fraction", "0.5", "--no-progress",
+                     "--no-rerun", timeout=600)
     assert trained.returncode == 0, trained.stderr
     out = tmp_path / "eval"
     result = hwysim("eval", "--checkpoint", str(run / "checkpoint.pt"), "--policy", "expert", "--episodes", "1",

@@ -10,8 +10,10 @@ import pytest
 
 from expert.rule_based import ExpertParams, ExpertPolicy
 from hwysim import geometry
+from hwysim.observe import Observer
 from hwysim.params import SimParams
-from hwysim.sim import BatchSim
+from hwysim.rollout import EpisodeSpec, Sink, run_episodes
+from hwysim.sim import DEFAULT_BEHAVIOUR_MIX, BatchSim
 from hwysim.state import (
     CMD_KEEP, CMD_LEFT, CMD_RIGHT, COLLISION_NONE, DONE_COLLISION, EGO_FAULT_KINDS, EV_LC_REQUESTED, EV_LC_SUCCESS,
     TA_INSTANTIATED, TA_NONE,
@@ -204,24 +206,35 @@ def test_set_speed_is_the_local_limit(train_track):
 
 # ---------------------------------------------------------------- closed loop
 
-def closed_loop(track, n_steps=3000, n_envs=8, seed=7):
-    sim = BatchSim(track, n_envs)
-    sim.reset(np.arange(n_envs), np.linspace(5.0, 35.0, n_envs), seed=seed)
-    policy = ExpertPolicy(sim)
-    lefts = rights = requests = 0
-    trace = np.empty((n_steps, n_envs, 3))
-    for t in range(n_steps):
-        cmd, speed = policy.act()
-        sim.step(cmd, speed)
+class LaneChangeCounter(Sink):
+    """Successful left / right changes and accepted requests, and a (steps, E, 3) trace of ego s, d, command."""
+
+    def __init__(self, n_steps, n_envs):
+        self.lefts = self.rights = self.requests = 0
+        self.trace = np.full((n_steps, n_envs, 3), np.nan)
+
+    def before_step(self, sim, obs, cmd_lane, cmd_speed, running, steps):
+        t = int(steps.max())
+        self.trace[t, :, 0] = sim.vehicles.s[:, 0]
+        self.trace[t, :, 1] = sim.vehicles.d[:, 0]
+        self.trace[t, :, 2] = cmd_lane
+
+    def after_step(self, sim, running, steps):
         ev = sim.episodes.events
         success = (ev & EV_LC_SUCCESS) != 0
-        lefts += int(np.sum(success & (sim.ego.ta_dir == CMD_LEFT)))
-        rights += int(np.sum(success & (sim.ego.ta_dir == CMD_RIGHT)))
-        requests += int(np.sum((ev & EV_LC_REQUESTED) != 0))
-        trace[t, :, 0] = sim.vehicles.s[:, 0]
-        trace[t, :, 1] = sim.vehicles.d[:, 0]
-        trace[t, :, 2] = cmd
-    return sim, lefts, rights, requests, trace
+        self.lefts += int(np.sum(success & (sim.ego.ta_dir == CMD_LEFT)))
+        self.rights += int(np.sum(success & (sim.ego.ta_dir == CMD_RIGHT)))
+        self.requests += int(np.sum((ev & EV_LC_REQUESTED) != 0))
+
+
+def closed_loop(track, n_steps=3000, n_envs=8, seed=7):
+    """n_envs episodes of n_steps at 5 ... 35 veh/km through the rollout loop (all start together)."""
+    sim = BatchSim(track, n_envs, params=SimParams(max_steps=n_steps))
+    specs = [EpisodeSpec(episode=e, density=float(d), behaviour_mix=DEFAULT_BEHAVIOUR_MIX)
+             for e, d in enumerate(np.linspace(5.0, 35.0, n_envs))]
+    counter = LaneChangeCounter(n_steps, n_envs)
+    run_episodes(sim, Observer(sim), ExpertPolicy(sim), specs, seed, [counter])
+    return sim, counter.lefts, counter.rights, counter.requests, counter.trace
 
 
 def test_closed_loop_expert_drives_safely_and_deterministically(train_track):

@@ -6,16 +6,14 @@ import numpy as np
 import pytest
 
 from hwysim import geometry as geo
-from hwysim.track import load_track
 
-from clockwise_track import clockwise_track  # right turns, total turning -360 deg, start away from the origin
+from helpers import track as shared_track
+from helpers import wrap_angle
 
 
-@pytest.fixture(scope="module", params=["train", "eval", "clockwise"])
+@pytest.fixture(scope="module", params=["train", "eval", "clockwise"])  # clockwise: right turns (helpers.py)
 def track(request):
-    if request.param == "clockwise":
-        return clockwise_track()
-    return load_track(request.param)
+    return shared_track(request.param)
 
 
 # ---- slow references ------------------------------------------------------------------------------
@@ -69,7 +67,7 @@ class IntegratedReference:
 
 
 def angle_diff(a, b):
-    return abs((a - b + math.pi) % (2 * math.pi) - math.pi)
+    return abs(wrap_angle(a - b))
 
 
 def cyclic_diff(s1, s2, length):

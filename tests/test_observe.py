@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 
+from helpers import wrap_angle
 from hwysim import geometry
 from hwysim.observe import N_OBJECTS, OBJECT_RANGE_M, Observer
 from hwysim.params import SimParams
@@ -82,7 +83,7 @@ def check_ego_tuple(sim, obs):
         assert obs.ego_y[e] == pytest.approx(y, abs=1e-6)
         assert obs.ego_heading[e] == pytest.approx(hs[e, 0], abs=1e-9)
         # the heading is the lane tangent plus the lane-change yaw (zero when not changing lanes)
-        yaw = math.remainder(obs.ego_heading[e] - tangent, 2 * math.pi)
+        yaw = wrap_angle(obs.ego_heading[e] - tangent)
         if veh.lc_duration[e, 0] <= 0.0:
             assert abs(yaw) < 1e-9
         assert obs.ego_speed[e] == veh.v[e, 0]
@@ -135,7 +136,7 @@ def test_object_list_matches_brute_force_reference(request, track_name, seed):
     _, _, hs = sim.world_poses()
     tangents = [geometry.frenet_to_world(sim.arrays, sim.vehicles.s[e, 0], sim.vehicles.d[e, 0])[2]
                 for e in range(sim.n_envs)]
-    yaws = np.abs(np.remainder(hs[:, 0] - np.array(tangents) + np.pi, 2 * np.pi) - np.pi)
+    yaws = np.abs(wrap_angle(hs[:, 0] - np.array(tangents)))
     assert yaws.max() > 1e-3  # some ego visibly yawed, so using the tangent alone would fail the check
     check_ego_tuple(sim, obs)
     # the observed Travel Assist states are the commanded changes in progress

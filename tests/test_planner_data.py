@@ -6,7 +6,7 @@ import torch
 
 from hwysim.dataset.reader import HISTORY_SPACING_STEPS, Dataset
 from hwysim.errors import ConfigError
-from hwysim.track import load_track
+from helpers import track as load_track  # built once per session
 from planner.data import EpochBatchSampler, PlannerData, class_counts, make_loader, split_episodes
 from planner.losses import bezier_points, bezier_times, inverse_frequency_weights
 from planner.metrics import MetricAccumulator, classification_metrics

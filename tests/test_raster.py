@@ -22,22 +22,15 @@ from hwysim.raster import (
     EGO_COL, EGO_PIXEL, EGO_ROW, IMAGE_COLS, IMAGE_ROWS, METRES_PER_PIXEL, OFF_ROAD, VEHICLE_PIXEL,
     VEHICLE_WIDTH_M, render_lane_images,
 )
-from hwysim.track import load_track
 
-from clockwise_track import clockwise_track
+from helpers import track
 
 MAX_DIFF_PER_IMAGE = 3
 K = 20
 
 # Right-turning loop with tight 180 deg arcs (R 100 m, cut into two pieces) and an S-bump of 30/-60/30 deg.
 
-TRACKS = {}
-
-
-def get_track(name):
-    if name not in TRACKS:
-        TRACKS[name] = clockwise_track() if name == "clockwise" else load_track(name)
-    return TRACKS[name]
+get_track = track  # tests/helpers.py: train, eval or clockwise, each built once per session
 
 
 # ---- slow reference ---------------------------------------------------------------------------------------

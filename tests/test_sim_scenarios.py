@@ -7,6 +7,7 @@ Where a scenario needs traffic to stay in its lane, the traffic's lane-change co
 import numpy as np
 import pytest
 
+from helpers import wrap_angle as wrap
 from hwysim import geometry as geo
 from hwysim.params import SimParams
 from hwysim.sim import BatchSim
@@ -163,10 +164,6 @@ def test_lone_ego_laps_each_lane_in_lane_length_over_speed(train_track):
     assert np.all(np.abs(sim.vehicles.v[:, 0] - v) < 1e-9)
     # the lanes really differ (the inner lanes are shorter), by more than the tolerance
     assert times[0] - times[-1] > 0.01 * times[0]
-
-
-def wrap(angle):
-    return np.angle(np.exp(1j * angle))
 
 
 def test_heading_follows_the_tangent_on_a_curve(train_track):

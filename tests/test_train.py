@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from helpers import assert_one_line_error, hwysim, in_process, track
 from hwysim.cli import main
 from planner.checkpoint import load_checkpoint, load_planner
 from planner.data import PlannerData, split_episodes
@@ -95,10 +96,9 @@ def test_checkpoint_loads_weights_only_and_carries_everything(runs, data_dir):
     # inference: the checkpoint alone rebuilds the model and its normalisation
     model, normaliser, _ = load_planner(full / "checkpoint.pt")
     from hwysim.dataset.reader import Dataset
-    from hwysim.track import load_track
 
     ds = Dataset(data_dir)
-    data = PlannerData(ds, split_episodes(ds, 0.25).val_rows, normaliser, load_track("train"))
+    data = PlannerData(ds, split_episodes(ds, 0.25).val_rows, normaliser, track("train"))
     batch = data[[0, 1]]
     with torch.no_grad():
         out = model(batch["objects"], batch["frame_mask"], batch["object_mask"], batch["images"])
@@ -200,20 +200,15 @@ def test_bad_input_one_error_line_exit_2_nothing_touched(case, runs, data_dir, b
         code = main(["train", *argv])
     except SystemExit as exit_:  # argparse
         code = exit_.code
-    err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2
-    assert len(err) == 1 and err[0].startswith("hwysim train: error:") and fragment in err[0], err
+    assert_one_line_error(in_process(code, capsys), fragment, prefix="hwysim train: error:")
     assert snapshot(out) == before
 
 
 def test_bad_input_in_a_real_process_no_traceback_nothing_created(bad_inputs, tmp_path):
     out = tmp_path / "never-created"
     for data in (bad_inputs["missing"], bad_inputs["corrupt"]):
-        done = subprocess.run([sys.executable, "-m", "hwysim.cli", "train", "--data", str(data), "--out", str(out),
-                               "--model", "mlp"], capture_output=True, text=True, timeout=120)
-        assert done.returncode == 2
-        lines = done.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("hwysim train: error:"), done.stderr
+        assert_one_line_error(hwysim("train", "--data", data, "--out", out, "--model", "mlp", timeout=120),
+                              prefix="hwysim train: error:")
         assert not out.exists()
 
 

@@ -15,15 +15,13 @@ import pytest
 pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
+from helpers import REPO, assert_one_line_error, hwysim, in_process, track  # noqa: E402
 from hwysim.cli import main as hwysim_main  # noqa: E402
 from hwysim.observe import Observer  # noqa: E402
 from hwysim.params import SimParams  # noqa: E402
 from hwysim.rollout import EpisodeSpec, run_episodes  # noqa: E402
 from hwysim.sim import BatchSim  # noqa: E402
 from hwysim.state import EV_LC_REQUESTED, EV_LC_STARTED, EV_LC_SUCCESS, TA_STATE_NAMES  # noqa: E402
-from hwysim.track import load_track  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[1]
 STEPS = 1000  # per episode: the expert changes lanes within it at 25 veh/km
 LOG_EVERY = 2
 N_FUTURE = 5
@@ -77,8 +75,7 @@ def recorded(tmp_path_factory):
     from viz.recording import RerunSink
 
     out = tmp_path_factory.mktemp("rrd")
-    track = load_track("eval")
-    sim = BatchSim(track, 2, max_density_per_km=25.0, params=SimParams(max_steps=STEPS))
+    sim = BatchSim(track("eval"), 2, max_density_per_km=25.0, params=SimParams(max_steps=STEPS))
     sink = RerunSink(out, log_every=LOG_EVERY, max_episodes=2, keep_traces=True, meta={"policy": "test", "seed": 0})
     specs = [EpisodeSpec(episode=e, density=25.0, behaviour_mix=(0.3, 0.5, 0.2)) for e in (3, 4)]
     run_episodes(sim, Observer(sim), PredictingExpert(sim, sink), specs, seed=0, sinks=[sink])
@@ -251,12 +248,6 @@ def test_core_does_not_import_viz_or_rerun():
 
 
 # ---------------------------------------------------------------------------------------------- command line
-def hwysim(*args, env=None, timeout=120):
-    env = {**os.environ, "NUMBA_NUM_THREADS": "1", **(env or {})}
-    return subprocess.run([sys.executable, "-m", "hwysim.cli", *map(str, args)], env=env, cwd=REPO,
-                          capture_output=True, text=True, timeout=timeout)
-
-
 def test_record_expert_smoke(tmp_path):
     out = tmp_path / "rec"
     done = hwysim("record", "--policy", "expert", "--track", "eval", "--episodes", "1", "--density", "15",
@@ -336,18 +327,14 @@ def test_record_bad_input_one_line_exit_2(tiny_dataset, tmp_path, capsys):
             out, flags = Path(flags[1]), []
         code = hwysim_main(["record", "--out", str(out), "--steps", "200", *flags]
                            if "--dataset" not in flags else ["record", "--out", str(out), *flags])
-        captured = capsys.readouterr()
-        lines = captured.err.strip().splitlines()
-        assert code == 2, (flags, captured.err)
-        assert len(lines) == 1 and lines[0].startswith("hwysim record: error: ") and message in lines[0], lines
-        assert captured.out == ""
+        captured = in_process(code, capsys)
+        assert_one_line_error(captured, message, prefix="hwysim record: error: ")
+        assert captured.stdout == ""
         assert not (tmp_path / "out").exists()  # nothing created
 
 
 def test_record_bad_flag_on_the_command_line(tmp_path):
-    done = hwysim("record", "--out", tmp_path / "o", "--policy", "nope")
-    assert done.returncode == 2 and "Traceback" not in done.stderr
-    assert len(done.stderr.strip().splitlines()) == 1 and "invalid choice" in done.stderr
+    assert_one_line_error(hwysim("record", "--out", tmp_path / "o", "--policy", "nope"), "invalid choice")
 
 
 def test_view_bad_input_and_no_display(recorded, tmp_path, capsys):
@@ -356,12 +343,9 @@ def test_view_bad_input_and_no_display(recorded, tmp_path, capsys):
     not_rrd.write_text("hello")
     cases = [(tmp_path / "missing.rrd", "no such file"), (not_rrd, "not a Rerun recording")]
     for path, message in cases:
-        assert hwysim_main(["view", str(path)]) == 2
-        lines = capsys.readouterr().err.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("hwysim view: error: ") and message in lines[0], lines
+        assert_one_line_error(in_process(hwysim_main(["view", str(path)]), capsys), message,
+                              prefix="hwysim view: error: ")
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     done = subprocess.run([sys.executable, "-m", "hwysim.cli", "view", str(written[0])], env=env, cwd=REPO,
                           capture_output=True, text=True, timeout=60)
-    assert done.returncode == 2, done.stderr
-    lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1 and "no display" in lines[0], lines
+    assert_one_line_error(done, "no display")
