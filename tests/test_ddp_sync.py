@@ -1,9 +1,10 @@
 """DDP really synchronises: `hwysim train` under torchrun with 2 ranks of batch 4 (gloo on CPU) ends with the
-weights of one process that averages, every step, the gradients of the same two batches of 4.
+weights of one process that averages, every step, the gradients of the same two batches of 4 (the two halves
+of one process's batch of 8 in the same sample order).
 
 Why not simply "one process with batch 8": the image encoders use BatchNorm, whose batch statistics DDP
 keeps per process (SyncBatchNorm is not available on CPU), and the class-weighted cross-entropy and the
-car-network MSE are normalised per batch; so 2 x 4 is not 8. Everything else is the same: the reference
+car-network MSE (aux variants) are normalised per batch; so 2 x 4 is not 8. Everything else is the same: the reference
 below computes each rank's batch on its own (BatchNorm statistics of 4 samples, running buffers of rank 0,
 which DDP broadcasts) and steps Adam with the mean of the two gradients, as DDP's all-reduce does.
 """
@@ -26,15 +27,16 @@ from planner.losses import inverse_frequency_weights, planner_loss
 from planner.model import Planner, make_config
 from planner.normalise import Normaliser
 
-VARIANT, SEED, BATCH, STEPS, VAL_FRACTION, LR = "swap_aux", 5, 4, 3, 0.25, 1e-4
-ARGS = ["--model", VARIANT, "--epochs", "1", "--batch-size", str(BATCH), "--limit-train-batches", str(STEPS),
-        "--limit-val-batches", "0", "--val-fraction", str(VAL_FRACTION), "--seed", str(SEED), "--no-progress",
-        "--no-rerun"]
+# a non-aux variant: its aux heads get no gradient, so DDP runs with find_unused_parameters=True
+VARIANT, SEED, BATCH, EPOCHS, STEPS, VAL_FRACTION, LR = "transformer", 5, 4, 2, 2, 0.25, 1e-4  # STEPS per epoch
+ARGS = ["--model", VARIANT, "--epochs", str(EPOCHS), "--batch-size", str(BATCH), "--limit-train-batches", str(STEPS),
+        "--limit-val-batches", "2", "--val-fraction", str(VAL_FRACTION), "--seed", str(SEED), "--log-every", "1",
+        "--no-progress"]
 
 
 def reference_weights(root, world):
-    """The trainer's setup (split, normalisation, class weights, seeded init, Adam), then STEPS steps with
-    the mean of the `world` ranks' gradients (each rank's batch computed on its own)."""
+    """The trainer's setup (split, normalisation, class weights, seeded init, Adam), then EPOCHS x STEPS steps
+    with the mean of the `world` ranks' gradients (each rank's batch computed on its own)."""
     ds = Dataset(root)
     split = split_episodes(ds, VAL_FRACTION)
     normaliser = Normaliser.fit(ds, split.train_rows)
@@ -45,17 +47,20 @@ def reference_weights(root, world):
     model = Planner(make_config(VARIANT, "small"))
     optimizer = torch.optim.Adam(model.parameters(), lr=LR)
     data = PlannerData(ds, split.train_rows, normaliser, load_track(ds.config["track"]))
-    # the epoch's batches of 4 in one process's order; step k of rank r takes batch world * k + r, so the
+    # each epoch's batches of 4 in one process's order; step k of rank r takes batch world * k + r, so the
     # ranks' batches of step k together are one process's batch of world x 4
     sampler = EpochBatchSampler(len(data), BATCH, seed=SEED, shuffle=True, drop_last=True)
-    sampler.set_epoch(0)
-    order = sampler.all_batches()
-    batches = [[order[world * k + rank] for k in range(STEPS)] for rank in range(world)]
+    batches = [[] for _ in range(world)]  # per rank, every step of the run
+    for epoch in range(EPOCHS):
+        sampler.set_epoch(epoch)
+        order = sampler.all_batches()
+        for rank in range(world):
+            batches[rank] += [order[world * k + rank] for k in range(STEPS)]
     params = list(model.parameters())
     model.train()
     smallest = [torch.full_like(p, np.inf) for p in params]  # |mean gradient|, smallest and largest over steps
     largest = [torch.zeros_like(p) for p in params]
-    for step in range(STEPS):
+    for step in range(EPOCHS * STEPS):
         mean = [torch.zeros_like(p) for p in params]
         for rank in range(world):
             if rank == 1:
@@ -63,8 +68,9 @@ def reference_weights(root, world):
             batch = data[batches[rank][step]]
             out = model(**{k: batch[k] for k in INPUT_KEYS})
             loss = planner_loss(out, {k: batch[k] for k in TARGET_KEYS}, VARIANT, weights)["total"]
-            for m, g in zip(mean, torch.autograd.grad(loss, params)):
-                m += g / world
+            for m, g in zip(mean, torch.autograd.grad(loss, params, allow_unused=True)):
+                if g is not None:  # None: the aux heads of a non-aux variant
+                    m += g / world
         if world > 1:  # running BatchNorm statistics: rank 0's
             for name, buffer in model.named_buffers():
                 buffer.copy_(rank0_buffers[name])
@@ -80,8 +86,8 @@ def reference_weights(root, world):
     return model, comparable
 
 
-@pytest.mark.slow
 def test_two_ranks_of_batch_4_step_with_the_mean_gradient_of_both(planner_tiny_dataset, tmp_path):
+    """Also what a DDP run writes: rank 0 alone writes RUN (one checkpoint, metrics.jsonl, training.rrd)."""
     out = tmp_path / "ddp"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "hwysim.cli",
@@ -89,14 +95,18 @@ def test_two_ranks_of_batch_4_step_with_the_mean_gradient_of_both(planner_tiny_d
     process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                                start_new_session=True)  # own process group: a hang cannot leave workers behind
     try:
-        _, stderr = process.communicate(timeout=240)
+        stdout, stderr = process.communicate(timeout=240)
     except subprocess.TimeoutExpired:
         os.killpg(process.pid, signal.SIGKILL)
         process.communicate()
         pytest.fail("torchrun did not finish in 240 s")
     assert process.returncode == 0, stderr[-3000:]
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt", "metrics.jsonl", "training.rrd"]
     trained = load_checkpoint(out / "checkpoint.pt")
-    assert trained["train_config"]["world_size"] == 2 and trained["global_step"] == STEPS
+    assert trained["train_config"]["world_size"] == 2 and trained["global_step"] == EPOCHS * STEPS
+    assert len((out / "metrics.jsonl").read_text().splitlines()) == EPOCHS
+    assert trained["history"][-1]["val_loss_total"] is not None  # validation ran, its sums all-reduced
+    assert stdout.count("class weights") == 1  # only rank 0 prints
 
     synced, comparable = reference_weights(planner_tiny_dataset, world=2)
     alone, _ = reference_weights(planner_tiny_dataset, world=1)  # one process of batch 4: no second rank

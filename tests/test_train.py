@@ -1,10 +1,8 @@
-"""`hwysim train`: determinism, exact resume, checkpoints, DDP under torchrun, and bad input."""
+"""`hwysim train`: determinism, exact resume, checkpoints and bad input (DDP under torchrun: test_ddp_sync.py)."""
 
 import hashlib
 import json
-import os
 import shutil
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -105,28 +103,7 @@ def test_checkpoint_loads_weights_only_and_carries_everything(runs, data_dir):
     assert tuple(out["lane_change"].shape) == (2, 5, 4)
 
 
-def test_torchrun_two_processes_write_one_checkpoint(data_dir, tmp_path):
-    out = tmp_path / "ddp"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "hwysim.cli", "train", "--data", str(data_dir), "--out", str(out), "--model", "transformer",
-           *COMMON]
-    # own process group, so a hang cannot leave the two workers behind
-    process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                               start_new_session=True)
-    try:
-        stdout, stderr = process.communicate(timeout=240)
-    except subprocess.TimeoutExpired:
-        os.killpg(process.pid, signal.SIGKILL)
-        process.communicate()
-        pytest.fail("torchrun did not finish in 240 s")
-    done = subprocess.CompletedProcess(cmd, process.returncode, stdout, stderr)
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt", "metrics.jsonl", "training.rrd"]
-    checkpoint = load_checkpoint(out / "checkpoint.pt")
-    assert checkpoint["train_config"]["world_size"] == 2 and checkpoint["global_step"] == 4
-    assert len((out / "metrics.jsonl").read_text().splitlines()) == 2
-    assert done.stdout.count("class weights") == 1  # only rank 0 prints
+# DDP under torchrun (one checkpoint by rank 0, synchronised weights): tests/test_ddp_sync.py
 
 
 # ---------------------------------------------------------------------------------------------- bad input
