@@ -2,12 +2,11 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
+from helpers import assert_one_line_error, hwysim
 from hwysim.evaluation import MetricsSink, summarise
 from hwysim.observe import Observer
 from hwysim.params import SimParams
@@ -181,10 +180,6 @@ def test_summary_means_and_time_over_completed_only():
     assert entry["collision"]["mean"] == pytest.approx(0.5)
 
 
-def hwysim(*args):
-    return subprocess.run([sys.executable, "-m", "hwysim.cli", *args], capture_output=True, text=True, timeout=600)
-
-
 def test_eval_expert_protocol_is_reproducible(tmp_path):
     figures = []
     for k in range(2):
@@ -210,11 +205,7 @@ def test_eval_expert_protocol_is_reproducible(tmp_path):
     (("--out", "/proc/hwysim-cannot-write"), "not writable"),
 ])
 def test_eval_bad_input_is_one_line(args, fragment):
-    result = hwysim("eval", *args, "--no-progress")
-    assert result.returncode == 2, result.stderr
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and "Traceback" not in result.stderr
-    assert fragment in lines[0]
+    assert_one_line_error(hwysim("eval", *args, "--no-progress"), fragment)
 
 
 @pytest.mark.slow
@@ -226,10 +217,9 @@ def test_eval_of_a_trained_checkpoint_beside_the_expert(tmp_path):
     collect(data, CollectConfig(episodes=2, steps_per_episode=600, episodes_per_shard=2), n_envs=2,
             progress=False)
     run = tmp_path / "run"
-    trained = subprocess.run([sys.executable, "-m", "hwysim.cli", "train", "--data", str(data), "--out", str(run),
-                              "--model", "swap_aux", "--preset", "small", "--epochs", "1", "--max-steps", "3",
-                              "--batch-size", "16", "--val-fraction", "0.5", "--no-progress", "--no-rerun"],
-                             capture_output=True, text=True, timeout=600)
+    trained = hwysim("train", "--data", data, "--out", run, "--model", "swap_aux", "--preset", "small", "--epochs",
+                     "1", "--max-steps", "3", "--batch-size", "16", "--val-fraction", "0.5", "--no-progress",
+                     "--no-rerun", timeout=600)
     assert trained.returncode == 0, trained.stderr
     out = tmp_path / "eval"
     result = hwysim("eval", "--checkpoint", str(run / "checkpoint.pt"), "--policy", "expert", "--episodes", "1",

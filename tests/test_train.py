@@ -1,10 +1,8 @@
-"""`hwysim train`: determinism, exact resume, checkpoints, DDP under torchrun, and bad input."""
+"""`hwysim train`: determinism, exact resume, checkpoints and bad input (DDP under torchrun: test_ddp_sync.py)."""
 
 import hashlib
 import json
-import os
 import shutil
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from helpers import assert_one_line_error, hwysim, in_process, track
 from hwysim.cli import main
 from planner.checkpoint import load_checkpoint, load_planner
 from planner.data import PlannerData, split_episodes
@@ -95,38 +94,16 @@ def test_checkpoint_loads_weights_only_and_carries_everything(runs, data_dir):
     # inference: the checkpoint alone rebuilds the model and its normalisation
     model, normaliser, _ = load_planner(full / "checkpoint.pt")
     from hwysim.dataset.reader import Dataset
-    from hwysim.track import load_track
 
     ds = Dataset(data_dir)
-    data = PlannerData(ds, split_episodes(ds, 0.25).val_rows, normaliser, load_track("train"))
+    data = PlannerData(ds, split_episodes(ds, 0.25).val_rows, normaliser, track("train"))
     batch = data[[0, 1]]
     with torch.no_grad():
         out = model(batch["objects"], batch["frame_mask"], batch["object_mask"], batch["images"])
     assert tuple(out["lane_change"].shape) == (2, 5, 4)
 
 
-def test_torchrun_two_processes_write_one_checkpoint(data_dir, tmp_path):
-    out = tmp_path / "ddp"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "hwysim.cli", "train", "--data", str(data_dir), "--out", str(out), "--model", "transformer",
-           *COMMON]
-    # own process group, so a hang cannot leave the two workers behind
-    process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                               start_new_session=True)
-    try:
-        stdout, stderr = process.communicate(timeout=240)
-    except subprocess.TimeoutExpired:
-        os.killpg(process.pid, signal.SIGKILL)
-        process.communicate()
-        pytest.fail("torchrun did not finish in 240 s")
-    done = subprocess.CompletedProcess(cmd, process.returncode, stdout, stderr)
-    assert done.returncode == 0, done.stderr[-3000:]
-    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt", "metrics.jsonl", "training.rrd"]
-    checkpoint = load_checkpoint(out / "checkpoint.pt")
-    assert checkpoint["train_config"]["world_size"] == 2 and checkpoint["global_step"] == 4
-    assert len((out / "metrics.jsonl").read_text().splitlines()) == 2
-    assert done.stdout.count("class weights") == 1  # only rank 0 prints
+# DDP under torchrun (one checkpoint by rank 0, synchronised weights): tests/test_ddp_sync.py
 
 
 # ---------------------------------------------------------------------------------------------- bad input
@@ -200,20 +177,15 @@ def test_bad_input_one_error_line_exit_2_nothing_touched(case, runs, data_dir, b
         code = main(["train", *argv])
     except SystemExit as exit_:  # argparse
         code = exit_.code
-    err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2
-    assert len(err) == 1 and err[0].startswith("hwysim train: error:") and fragment in err[0], err
+    assert_one_line_error(in_process(code, capsys), fragment, prefix="hwysim train: error:")
     assert snapshot(out) == before
 
 
 def test_bad_input_in_a_real_process_no_traceback_nothing_created(bad_inputs, tmp_path):
     out = tmp_path / "never-created"
     for data in (bad_inputs["missing"], bad_inputs["corrupt"]):
-        done = subprocess.run([sys.executable, "-m", "hwysim.cli", "train", "--data", str(data), "--out", str(out),
-                               "--model", "mlp"], capture_output=True, text=True, timeout=120)
-        assert done.returncode == 2
-        lines = done.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("hwysim train: error:"), done.stderr
+        assert_one_line_error(hwysim("train", "--data", data, "--out", out, "--model", "mlp", timeout=120),
+                              prefix="hwysim train: error:")
         assert not out.exists()
 
 
