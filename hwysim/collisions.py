@@ -9,7 +9,8 @@ from __future__ import annotations
 from hwysim.jit import hot_kernel
 from hwysim.state import (
     COLLISION_CUT_IN, COLLISION_EGO_LANE_CHANGE, COLLISION_EGO_REAR_END, COLLISION_NONE, COLLISION_REAR_ENDED,
-    EGO, F_D, F_KAPPA, F_LC_DURATION, F_LENGTH, F_S, F_WIDTH, I_COLLIDED, I_LANE, I_LANE_FROM, I_ORDER,
+    EGO, F_D, F_KAPPA, F_LC_COOLDOWN, F_LC_DURATION, F_LENGTH, F_S, F_WIDTH, I_COLLIDED, I_LANE, I_LANE_FROM,
+    I_ORDER,
 )
 
 MIN_LANE_SCALE = 0.5  # tracks are validated so that 1 - kappa * d > 0.5 everywhere on the road
@@ -32,31 +33,37 @@ def footprints_overlap(vf, ref_length, i, j):
 
 
 @hot_kernel
-def ego_collision_kind(vf, vi, ref_length, j):
+def ego_collision_kind(vf, vi, ref_length, j, recent_cooldown):
     """How the ego and slot j collided (COLLISION_*); the first two kinds are the ego's fault.
 
-    A vehicle moving laterally into the ego's lane cut in; the ego moving into the other's lane changed
-    lanes into it; otherwise whoever is behind ran into the one ahead.
+    A vehicle moving laterally into the ego's lane cut in; so did one ahead of the ego that began a lane change
+    into the ego's lane less than params.cut_in_fault_time ago (its lane-change cooldown still above
+    recent_cooldown = lane_change_cooldown - cut_in_fault_time), the ego not changing lanes: the ego got no
+    fair time to open the gap. The ego moving into the other's lane changed lanes into it; otherwise whoever
+    is behind ran into the one ahead.
     """
     if vf[F_LC_DURATION, j] > 0.0 and vi[I_LANE, j] != vi[I_LANE_FROM, j] and (
             vi[I_LANE, j] == vi[I_LANE, EGO] or vi[I_LANE, j] == vi[I_LANE_FROM, EGO]):
         return COLLISION_CUT_IN
-    if vf[F_LC_DURATION, EGO] > 0.0 and vi[I_LANE, EGO] != vi[I_LANE_FROM, EGO] and (
-            vi[I_LANE, EGO] == vi[I_LANE, j] or vi[I_LANE, EGO] == vi[I_LANE_FROM, j]):
+    ego_changing = vf[F_LC_DURATION, EGO] > 0.0 and vi[I_LANE, EGO] != vi[I_LANE_FROM, EGO]
+    if ego_changing and (vi[I_LANE, EGO] == vi[I_LANE, j] or vi[I_LANE, EGO] == vi[I_LANE_FROM, j]):
         return COLLISION_EGO_LANE_CHANGE
     ds = vf[F_S, j] - vf[F_S, EGO]
     if ds > 0.5 * ref_length:
         ds -= ref_length
     elif ds < -0.5 * ref_length:
         ds += ref_length
+    if ds > 0.0 and not ego_changing and vf[F_LC_COOLDOWN, j] > recent_cooldown and vi[I_LANE, j] == vi[I_LANE, EGO]:
+        return COLLISION_CUT_IN
     return COLLISION_EGO_REAR_END if ds > 0.0 else COLLISION_REAR_ENDED
 
 
 @hot_kernel
-def detect_collisions(vf, vi, ref_length, count):
+def detect_collisions(vf, vi, ref_length, count, recent_cooldown):
     """Check every close pair once. Returns (slot the ego hit or -1, its COLLISION_* kind, new traffic collisions).
 
-    A traffic pair whose vehicles were both already counted is not counted again.
+    A traffic pair whose vehicles were both already counted is not counted again. recent_cooldown [s]: see
+    ego_collision_kind.
     """
     ego_other = -1
     ego_kind = COLLISION_NONE
@@ -80,7 +87,7 @@ def detect_collisions(vf, vi, ref_length, count):
             if i == EGO or j == EGO:
                 if ego_other < 0:
                     ego_other = j if i == EGO else i
-                    ego_kind = ego_collision_kind(vf, vi, ref_length, ego_other)
+                    ego_kind = ego_collision_kind(vf, vi, ref_length, ego_other, recent_cooldown)
             elif vi[I_COLLIDED, i] == 0 or vi[I_COLLIDED, j] == 0:
                 vi[I_COLLIDED, i] = 1
                 vi[I_COLLIDED, j] = 1

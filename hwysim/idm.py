@@ -12,6 +12,7 @@ NO_LEADER_GAP = 1.0e6  # [m] gap used when there is no leader
 MIN_GAP_FOR_DIVISION = 0.01  # [m] gaps below this are treated as this (overlap -> maximal braking)
 STOPPED_DESIRED_SPEED = 0.01  # [m/s] a desired speed below this means "stand still"
 OVERSPEED_RAMP = 0.05  # [-] relative excess over the desired speed at which braking reaches comfort_brake
+EUROPEAN_BLEND = 1.0  # [m/s] the no-passing-on-the-right limit fades in over this speed band below v_left
 
 
 @hot_kernel
@@ -53,6 +54,31 @@ def idm_acceleration(v, v_desired, gap, v_leader, accel_max, comfort_brake, time
     if a > accel_max:
         a = accel_max
     return a
+
+
+@hot_kernel
+def european_acceleration(a_own, a_left, v, v_left, congestion_speed, comfort_brake):
+    """Acceleration [m/s2] under the European rule "no passing on the right" (Treiber & Kesting).
+
+    a_own: IDM behind the own-lane leader; a_left: IDM behind the leader in the lane to the left, at speed
+    v_left. Above the congestion speed (v_left > congestion_speed) the vehicle does not go faster than that
+    leader: a = min(a_own, max(a_left, -comfort_brake)), the rule never braking harder than comfortably
+    (safety stays with the own lane). The limit fades in linearly from v = v_left - EUROPEAN_BLEND to
+    v = v_left, so a vehicle settles just below the left leader's speed without chattering, and a faster
+    vehicle is not held back by a left leader pulling away. In congestion (v_left <= congestion_speed)
+    lanes flow independently: a = a_own.
+    """
+    if v_left <= congestion_speed:
+        return a_own
+    w = (v - v_left + EUROPEAN_BLEND) / EUROPEAN_BLEND
+    if w <= 0.0:
+        return a_own
+    limit = a_left if a_left > -comfort_brake else -comfort_brake
+    if limit >= a_own:
+        return a_own
+    if w > 1.0:
+        w = 1.0
+    return a_own + w * (limit - a_own)
 
 
 @hot_kernel

@@ -1,22 +1,43 @@
-"""MOBIL lane-change decisions for traffic (Kesting, Treiber & Helbing 2007), with keep-right bias.
+"""MOBIL lane-change decisions for traffic (Kesting, Treiber & Helbing 2007) with the European rules.
 
-A vehicle changes lane when its own gain plus `politeness` x the gains of the old and new followers beats
-a threshold (higher for left changes, lower for right ones: keep right, overtake on the left), and the
-change is safe: bumper gaps front and rear at least `min_gap`, and neither the new follower nor the changer
-must brake harder than `safe_brake`. A share of decisions are abrupt cut-ins with smaller gaps and a
-harder braking limit, and a faster lateral motion.
+Asymmetric ("European") MOBIL, Treiber & Kesting, Traffic Flow Dynamics, section 14.4:
+  left  (to the faster lane):  a_self_new - a_self_old + p * min(0, gain of the new follower)
+                               > threshold + keep_right_bias
+  right (back to the slower lane): a_self_new - a_self_old + p * (gains of the new and the old follower)
+                               > threshold - keep_right_bias
+The own accelerations are those under the no-passing-on-the-right rule (hwysim.idm.european_acceleration:
+above the congestion speed a vehicle does not go faster than the nearest leader in the lanes to its left), so a move
+to the right never pays off for passing a slower car on the right, and a left change needs an own speed
+gain: the old followers' gains are left out and the new follower's can only count against the change, so
+nobody moves left to let someone pass (a slow car stays right and is overtaken on the left).
+
+A change is safe when the bumper gaps front and rear are at least `min_gap` and neither the new follower
+nor the changer must brake harder than `safe_brake` (plain IDM). A share of decisions are abrupt cut-ins
+with smaller gaps, a harder braking limit and a faster lateral motion. Two more kinds of decision bring
+risk that a careful ego cannot always avoid (they only ever concern the ego, so traffic never crashes into
+traffic through them):
+  risky cut-in   a vehicle just ahead of the ego in the next lane moves in front of it (the ego within
+                 risky_cut_in_max_gap behind, its braking not checked) when that gains it speed, with a late,
+                 fast lateral motion (risky_cut_in_duration);
+  competition    while the ego signals or starts a change into a lane, a vehicle on the lane's other side
+                 (or behind the ego) near the ego takes the same lane when that is safe by the cut-in rules
+                 and gains it speed: the Travel Assist then interrupts the ego's change (Interrupted, Failed).
 """
 from __future__ import annotations
 
 import numpy as np
 
 from hwysim.jit import hot_kernel
-from hwysim.idm import NO_LEADER_GAP, idm_acceleration
-from hwysim.neighbors import find_follower, find_leader
+from hwysim.idm import EUROPEAN_BLEND, NO_LEADER_GAP, european_acceleration, idm_acceleration
+from hwysim.neighbors import find_follower, find_leader, left_leader
 from hwysim.rng import PURPOSE_CUT_IN, uniform01
-from hwysim.state import BEHAVIOUR_EGO, F_KAPPA, F_LENGTH, F_S, F_TIME_GAP, F_V, F_V_DESIRED, I_BEHAVIOUR, I_LANE
+from hwysim.state import (
+    BEHAVIOUR_EGO, EGO, F_KAPPA, F_LC_DURATION, F_LENGTH, F_S, F_TIME_GAP, F_V, F_V_DESIRED, I_BEHAVIOUR, I_LANE,
+)
 
 DRAW_CUT_IN = np.int64(0)
+DRAW_RISKY = np.int64(1)
+DRAW_COMPETE = np.int64(2)
 UNSAFE = -1.0e9  # incentive of a change that is not safe
 
 
@@ -31,6 +52,17 @@ def vehicle_idm(vf, vi, params, j, gap, v_leader):
 
 
 @hot_kernel
+def european_idm(vf, vi, params, i, gap, v_leader, left_leader, left_gap, v_left):
+    """vehicle_idm of slot i behind its leader, limited by the leader in the lane to its left (slot or -1)
+    under the no-passing-on-the-right rule (hwysim.idm.european_acceleration)."""
+    a = vehicle_idm(vf, vi, params, i, gap, v_leader)
+    if left_leader >= 0 and v_left > params.congestion_speed and vf[F_V, i] > v_left - EUROPEAN_BLEND:
+        a_left = vehicle_idm(vf, vi, params, i, left_gap, v_left)
+        a = european_acceleration(a, a_left, vf[F_V, i], v_left, params.congestion_speed, params.idm_comfort_brake)
+    return a
+
+
+@hot_kernel
 def gap_between(vf, lane_offset, ref_length, follower, leader, k):
     """Bumper gap [m] in lane k from `follower` to `leader` (leader ahead by s, wrapping the loop)."""
     ds = vf[F_S, leader] - vf[F_S, follower]
@@ -42,18 +74,14 @@ def gap_between(vf, lane_offset, ref_length, follower, leader, k):
 
 @hot_kernel
 def lane_change_incentive(vf, vi, lane_offset, ref_length, params, count, i, target, min_gap, safe_brake):
-    """MOBIL incentive [m/s2] of moving slot i to lane `target`, or UNSAFE."""
+    """Asymmetric MOBIL incentive [m/s2] of moving slot i to the adjacent lane `target`, or UNSAFE."""
     current = vi[I_LANE, i]
     new_leader, gap_front, v_front = find_leader(vf, vi, lane_offset, ref_length, count, i, target)
     new_follower, gap_rear, v_rear = find_follower(vf, vi, lane_offset, ref_length, count, i, target)
     if gap_front < min_gap or gap_rear < min_gap:
         return UNSAFE
-    a_self_new = vehicle_idm(vf, vi, params, i, gap_front, v_front)
-    if a_self_new < -safe_brake:
+    if vehicle_idm(vf, vi, params, i, gap_front, v_front) < -safe_brake:
         return UNSAFE
-    old_leader, gap_old, v_old = find_leader(vf, vi, lane_offset, ref_length, count, i, current)
-    a_self_old = vehicle_idm(vf, vi, params, i, gap_old, v_old)
-
     gain_new_follower = 0.0
     if new_follower >= 0:
         a_nf_new = vehicle_idm(vf, vi, params, new_follower, gap_rear, vf[F_V, i])
@@ -65,6 +93,16 @@ def lane_change_incentive(vf, vi, lane_offset, ref_length, params, count, i, tar
         else:
             a_nf_old = vehicle_idm(vf, vi, params, new_follower, NO_LEADER_GAP, 0.0)
         gain_new_follower = a_nf_new - a_nf_old
+    old_leader, gap_old, v_old = find_leader(vf, vi, lane_offset, ref_length, count, i, current)
+
+    # own accelerations under the European rule: each lane's leader and the nearest leader left of that lane
+    left_of_new, gap_ln, v_ln = left_leader(vf, vi, lane_offset, ref_length, count, i, target)
+    left_of_old, gap_lo, v_lo = left_leader(vf, vi, lane_offset, ref_length, count, i, current)
+    a_self_new = european_idm(vf, vi, params, i, gap_front, v_front, left_of_new, gap_ln, v_ln)
+    a_self_old = european_idm(vf, vi, params, i, gap_old, v_old, left_of_old, gap_lo, v_lo)
+    own_gain = a_self_new - a_self_old
+    if target > current:  # nobody moves left for the others' sake
+        return own_gain + params.mobil_politeness * (gain_new_follower if gain_new_follower < 0.0 else 0.0)
 
     gain_old_follower = 0.0
     old_follower, gap_behind, v_behind = find_follower(vf, vi, lane_offset, ref_length, count, i, current)
@@ -76,8 +114,7 @@ def lane_change_incentive(vf, vi, lane_offset, ref_length, params, count, i, tar
         else:
             a_of_new = vehicle_idm(vf, vi, params, old_follower, NO_LEADER_GAP, 0.0)
         gain_old_follower = a_of_new - a_of_old
-
-    return a_self_new - a_self_old + params.mobil_politeness * (gain_new_follower + gain_old_follower)
+    return own_gain + params.mobil_politeness * (gain_new_follower + gain_old_follower)
 
 
 @hot_kernel
@@ -104,11 +141,69 @@ def mobil_target_lane(vf, vi, lane_offset, ref_length, params, count, i, min_gap
 
 
 @hot_kernel
-def decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, step):
+def ego_distance_ahead(vf, ref_length, i):
+    """Reference distance [m] from slot i to the ego, in (-L/2, L/2] (positive: the ego is ahead)."""
+    ds = vf[F_S, EGO] - vf[F_S, i]
+    if ds > 0.5 * ref_length:
+        ds -= ref_length
+    elif ds <= -0.5 * ref_length:
+        ds += ref_length
+    return ds
+
+
+@hot_kernel
+def risky_cut_in_lane(vf, vi, lane_offset, ref_length, params, count, i):
+    """The ego's lane if slot i may cut in just in front of the ego there, else -1.
+
+    i is in a lane next to the ego's, the ego (not changing lanes itself) is its would-be follower within
+    risky_cut_in_max_gap (bumper gap >= 0: not alongside), the gap ahead is at least cut_in_min_gap, i need not
+    brake harder than cut_in_safe_brake itself, and the move gains it acceleration. The ego's braking is not
+    checked."""
+    if vf[F_LC_DURATION, EGO] > 0.0:
+        return -1
+    target = vi[I_LANE, EGO]
+    lane = vi[I_LANE, i]
+    if lane - target != 1 and target - lane != 1:
+        return -1
+    ds = ego_distance_ahead(vf, ref_length, i)
+    if ds > 0.0 or ds < -(params.risky_cut_in_max_gap + 0.5 * (vf[F_LENGTH, i] + vf[F_LENGTH, EGO])):
+        return -1  # quick reject before the searches: the ego is not just behind
+    follower, gap_rear, _ = find_follower(vf, vi, lane_offset, ref_length, count, i, target)
+    if follower != EGO or gap_rear < 0.0 or gap_rear > params.risky_cut_in_max_gap:
+        return -1
+    leader, gap_front, v_front = find_leader(vf, vi, lane_offset, ref_length, count, i, target)
+    if gap_front < params.cut_in_min_gap:
+        return -1
+    a_new = vehicle_idm(vf, vi, params, i, gap_front, v_front)
+    if a_new < -params.cut_in_safe_brake:
+        return -1
+    _, gap_old, v_old = find_leader(vf, vi, lane_offset, ref_length, count, i, lane)
+    if a_new <= vehicle_idm(vf, vi, params, i, gap_old, v_old):
+        return -1
+    return target
+
+
+@hot_kernel
+def decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, step, contested_lane):
     """(target lane or -1, lateral duration [s]) for traffic slot i this step.
 
+    contested_lane: the lane the ego signals or starts a change into (competition open), else -1.
     The caller checks that i is traffic, not changing lanes and out of cooldown.
     """
+    if contested_lane >= 0 and params.competition_share > 0.0:
+        lane = vi[I_LANE, i]
+        if (lane - contested_lane == 1 or contested_lane - lane == 1) and abs(
+                ego_distance_ahead(vf, ref_length, i)) < params.competition_range:
+            if uniform01(key, step, i, PURPOSE_CUT_IN, DRAW_COMPETE) < params.competition_share:
+                incentive = lane_change_incentive(vf, vi, lane_offset, ref_length, params, count, i, contested_lane,
+                                                  params.cut_in_min_gap, params.cut_in_safe_brake)
+                if incentive > 0.0:
+                    return contested_lane, params.cut_in_duration
+    if params.risky_cut_in_share > 0.0 and uniform01(key, step, i, PURPOSE_CUT_IN, DRAW_RISKY) < \
+            params.risky_cut_in_share:
+        target = risky_cut_in_lane(vf, vi, lane_offset, ref_length, params, count, i)
+        if target >= 0:
+            return target, params.risky_cut_in_duration
     abrupt = uniform01(key, step, i, PURPOSE_CUT_IN, DRAW_CUT_IN) < params.cut_in_share
     min_gap = params.cut_in_min_gap if abrupt else params.mobil_min_gap
     safe_brake = params.cut_in_safe_brake if abrupt else params.mobil_safe_brake

@@ -93,6 +93,18 @@ def find_follower(vf, vi, lane_offset, ref_length, count, i, k):
 
 
 @hot_kernel
+def left_leader(vf, vi, lane_offset, ref_length, count, i, lane):
+    """The nearest vehicle ahead of slot i occupying any lane left of `lane`: (slot or -1, gap [m] along its
+    lane, speed [m/s]); the leader the European rule keeps a vehicle in `lane` from passing on the right."""
+    best, best_gap, best_v = -1, NO_LEADER_GAP, 0.0
+    for k in range(lane + 1, lane_offset.shape[0]):
+        j, g, v = find_leader(vf, vi, lane_offset, ref_length, count, i, k)
+        if j >= 0 and g < best_gap:
+            best, best_gap, best_v = j, g, v
+    return best, best_gap, best_v
+
+
+@hot_kernel
 def leader_in_occupied_lanes(vf, vi, lane_offset, ref_length, count, i):
     """The closest leader over the lane(s) slot i occupies: (slot or -1, gap [m], leader speed [m/s]).
 
@@ -114,16 +126,20 @@ def _mark_occupied(last, vf, vi, j):
 
 
 @hot_kernel
-def occupied_lane_leaders(vf, vi, lane_offset, ref_length, count, last, leader, gap):
+def occupied_lane_leaders(vf, vi, lane_offset, ref_length, count, last, leader, gap, left_leader, left_gap):
     """leader_in_occupied_lanes for every slot at once, by one sweep through the order from the front.
 
     Walking the order backwards, last[k] is the nearest vehicle ahead occupying lane k; before the sweep it
-    holds each lane's rearmost occupant, the leader around the loop of the frontmost ones.
+    holds each lane's rearmost occupant, the leader around the loop of the frontmost ones. The same sweep
+    gives each slot's nearest leader in the lanes to the left of its lane (left_leader(i, lane), used by the
+    European no-passing-on-the-right rule) at no extra search.
     last: (L,) int64 scratch; outputs leader (N,) int64 (slot or -1) and gap (N,) float64 [m] (NO_LEADER_GAP
-    when none), for slots < count.
+    when none), left_leader (N,) int64 and left_gap (N,) float64 [m] likewise (-1 / NO_LEADER_GAP in the
+    leftmost lane; equal to left_leader()), for slots < count.
     """
     order = vi[I_ORDER]
-    for k in range(last.shape[0]):
+    n_lanes = last.shape[0]
+    for k in range(n_lanes):
         last[k] = -1
     for r in range(count - 1, -1, -1):  # ends holding the lowest-ranked occupant of each lane
         _mark_occupied(last, vf, vi, order[r])
@@ -143,4 +159,13 @@ def occupied_lane_leaders(vf, vi, lane_offset, ref_length, count, last, leader, 
                     best, best_gap = j, g
         leader[i] = best
         gap[i] = best_gap
+        best, best_gap = -1, NO_LEADER_GAP
+        for k in range(lane + 1, n_lanes):
+            j = last[k]
+            if j >= 0 and j != i:
+                g = _gap_to(vf, vi, lane_offset, ref_length, i, r, j, k)
+                if g < best_gap:
+                    best, best_gap = j, g
+        left_leader[i] = best
+        left_gap[i] = best_gap
         _mark_occupied(last, vf, vi, i)

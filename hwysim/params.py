@@ -21,6 +21,15 @@ class SimParams(NamedTuple):
     max_brake: float = 9.0  # [m/s2] physical braking limit of every vehicle
     zone_lookahead_brake: float = 1.0  # [m/s2] deceleration used to meet a lower limit at a zone start
     congestion_speed: float = 60.0 / 3.6  # [m/s] European rule: no passing on the right above this speed
+    # (of the leader in the left lane); at or below it lanes flow independently
+
+    # --- incidents: a broken-down vehicle (the bottleneck that makes queues at high density) ---
+    incident_share: float = 0.35  # [-] share of episodes in which one traffic vehicle breaks down
+    incident_start_max: float = 60.0  # [s] it breaks down at a time uniform in [0, incident_start_max]
+    incident_duration_min: float = 60.0  # [s] and stands still (hazard lights) for a uniform duration
+    incident_duration_max: float = 180.0  # [s]   in [incident_duration_min, incident_duration_max]
+    incident_zone: float = 250.0  # [m] traffic this far behind it, in every lane, slows down (rubbernecking)
+    incident_pass_speed: float = 30.0 / 3.6  # [m/s] desired-speed cap in the incident zone
 
     # --- behaviours: desired speed = factor x local limit, factor ~ N(base, spread) ---
     factor_slow: float = 0.70  # [-]
@@ -47,6 +56,15 @@ class SimParams(NamedTuple):
     cut_in_safe_brake: float = 6.0  # [m/s2]
     cut_in_min_gap: float = 1.0  # [m]
     cut_in_duration: float = 1.5  # [s]
+
+    # --- risk for the ego (hwysim.mobil): risky cut-ins in front of it, competition for its target lane ---
+    risky_cut_in_share: float = 0.10  # [-] probability that an eligible decision cuts in just ahead of the ego
+    risky_cut_in_max_gap: float = 8.0  # [m] eligible when the ego is at most this bumper gap behind
+    risky_cut_in_duration: float = 1.0  # [s] lateral motion of a risky cut-in (late and fast)
+    cut_in_fault_time: float = 3.0  # [s] a collision this soon after a vehicle began moving into the ego's
+    # lane counts as that vehicle's cut-in (not the ego's fault), even once its lateral motion is over
+    competition_share: float = 0.30  # [-] probability that a decision near the ego takes the ego's target lane
+    competition_range: float = 30.0  # [m] reference distance from the ego within which traffic competes
 
     # --- ego ACC (longitudinal) ---
     acc_time_gap: float = 1.5  # [s]
@@ -76,10 +94,17 @@ def validate_params(params: SimParams) -> None:
             continue
         if not isinstance(value, (int, float)) or value != value:
             raise ValueError(f"{name} must be a number, got {value!r}")
-        if name in ("cut_in_share", "truck_share", "mobil_politeness", "factor_spread", "mobil_keep_right_bias"):
+        if name in ("cut_in_share", "truck_share", "mobil_politeness", "factor_spread", "mobil_keep_right_bias",
+                    "incident_share", "risky_cut_in_share", "competition_share"):
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {value}")
         elif value <= 0.0:
             raise ValueError(f"{name} must be > 0, got {value}")
+    if params.incident_duration_max < params.incident_duration_min:
+        raise ValueError(f"incident_duration_max must be >= incident_duration_min ({params.incident_duration_min}), "
+                         f"got {params.incident_duration_max}")
+    if params.cut_in_fault_time >= params.lane_change_cooldown:
+        raise ValueError(f"cut_in_fault_time must be < lane_change_cooldown ({params.lane_change_cooldown} s), "
+                         f"got {params.cut_in_fault_time}")
     if params.decision_period < params.dt:
         raise ValueError(f"decision_period must be >= dt ({params.dt} s), got {params.decision_period}")

@@ -17,7 +17,9 @@ _INV_2_53 = 1.0 / 9007199254740992.0  # 2**-53
 
 # Purposes: distinct streams for distinct uses of randomness.
 PURPOSE_SPAWN = np.int64(1)  # np.int64: no literal specialisation of the kernels
-PURPOSE_CUT_IN = np.int64(2)
+PURPOSE_CUT_IN = np.int64(2)  # lane-change decisions: abrupt, risky and competing cut-ins
+PURPOSE_LANE_ANCHOR = np.int64(3)  # spawn: where lane k's row of vehicles starts (vehicle field = lane index)
+PURPOSE_INCIDENT = np.int64(4)  # spawn: the episode's breakdown (vehicle field = 0)
 
 
 @hot_kernel

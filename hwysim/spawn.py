@@ -13,13 +13,13 @@ from numba import njit, prange
 from hwysim.kinematics import refresh_vehicle
 from hwysim.neighbors import find_leader, resort
 from hwysim.road import SEG_KAPPA, limit_ahead
-from hwysim.rng import PURPOSE_SPAWN, episode_key, normal01, uniform01
+from hwysim.rng import PURPOSE_INCIDENT, PURPOSE_LANE_ANCHOR, PURPOSE_SPAWN, episode_key, normal01, uniform01
 from hwysim.state import (
     BEHAVIOUR_EGO, BEHAVIOUR_FAST, BEHAVIOUR_NORMAL, BEHAVIOUR_SLOW, CMD_KEEP, COLLISION_NONE, DONE_RUNNING,
-    EF_CMD_SPEED, EF_DENSITY, EF_TA_TIME, EGO, EI_CMD_LANE, EI_COLLISION_KIND, EI_COLLISION_WITH, EI_COUNT,
-    EI_DONE, EI_DONE_REASON, EI_EPISODE, EI_EVENTS, EI_STEP, EI_TA_DIR, EI_TA_ORIGIN, EI_TA_STATE, EI_TA_TARGET,
-    EI_TRAFFIC_COLLISIONS, F_D, F_LENGTH, F_S, F_SPEED_FACTOR, F_TIME_GAP, F_V, F_V_DESIRED, F_WIDTH, I_BEHAVIOUR,
-    I_LANE, I_LANE_FROM, I_ORDER, TA_NONE,
+    EF_CMD_SPEED, EF_DENSITY, EF_INCIDENT_END, EF_INCIDENT_START, EF_TA_TIME, EGO, EI_CMD_LANE, EI_COLLISION_KIND,
+    EI_COLLISION_WITH, EI_COUNT, EI_DONE, EI_DONE_REASON, EI_EPISODE, EI_EVENTS, EI_INCIDENT_SLOT, EI_STEP,
+    EI_TA_DIR, EI_TA_ORIGIN, EI_TA_STATE, EI_TA_TARGET, EI_TRAFFIC_COLLISIONS, F_D, F_LENGTH, F_S, F_SPEED_FACTOR,
+    F_TIME_GAP, F_V, F_V_DESIRED, F_WIDTH, I_BEHAVIOUR, I_LANE, I_LANE_FROM, I_ORDER, TA_NONE,
 )
 
 # Named draws of the spawn stream (step 0, PURPOSE_SPAWN); np.int64 to avoid literal specialisations
@@ -31,6 +31,8 @@ DRAW_LENGTH = np.int64(2)
 DRAW_BEHAVIOUR = np.int64(3)
 DRAW_FACTOR = np.int64(4)  # and 5 (Box-Muller)
 DRAW_FREE_SPACE = np.int64(6)
+DRAW_ANCHOR = np.int64(0)  # of PURPOSE_LANE_ANCHOR, vehicle field = lane index
+DRAW_INCIDENT = np.int64(0)  # of PURPOSE_INCIDENT: 0 whether, 1 which vehicle, 2 when, 3 how long
 SPAWN_GAP_M = 10.0  # [m] minimum bumper gap at spawn
 CAR_LENGTH_M = (3.8, 5.2)  # [m] uniform range
 TRUCK_LENGTH_M = (8.0, 12.0)  # [m]
@@ -101,6 +103,23 @@ def draw_traffic_attributes(vf, vi, params, i, key, share_slow, share_normal):
 
 
 @njit(cache=True)
+def draw_incident(ef, ei, params, key, count):
+    """Whether, which traffic vehicle, when and for how long this episode's breakdown happens (ei / ef fields)."""
+    ei[EI_INCIDENT_SLOT] = 0
+    ef[EF_INCIDENT_START] = 0.0
+    ef[EF_INCIDENT_END] = 0.0
+    if count < 2 or uniform01(key, STEP0, EGO, PURPOSE_INCIDENT, DRAW_INCIDENT) >= params.incident_share:
+        return
+    u_slot = uniform01(key, STEP0, EGO, PURPOSE_INCIDENT, DRAW_INCIDENT + np.int64(1))
+    ei[EI_INCIDENT_SLOT] = min(1 + int(u_slot * (count - 1)), count - 1)
+    start = uniform01(key, STEP0, EGO, PURPOSE_INCIDENT, DRAW_INCIDENT + np.int64(2)) * params.incident_start_max
+    u_duration = uniform01(key, STEP0, EGO, PURPOSE_INCIDENT, DRAW_INCIDENT + np.int64(3))
+    ef[EF_INCIDENT_START] = start
+    ef[EF_INCIDENT_END] = start + params.incident_duration_min + u_duration * (
+        params.incident_duration_max - params.incident_duration_min)
+
+
+@njit(cache=True)
 def spawn_env(vf, vi, ef, ei, keys, e, segs, zones, cells, lane_offset, ref_length, params, seed, episode,
               density_per_km, share_slow, share_normal):
     """Reset one environment (rows vf, vi, ef, ei; keys[e]) to episode `episode` of `seed`."""
@@ -144,7 +163,7 @@ def spawn_env(vf, vi, ef, ei, keys, e, segs, zones, cells, lane_offset, ref_leng
         if has_ego:
             anchor = ego_s
         else:
-            anchor = uniform01(key, STEP0, capacity + k, PURPOSE_SPAWN, DRAW_LANE) * ref_length
+            anchor = uniform01(key, STEP0, np.int64(k), PURPOSE_LANE_ANCHOR, DRAW_ANCHOR) * ref_length
         for m in range(n_k):
             free_draws[m] = uniform01(key, STEP0, members[m], PURPOSE_SPAWN, DRAW_FREE_SPACE) * free
         if has_ego:
@@ -184,6 +203,7 @@ def spawn_env(vf, vi, ef, ei, keys, e, segs, zones, cells, lane_offset, ref_leng
     ef[EF_TA_TIME] = 0.0
     ef[EF_DENSITY] = density_per_km
     keys[e] = key
+    draw_incident(ef, ei, params, key, count)
 
     # desired speeds (the ego's set speed starts at the local limit), then initial speeds that
     # respect the gap to the leader

@@ -49,7 +49,9 @@ N_VEHICLE_I = 6
 EF_CMD_SPEED = np.int64(0)  # input: [m/s] ACC set speed
 EF_TA_TIME = np.int64(1)  # [s] time in the current Travel Assist state
 EF_DENSITY = np.int64(2)  # [veh/km] traffic density requested at reset
-N_ENV_F = 3
+EF_INCIDENT_START = np.int64(3)  # [s] episode time at which the incident vehicle breaks down
+EF_INCIDENT_END = np.int64(4)  # [s] episode time at which it drives on again
+N_ENV_F = 5
 # --- per-environment integer fields: columns of env_i ---
 EI_CMD_LANE = np.int64(0)  # input: CMD_KEEP / CMD_LEFT / CMD_RIGHT
 EI_TA_STATE = np.int64(1)  # TA_*
@@ -65,7 +67,8 @@ EI_EVENTS = np.int64(10)  # EV_* bits raised in the last step
 EI_COLLISION_WITH = np.int64(11)  # slot the ego collided with, -1 if none
 EI_COLLISION_KIND = np.int64(12)  # COLLISION_*
 EI_TRAFFIC_COLLISIONS = np.int64(13)  # traffic-with-traffic collisions so far (health figure; should be 0)
-N_ENV_I = 14
+EI_INCIDENT_SLOT = np.int64(14)  # traffic slot that breaks down in this episode; 0 (the ego's slot) = none
+N_ENV_I = 15
 
 # Behaviours (vehicle behaviour)
 BEHAVIOUR_EGO = np.int64(-1)
@@ -182,6 +185,9 @@ class EpisodeArrays(NamedTuple):
     collision_kind: np.ndarray
     traffic_collisions: np.ndarray
     density: np.ndarray
+    incident_slot: np.ndarray
+    incident_start: np.ndarray
+    incident_end: np.ndarray
 
 
 class PackedState(NamedTuple):
@@ -237,5 +243,6 @@ def episode_views(p: PackedState) -> EpisodeArrays:
         key=p.key, episode=i[:, EI_EPISODE], count=i[:, EI_COUNT], step=i[:, EI_STEP], done=i[:, EI_DONE],
         done_reason=i[:, EI_DONE_REASON], events=i[:, EI_EVENTS], collision_with=i[:, EI_COLLISION_WITH],
         collision_kind=i[:, EI_COLLISION_KIND], traffic_collisions=i[:, EI_TRAFFIC_COLLISIONS],
-        density=f[:, EF_DENSITY],
+        density=f[:, EF_DENSITY], incident_slot=i[:, EI_INCIDENT_SLOT], incident_start=f[:, EF_INCIDENT_START],
+        incident_end=f[:, EF_INCIDENT_END],
     )

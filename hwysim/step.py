@@ -1,11 +1,14 @@
 """One 20 ms step of every environment: Travel Assist, MOBIL decisions, IDM/ACC, motion, collisions.
 
 Order inside an environment (all sequential, so the result never depends on threads):
+  0. the incident (a broken-down vehicle, if the episode has one and it is active): its desired speed 0, and
+     a desired-speed cap for traffic in the zone behind it
   1. ego set speed -> desired speed; Travel Assist state machine (may start or reverse the ego's motion)
   2. traffic lane-change decisions (staggered: slot i decides when (step + i) % decision_steps == 0),
      applied at once so a later decider sees an earlier one in its target lane
-  3. accelerations of all vehicles from the state at the start of the step (leaders in occupied lanes,
-     found for all vehicles by one sweep through the s-order)
+  3. accelerations of all vehicles from the state at the start of the step (leaders in occupied lanes and
+     leaders in the lane to the left, found for all vehicles by one sweep through the s-order); traffic
+     obeys the European no-passing-on-the-right rule, the ego's ACC does not (its policy decides)
   4. ballistic motion along the lane (ds_ref = ds_lane / (1 - kappa d)), lateral motion, refresh
   5. restore the s-order; collisions; lap and step budget
 Environments are independent and run in parallel (`prange`; NUMBA_NUM_THREADS threads).
@@ -21,29 +24,63 @@ from hwysim.jit import hot_kernel
 from hwysim.collisions import detect_collisions
 from hwysim.idm import STOPPED_DESIRED_SPEED, acc_acceleration, ballistic_update
 from hwysim.kinematics import lateral_offset, refresh_vehicle
-from hwysim.mobil import decide_lane_change, vehicle_idm
+from hwysim.mobil import decide_lane_change, european_idm
 from hwysim.neighbors import occupied_lane_leaders, resort
 from hwysim.state import (
-    BEHAVIOUR_EGO, DONE_COLLISION, DONE_LAP, DONE_TIMEOUT, EGO, EI_COLLISION_KIND, EI_COLLISION_WITH, EI_COUNT,
-    EI_DONE, EI_DONE_REASON, EI_EVENTS, EI_STEP, EI_TRAFFIC_COLLISIONS, EV_COLLISION, EV_LAP, EV_TIMEOUT,
-    F_ACCEL, F_D, F_KAPPA, F_LC_COOLDOWN, F_LC_DURATION, F_LC_ELAPSED, F_S, F_TRAVELLED, F_V, F_V_DESIRED,
-    I_BEHAVIOUR, I_LANE, I_LANE_FROM,
+    BEHAVIOUR_EGO, DONE_COLLISION, DONE_LAP, DONE_TIMEOUT, EF_INCIDENT_END, EF_INCIDENT_START, EGO,
+    EI_COLLISION_KIND, EI_COLLISION_WITH, EI_COUNT, EI_DONE, EI_DONE_REASON, EI_EVENTS, EI_INCIDENT_SLOT,
+    EI_STEP, EI_TA_STATE, EI_TA_TARGET, EI_TRAFFIC_COLLISIONS, EV_COLLISION, EV_LAP, EV_TIMEOUT, F_ACCEL, F_D,
+    F_KAPPA, F_LC_COOLDOWN, F_LC_DURATION, F_LC_ELAPSED, F_S, F_TRAVELLED, F_V, F_V_DESIRED, I_BEHAVIOUR,
+    I_LANE, I_LANE_FROM, TA_INSTANTIATED, TA_READY_TO_CHANGE, TA_START_MOVEMENT,
 )
-from hwysim.travel_assist import travel_assist_step
+from hwysim.travel_assist import lateral_progress, travel_assist_step
 
 
 @hot_kernel
-def vehicle_acceleration(vf, vi, params, i, leader, gap):
+def vehicle_acceleration(vf, vi, params, i, leader, gap, left_leader, left_gap):
     """Acceleration [m/s2] of slot i behind `leader` (slot or -1) at bumper gap `gap` [m].
 
-    ACC for the ego, IDM for traffic."""
+    ACC for the ego; IDM for traffic, limited by the leader in the lane to the left (left_leader, slot or -1,
+    at left_gap [m]) under the European rule."""
     v_leader = vf[F_V, leader] if leader >= 0 else 0.0
     if vi[I_BEHAVIOUR, i] == BEHAVIOUR_EGO:
         return acc_acceleration(
             vf[F_V, i], vf[F_V_DESIRED, i], gap, v_leader, params.acc_max_accel, params.acc_comfort_brake,
             params.acc_max_brake, params.acc_speed_gain, params.acc_time_gap, params.acc_min_gap,
         )
-    return vehicle_idm(vf, vi, params, i, gap, v_leader)
+    v_left = vf[F_V, left_leader] if left_leader >= 0 else 0.0
+    return european_idm(vf, vi, params, i, gap, v_leader, left_leader, left_gap, v_left)
+
+
+@hot_kernel
+def apply_incident(vf, ef, ei, ref_length, params, count, time):
+    """While the episode's incident is on (time [s] in [start, end)), the broken-down vehicle's desired speed
+    is 0 (it brakes comfortably to a stop and stays in its lane) and traffic from incident_zone behind it to
+    its front, in every lane, has its desired speed capped at incident_pass_speed (rubbernecking)."""
+    slot = ei[EI_INCIDENT_SLOT]
+    if slot <= 0 or time < ef[EF_INCIDENT_START] or time >= ef[EF_INCIDENT_END]:
+        return
+    s_incident = vf[F_S, slot]
+    for i in range(1, count):
+        ds = s_incident - vf[F_S, i]  # reference distance from i up to the incident
+        if ds < -0.5 * ref_length:
+            ds += ref_length
+        elif ds > 0.5 * ref_length:
+            ds -= ref_length
+        if -5.0 <= ds <= params.incident_zone and vf[F_V_DESIRED, i] > params.incident_pass_speed:
+            vf[F_V_DESIRED, i] = params.incident_pass_speed
+    vf[F_V_DESIRED, slot] = 0.0
+
+
+@hot_kernel
+def contested_lane(vf, ei):
+    """The lane the ego signals or starts a change into while traffic may still take it from it, else -1."""
+    state = ei[EI_TA_STATE]
+    if state == TA_INSTANTIATED or state == TA_READY_TO_CHANGE:
+        return ei[EI_TA_TARGET]
+    if state == TA_START_MOVEMENT and lateral_progress(vf, EGO) < 0.5:
+        return ei[EI_TA_TARGET]
+    return -1
 
 
 @hot_kernel
@@ -71,17 +108,20 @@ def move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params
 
 @hot_kernel
 def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, params, decision_steps,
-             lane_last, leader, gap):
+             lane_last, leader, gap, left_leader, left_gap):
     """Advance one environment by one step (no-op when its episode is done); ORs its EV_* bits into ei.
 
-    lane_last (L,) int64, leader (N,) int64 and gap (N,) float64 are scratch for occupied_lane_leaders.
+    lane_last (L,) int64, leader / left_leader (N,) int64 and gap / left_gap (N,) float64 are scratch for
+    occupied_lane_leaders.
     """
     if ei[EI_DONE] != 0:
         return
     count = ei[EI_COUNT]
     step = ei[EI_STEP]
+    apply_incident(vf, ef, ei, ref_length, params, count, step * params.dt)
     refresh_vehicle(vf, vi, ef, segs, zones, cells, ref_length, params.zone_lookahead_brake, EGO)
     events = travel_assist_step(vf, vi, ef, ei, lane_offset, ref_length, params, count)
+    contested = contested_lane(vf, ei)
 
     for i in range(1, count):
         if (step + i) % decision_steps != 0:
@@ -90,7 +130,8 @@ def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, p
             continue
         if vf[F_V_DESIRED, i] < STOPPED_DESIRED_SPEED:  # a broken-down car stays in its lane
             continue
-        target, duration = decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, step)
+        target, duration = decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, step,
+                                              contested)
         if target >= 0:
             vi[I_LANE_FROM, i] = vi[I_LANE, i]
             vi[I_LANE, i] = target
@@ -98,14 +139,15 @@ def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, p
             vf[F_LC_DURATION, i] = duration
             vf[F_LC_COOLDOWN, i] = params.lane_change_cooldown
 
-    occupied_lane_leaders(vf, vi, lane_offset, ref_length, count, lane_last, leader, gap)
+    occupied_lane_leaders(vf, vi, lane_offset, ref_length, count, lane_last, leader, gap, left_leader, left_gap)
     for i in range(count):
-        vf[F_ACCEL, i] = vehicle_acceleration(vf, vi, params, i, leader[i], gap[i])
+        vf[F_ACCEL, i] = vehicle_acceleration(vf, vi, params, i, leader[i], gap[i], left_leader[i], left_gap[i])
     for i in range(count):
         move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params, i)
     resort(vf, vi, count)
 
-    other, kind, new_traffic = detect_collisions(vf, vi, ref_length, count)
+    other, kind, new_traffic = detect_collisions(vf, vi, ref_length, count,
+                                                 params.lane_change_cooldown - params.cut_in_fault_time)
     ei[EI_TRAFFIC_COLLISIONS] += new_traffic
     step += 1
     ei[EI_STEP] = step
@@ -140,6 +182,8 @@ def step_batch(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lan
         lane_last = np.empty(lane_offset.shape[0], np.int64)  # scratch of the leader sweep
         leader = np.empty(capacity, np.int64)
         gap = np.empty(capacity, np.float64)
+        left_leader = np.empty(capacity, np.int64)
+        left_gap = np.empty(capacity, np.float64)
         for _ in range(n_substeps):
             step_env(vehicle_f[e], vehicle_i[e], env_f[e], env_i[e], keys[e], segs, zones, cells, lane_offset,
-                     ref_length, params, decision_steps, lane_last, leader, gap)
+                     ref_length, params, decision_steps, lane_last, leader, gap, left_leader, left_gap)
