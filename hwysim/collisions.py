@@ -33,12 +33,13 @@ def footprints_overlap(vf, ref_length, i, j):
 
 
 @hot_kernel
-def ego_collision_kind(vf, vi, ref_length, j, recent_cooldown):
+def ego_collision_kind(vf, vi, ref_length, j, recent_cooldown, full_cooldown):
     """How the ego and slot j collided (COLLISION_*); the first two kinds are the ego's fault.
 
     A vehicle moving laterally into the ego's lane cut in; so did one ahead of the ego that began a lane change
-    into the ego's lane less than params.cut_in_fault_time ago (its lane-change cooldown still above
-    recent_cooldown = lane_change_cooldown - cut_in_fault_time), the ego not changing lanes: the ego got no
+    into the ego's lane less than params.cut_in_fault_time ago (its lane-change cooldown in (recent_cooldown,
+    full_cooldown], recent_cooldown = lane_change_cooldown - cut_in_fault_time, full_cooldown =
+    lane_change_cooldown), the ego not changing lanes: the ego got no
     fair time to open the gap. The ego moving into the other's lane changed lanes into it; otherwise whoever
     is behind ran into the one ahead.
     """
@@ -53,17 +54,19 @@ def ego_collision_kind(vf, vi, ref_length, j, recent_cooldown):
         ds -= ref_length
     elif ds < -0.5 * ref_length:
         ds += ref_length
-    if ds > 0.0 and not ego_changing and vf[F_LC_COOLDOWN, j] > recent_cooldown and vi[I_LANE, j] == vi[I_LANE, EGO]:
+    cooldown = vf[F_LC_COOLDOWN, j]
+    if ds > 0.0 and not ego_changing and recent_cooldown < cooldown <= full_cooldown and \
+            vi[I_LANE, j] == vi[I_LANE, EGO]:
         return COLLISION_CUT_IN
     return COLLISION_EGO_REAR_END if ds > 0.0 else COLLISION_REAR_ENDED
 
 
 @hot_kernel
-def detect_collisions(vf, vi, ref_length, count, recent_cooldown):
+def detect_collisions(vf, vi, ref_length, count, recent_cooldown, full_cooldown):
     """Check every close pair once. Returns (slot the ego hit or -1, its COLLISION_* kind, new traffic collisions).
 
-    A traffic pair whose vehicles were both already counted is not counted again. recent_cooldown [s]: see
-    ego_collision_kind.
+    A traffic pair whose vehicles were both already counted is not counted again. recent_cooldown and
+    full_cooldown [s]: see ego_collision_kind.
     """
     ego_other = -1
     ego_kind = COLLISION_NONE
@@ -87,7 +90,8 @@ def detect_collisions(vf, vi, ref_length, count, recent_cooldown):
             if i == EGO or j == EGO:
                 if ego_other < 0:
                     ego_other = j if i == EGO else i
-                    ego_kind = ego_collision_kind(vf, vi, ref_length, ego_other, recent_cooldown)
+                    ego_kind = ego_collision_kind(vf, vi, ref_length, ego_other, recent_cooldown,
+                                                 full_cooldown)
             elif vi[I_COLLIDED, i] == 0 or vi[I_COLLIDED, j] == 0:
                 vi[I_COLLIDED, i] = 1
                 vi[I_COLLIDED, j] = 1

@@ -19,14 +19,16 @@ traffic through them):
   risky cut-in   a vehicle just ahead of the ego in the next lane moves in front of it (the ego within
                  risky_cut_in_max_gap behind, its braking not checked) when that gains it speed, with a late,
                  fast lateral motion (risky_cut_in_duration);
-  competition    while the ego signals or starts a change into a lane, a vehicle on the lane's other side
-                 (or behind the ego) near the ego takes the same lane when that is safe by the cut-in rules
-                 and gains it speed: the Travel Assist then interrupts the ego's change (Interrupted, Failed).
+  competition    while the ego signals or starts a change into a lane, a vehicle next to that lane (on its
+                 other side, or in the ego's lane) near the ego takes the same lane when that is safe by the
+                 cut-in rules (to the left only for a speed gain, to the right whenever safe: keep right):
+                 the Travel Assist then interrupts the ego's change (Interrupted, Failed).
 """
 from __future__ import annotations
 
 import numpy as np
 
+from hwysim.collisions import MIN_LANE_SCALE
 from hwysim.jit import hot_kernel
 from hwysim.idm import EUROPEAN_BLEND, NO_LEADER_GAP, european_acceleration, idm_acceleration
 from hwysim.neighbors import find_follower, find_leader, left_leader
@@ -166,7 +168,8 @@ def risky_cut_in_lane(vf, vi, lane_offset, ref_length, params, count, i):
     if lane - target != 1 and target - lane != 1:
         return -1
     ds = ego_distance_ahead(vf, ref_length, i)
-    if ds > 0.0 or ds < -(params.risky_cut_in_max_gap + 0.5 * (vf[F_LENGTH, i] + vf[F_LENGTH, EGO])):
+    reach = (params.risky_cut_in_max_gap + 0.5 * (vf[F_LENGTH, i] + vf[F_LENGTH, EGO])) / MIN_LANE_SCALE
+    if ds > 0.0 or ds < -reach:
         return -1  # quick reject before the searches: the ego is not just behind
     follower, gap_rear, _ = find_follower(vf, vi, lane_offset, ref_length, count, i, target)
     if follower != EGO or gap_rear < 0.0 or gap_rear > params.risky_cut_in_max_gap:
@@ -197,7 +200,7 @@ def decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, s
             if uniform01(key, step, i, PURPOSE_CUT_IN, DRAW_COMPETE) < params.competition_share:
                 incentive = lane_change_incentive(vf, vi, lane_offset, ref_length, params, count, i, contested_lane,
                                                   params.cut_in_min_gap, params.cut_in_safe_brake)
-                if incentive > 0.0:
+                if incentive > UNSAFE and (contested_lane < lane or incentive > 0.0):  # left only for a gain
                     return contested_lane, params.cut_in_duration
     if params.risky_cut_in_share > 0.0 and uniform01(key, step, i, PURPOSE_CUT_IN, DRAW_RISKY) < \
             params.risky_cut_in_share:

@@ -147,7 +147,8 @@ def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, p
     resort(vf, vi, count)
 
     other, kind, new_traffic = detect_collisions(vf, vi, ref_length, count,
-                                                 params.lane_change_cooldown - params.cut_in_fault_time)
+                                                 params.lane_change_cooldown - params.cut_in_fault_time,
+                                                 params.lane_change_cooldown)
     ei[EI_TRAFFIC_COLLISIONS] += new_traffic
     step += 1
     ei[EI_STEP] = step

@@ -148,3 +148,47 @@ def test_substeps_equal_single_steps(train_track, n_substeps):
         assert np.array_equal(sa[name], sb[name]), name
     events = int(EI_EVENTS)  # the OR over the substeps vs the last step's bits
     assert np.array_equal(np.delete(sa["env_i"], events, axis=1), np.delete(sb["env_i"], events, axis=1))
+
+
+def test_an_episode_does_not_depend_on_the_capacity_nor_the_slot(train_track):
+    """(seed, episode, density, mix) alone name an episode: a simulator sized for 15 veh/km and one sized for
+    60 veh/km, with the episodes in other slots, give the same vehicles (slots < count) and trajectories,
+    incidents included."""
+    small = BatchSim(train_track, 2, max_density_per_km=15.0)
+    big = BatchSim(train_track, 3, max_density_per_km=60.0)
+    assert big.capacity > 3 * small.capacity
+    small.reset([4, 9], [15.0, 10.0], seed=3)
+    big.reset([7, 9, 4], [50.0, 10.0, 15.0], seed=3)
+    pairs = [(0, 2), (1, 1)]  # (slot in small, slot in big)
+
+    def same():
+        for a, b in pairs:
+            n = int(small.episodes.count[a])
+            assert n == big.episodes.count[b] and n > 1
+            assert np.array_equal(small.state.vehicle_f[a][:, :n], big.state.vehicle_f[b][:, :n])
+            assert np.array_equal(small.state.vehicle_i[a][:, :n], big.state.vehicle_i[b][:, :n])
+            assert np.array_equal(small.state.env_f[a], big.state.env_f[b])
+            assert np.array_equal(small.state.env_i[a], big.state.env_i[b])
+            assert small.state.key[a] == big.state.key[b]
+
+    same()
+    for t in range(STEPS):
+        lane, speed = commands(t, 2)
+        small.step(lane, speed)
+        big.step(np.array([CMD_KEEP, lane[1], lane[0]]), np.array([20.0, speed[1], speed[0]]))
+    same()
+    assert np.all(small.episodes.step == STEPS)
+
+
+def test_episodes_with_incidents_at_the_same_ids_are_the_same_whatever_the_batch(train_track):
+    """Which vehicle breaks down, when and for how long is part of the episode (drawn from its key)."""
+    a = BatchSim(train_track, 64)
+    a.reset(np.arange(64), 30.0, seed=5)
+    with_incident = np.flatnonzero(a.episodes.incident_slot > 0)
+    assert 0.15 * 64 < len(with_incident) < 0.6 * 64  # incident_share 0.35 of the episodes
+    b = BatchSim(train_track, 1, max_density_per_km=30.0)
+    for e in with_incident[:3]:
+        b.reset([e], [30.0], seed=5)
+        assert b.episodes.incident_slot[0] == a.episodes.incident_slot[e]
+        assert b.episodes.incident_start[0] == a.episodes.incident_start[e]
+        assert b.episodes.incident_end[0] == a.episodes.incident_end[e]

@@ -2,7 +2,8 @@
 
 Covered: IDM / ACC / ballistic update (formulas written out), leader / follower search (brute force over
 all vehicles), MOBIL incentive and decision (a Python re-implementation on top of the brute-force
-neighbours), the counter-based random stream (pure-Python splitmix64), the road lookups of hwysim.road
+neighbours) with the asymmetric (European) incentive and the no-passing-on-the-right rule, the risky cut-in
+and lane-competition decisions, the step's traffic acceleration, the counter-based random stream (pure-Python splitmix64), the road lookups of hwysim.road
 (vs hwysim.geometry), the zone look-ahead of the desired speed, the s-order and the collision detector
 (brute force over all pairs). Frenet <-> world is covered by tests/test_geometry.py.
 """
@@ -14,13 +15,19 @@ import pytest
 
 from hwysim import geometry as geo
 from hwysim.collisions import detect_collisions
-from hwysim.idm import NO_LEADER_GAP, acc_acceleration, ballistic_update, idm_acceleration
-from hwysim.mobil import UNSAFE, decide_lane_change, lane_change_incentive
-from hwysim.neighbors import find_follower, find_leader, leader_in_occupied_lanes, occupied_lane_leaders
+from hwysim.idm import (
+    EUROPEAN_BLEND, NO_LEADER_GAP, acc_acceleration, ballistic_update, european_acceleration, idm_acceleration,
+)
+from hwysim.mobil import UNSAFE, decide_lane_change, lane_change_incentive, mobil_target_lane
+from hwysim.neighbors import (
+    find_follower, find_leader, leader_in_occupied_lanes, left_leader, occupied_lane_leaders,
+)
+from hwysim.step import vehicle_acceleration
 from hwysim.params import SimParams
 from hwysim.rng import PURPOSE_CUT_IN, PURPOSE_SPAWN, uniform01
 from hwysim.road import kappa_at, limit_ahead
 from hwysim.sim import BatchSim
+from hwysim.neighbors import resort
 from hwysim.state import (
     BEHAVIOUR_EGO, F_D, F_KAPPA, F_LC_DURATION, F_LC_ELAPSED, F_LENGTH, F_S, F_TIME_GAP, F_V,
     F_V_DESIRED, F_WIDTH, I_BEHAVIOUR, I_COLLIDED, I_LANE, I_LANE_FROM, I_ORDER, I_RANK,
@@ -100,18 +107,45 @@ def ref_gap(vf, lane_offset, ref_length, follower, leader, k):
     return ds * (1.0 - vf[F_KAPPA, follower] * lane_offset[k]) - 0.5 * (vf[F_LENGTH, follower] + vf[F_LENGTH, leader])
 
 
+def ref_left_leader(vf, vi, lane_offset, ref_length, count, i, lane):
+    """Nearest leader of i over all lanes left of `lane` (brute force per lane, then the smallest gap)."""
+    found = [ref_neighbour(vf, vi, lane_offset, ref_length, count, i, k, True) for k in range(lane + 1, len(lane_offset))]
+    found = [f for f in found if f[0] >= 0]
+    return min(found, key=lambda f: f[1]) if found else (-1, NO_LEADER_GAP, 0.0)
+
+
+def ref_european(a_own, a_left, v, v_left, p):
+    """No passing on the right above the congestion speed: a_own + w (min(a_own, max(a_left, -b)) - a_own),
+    w = clip((v - v_left + band) / band, 0, 1); lanes independent when v_left <= congestion speed."""
+    if v_left <= p.congestion_speed:
+        return a_own
+    w = min(max((v - v_left + EUROPEAN_BLEND) / EUROPEAN_BLEND, 0.0), 1.0)
+    return a_own + w * (min(a_own, max(a_left, -p.idm_comfort_brake)) - a_own)
+
+
+def ref_european_idm(vf, vi, p, i, gap, v_lead, left):
+    a = ref_vehicle_idm(vf, vi, p, i, gap, v_lead)
+    j, left_gap, v_left = left
+    if j < 0:
+        return a
+    return ref_european(a, ref_vehicle_idm(vf, vi, p, i, left_gap, v_left), vf[F_V, i], v_left, p)
+
+
 def ref_incentive(vf, vi, lane_offset, ref_length, p, count, i, target, min_gap, safe_brake):
-    """MOBIL: own gain + politeness x (gains of the new and the old follower); UNSAFE if a gap or a brake fails."""
+    """Asymmetric MOBIL: own gain under the European rule + politeness x (left: only the new follower's loss;
+    right: the gains of the new and the old follower); UNSAFE if a gap or a brake fails."""
     current = vi[I_LANE, i]
     nl, gap_front, v_front = ref_neighbour(vf, vi, lane_offset, ref_length, count, i, target, True)
     nf, gap_rear, _ = ref_neighbour(vf, vi, lane_offset, ref_length, count, i, target, False)
     if gap_front < min_gap or gap_rear < min_gap:
         return UNSAFE
-    own_new = ref_vehicle_idm(vf, vi, p, i, gap_front, v_front)
-    if own_new < -safe_brake:
+    if ref_vehicle_idm(vf, vi, p, i, gap_front, v_front) < -safe_brake:
         return UNSAFE
     ol, gap_old, v_old = ref_neighbour(vf, vi, lane_offset, ref_length, count, i, current, True)
-    own_old = ref_vehicle_idm(vf, vi, p, i, gap_old, v_old)
+    own_new = ref_european_idm(vf, vi, p, i, gap_front, v_front,
+                               ref_left_leader(vf, vi, lane_offset, ref_length, count, i, target))
+    own_old = ref_european_idm(vf, vi, p, i, gap_old, v_old,
+                               ref_left_leader(vf, vi, lane_offset, ref_length, count, i, current))
     new_follower_gain = 0.0
     if nf >= 0:
         after = ref_vehicle_idm(vf, vi, p, nf, gap_rear, vf[F_V, i])
@@ -122,6 +156,8 @@ def ref_incentive(vf, vi, lane_offset, ref_length, p, count, i, target, min_gap,
         else:
             before = ref_vehicle_idm(vf, vi, p, nf, NO_LEADER_GAP, 0.0)
         new_follower_gain = after - before
+    if target > current:
+        return own_new - own_old + p.mobil_politeness * min(0.0, new_follower_gain)
     old_follower_gain = 0.0
     of, gap_behind, _ = ref_neighbour(vf, vi, lane_offset, ref_length, count, i, current, False)
     if of >= 0:
@@ -132,6 +168,31 @@ def ref_incentive(vf, vi, lane_offset, ref_length, p, count, i, target, min_gap,
             after = ref_vehicle_idm(vf, vi, p, of, NO_LEADER_GAP, 0.0)
         old_follower_gain = after - before
     return own_new - own_old + p.mobil_politeness * (new_follower_gain + old_follower_gain)
+
+
+def ref_ego_ahead(vf, ref_length, i):
+    return (vf[F_S, 0] - vf[F_S, i] + 0.5 * ref_length) % ref_length - 0.5 * ref_length
+
+
+def ref_risky(vf, vi, lane_offset, ref_length, p, count, i):
+    """The ego's lane if i may cut in right in front of it: adjacent lane, the ego (not changing) its new
+    follower at a bumper gap in [0, max gap], gap ahead >= cut-in gap, own braking <= cut-in limit, own gain."""
+    if vf[F_LC_DURATION, 0] > 0.0:
+        return -1
+    target, lane = int(vi[I_LANE, 0]), int(vi[I_LANE, i])
+    if abs(target - lane) != 1:
+        return -1
+    nf, gap_rear, _ = ref_neighbour(vf, vi, lane_offset, ref_length, count, i, target, False)
+    if nf != 0 or not 0.0 <= gap_rear <= p.risky_cut_in_max_gap:
+        return -1
+    _, gap_front, v_front = ref_neighbour(vf, vi, lane_offset, ref_length, count, i, target, True)
+    if gap_front < p.cut_in_min_gap:
+        return -1
+    a_new = ref_vehicle_idm(vf, vi, p, i, gap_front, v_front)
+    if a_new < -p.cut_in_safe_brake:
+        return -1
+    _, gap_old, v_old = ref_neighbour(vf, vi, lane_offset, ref_length, count, i, lane, True)
+    return target if a_new > ref_vehicle_idm(vf, vi, p, i, gap_old, v_old) else -1
 
 
 MASK64 = (1 << 64) - 1
@@ -149,14 +210,27 @@ def ref_uniform01(key, step, vehicle, purpose, draw):
     return (ref_splitmix64(int(key) ^ ref_splitmix64(counter)) >> 11) / 2.0 ** 53
 
 
-def ref_decide(vf, vi, lane_offset, ref_length, p, count, i, key, step):
+def ref_decide(vf, vi, lane_offset, ref_length, p, count, i, key, step, contested=-1):
+    """Competition for the ego's contested lane, then a risky cut-in in front of the ego, then MOBIL
+    (abrupt or normal), each with its own draw of the cut-in stream."""
+    lane = int(vi[I_LANE, i])
+    if contested >= 0 and p.competition_share > 0.0 and abs(lane - contested) == 1 and \
+            abs(ref_ego_ahead(vf, ref_length, i)) < p.competition_range and \
+            ref_uniform01(key, step, i, int(PURPOSE_CUT_IN), 2) < p.competition_share:
+        incentive = ref_incentive(vf, vi, lane_offset, ref_length, p, count, i, contested, p.cut_in_min_gap,
+                                  p.cut_in_safe_brake)
+        if incentive != UNSAFE and (contested < lane or incentive > 0.0):
+            return contested, p.cut_in_duration
+    if p.risky_cut_in_share > 0.0 and ref_uniform01(key, step, i, int(PURPOSE_CUT_IN), 1) < p.risky_cut_in_share:
+        target = ref_risky(vf, vi, lane_offset, ref_length, p, count, i)
+        if target >= 0:
+            return target, p.risky_cut_in_duration
     abrupt = ref_uniform01(key, step, i, int(PURPOSE_CUT_IN), 0) < p.cut_in_share
     min_gap = p.cut_in_min_gap if abrupt else p.mobil_min_gap
     safe_brake = p.cut_in_safe_brake if abrupt else p.mobil_safe_brake
-    current = int(vi[I_LANE, i])
     best, best_margin = -1, 0.0
-    candidates = [(current + 1, p.mobil_threshold + p.mobil_keep_right_bias),  # left first
-                  (current - 1, p.mobil_threshold - p.mobil_keep_right_bias)]
+    candidates = [(lane + 1, p.mobil_threshold + p.mobil_keep_right_bias),  # left first
+                  (lane - 1, p.mobil_threshold - p.mobil_keep_right_bias)]
     for target, threshold in candidates:
         if 0 <= target < len(lane_offset):
             incentive = ref_incentive(vf, vi, lane_offset, ref_length, p, count, i, target, min_gap, safe_brake)
@@ -197,6 +271,21 @@ def states(train_track):
             vf[F_LC_DURATION, i] = 3.5
             vf[F_LC_ELAPSED, i] = rng.uniform(0.0, 3.5)
         out.append((vf, vi, count))
+    # the ego moved to just behind a traffic car in a lane next to it, faster (the risky cut-in's situation)
+    for vf0, vi0, count in list(out[1:]):
+        for _ in range(3):
+            vf, vi = vf0.copy(), vi0.copy()
+            j = int(rng.integers(1, count))
+            lane = int(vi[I_LANE, j]) + int(rng.choice([-1, 1]))
+            lane = lane if 0 <= lane < n_lanes else int(vi[I_LANE, j]) - (lane - int(vi[I_LANE, j]))
+            vi[I_LANE, 0] = vi[I_LANE_FROM, 0] = lane
+            vf[F_LC_DURATION, 0] = vf[F_LC_ELAPSED, 0] = 0.0
+            vf[F_D, 0] = sim.road.lane_offset[lane]
+            gap = rng.uniform(-1.0, 9.0)
+            vf[F_S, 0] = (vf[F_S, j] - 0.5 * (vf[F_LENGTH, 0] + vf[F_LENGTH, j]) - gap) % sim.road.ref_length
+            vf[F_V, 0] = vf[F_V, j] + rng.uniform(-2.0, 8.0)
+            resort(vf, vi, I64(count))
+            out.append((vf, vi, count))
     return sim.road, out
 
 
@@ -312,17 +401,73 @@ def test_leader_in_occupied_lanes_matches_brute_force(states):
 def test_occupied_lane_leaders_sweep_matches_per_vehicle_search(states):
     road, cases = states
     lane_offset, ref_length = road.lane_offset, road.ref_length
-    changers = 0
+    changers = lefts = 0
     for vf, vi, count in cases:
         capacity = vf.shape[1]
         last = np.full(len(lane_offset), 99, np.int64)
         leader, gap = np.full(capacity, 99, np.int64), np.full(capacity, np.nan)
-        occupied_lane_leaders(vf, vi, lane_offset, ref_length, I64(count), last, leader, gap)
+        left, left_gap = np.full(capacity, 99, np.int64), np.full(capacity, np.nan)
+        occupied_lane_leaders(vf, vi, lane_offset, ref_length, I64(count), last, leader, gap, left, left_gap)
         for i in range(count):
             j, g, _ = leader_in_occupied_lanes(vf, vi, lane_offset, ref_length, I64(count), I64(i))
             assert (leader[i], gap[i]) == (j, g), i  # bit-identical: the step's results do not change
+            j, g, _ = left_leader(vf, vi, lane_offset, ref_length, I64(count), I64(i), vi[I_LANE, i])
+            assert (left[i], left_gap[i]) == (j, g), i
             changers += vf[F_LC_DURATION, i] > 0.0
-    assert changers > 0
+            lefts += j >= 0
+    assert changers > 0 and lefts > 100
+
+
+def test_left_leader_matches_brute_force(states):
+    road, cases = states
+    lane_offset, ref_length = road.lane_offset, road.ref_length
+    two_lanes_over = 0
+    for vf, vi, count in cases:
+        for i in range(count):
+            for lane in range(len(lane_offset)):
+                got = left_leader(vf, vi, lane_offset, ref_length, I64(count), I64(i), I64(lane))
+                want = ref_left_leader(vf, vi, lane_offset, ref_length, count, i, lane)
+                assert got[0] == want[0] and got[2] == want[2], (i, lane)
+                assert got[1] == pytest.approx(want[1], rel=1e-12, abs=1e-9)
+                two_lanes_over += got[0] >= 0 and lane == 0 and not occupying(vf, vi, count, 1)[got[0]]
+    assert two_lanes_over > 0  # the nearest leader on the left may be two lanes over
+
+
+def test_european_acceleration_matches_formula():
+    rng = np.random.default_rng(8)
+    limited = 0
+    for _ in range(4000):
+        a_own, a_left = rng.uniform(-9.0, 1.5), rng.uniform(-9.0, 1.5)
+        v_left = rng.choice([rng.uniform(0.0, 35.0), P.congestion_speed])
+        v = v_left + rng.uniform(-3.0, 3.0)
+        got = european_acceleration(a_own, a_left, v, v_left, P.congestion_speed, P.idm_comfort_brake)
+        want = ref_european(a_own, a_left, v, v_left, P)
+        assert got == pytest.approx(want, rel=1e-12, abs=1e-12)
+        assert got <= a_own and got >= min(a_own, -P.idm_comfort_brake)  # never more, never harsher than b
+        limited += got < a_own
+    assert limited > 100
+
+
+def test_step_acceleration_of_traffic_matches_reference(states):
+    """The step's acceleration: ACC for the ego, IDM behind the occupied-lane leader limited by the nearest
+    leader on the left (European rule) for traffic."""
+    road, cases = states
+    lane_offset, ref_length = road.lane_offset, road.ref_length
+    limited = 0
+    for vf, vi, count in cases:
+        capacity = vf.shape[1]
+        last = np.zeros(len(lane_offset), np.int64)
+        leader, gap = np.zeros(capacity, np.int64), np.zeros(capacity)
+        left, left_gap = np.zeros(capacity, np.int64), np.zeros(capacity)
+        occupied_lane_leaders(vf, vi, lane_offset, ref_length, I64(count), last, leader, gap, left, left_gap)
+        for i in range(1, count):
+            got = vehicle_acceleration(vf, vi, P, I64(i), leader[i], gap[i], left[i], left_gap[i])
+            v_lead = vf[F_V, leader[i]] if leader[i] >= 0 else 0.0
+            want = ref_european_idm(vf, vi, P, i, gap[i], v_lead,
+                                    ref_left_leader(vf, vi, lane_offset, ref_length, count, i, int(vi[I_LANE, i])))
+            assert got == pytest.approx(want, rel=1e-12, abs=1e-12), i
+            limited += got < ref_vehicle_idm(vf, vi, P, i, gap[i], v_lead) - 1e-9
+    assert limited > 0
 
 
 def test_neighbours_of_a_lone_vehicle(train_track):
@@ -333,8 +478,10 @@ def test_neighbours_of_a_lone_vehicle(train_track):
     for kernel in (find_leader, find_follower):
         assert kernel(vf, vi, r.lane_offset, r.ref_length, I64(1), I64(0), I64(1)) == (-1, NO_LEADER_GAP, 0.0)
     leader, gap = np.zeros(vf.shape[1], np.int64), np.zeros(vf.shape[1])
-    occupied_lane_leaders(vf, vi, r.lane_offset, r.ref_length, I64(1), np.zeros(3, np.int64), leader, gap)
-    assert (leader[0], gap[0]) == (-1, NO_LEADER_GAP)
+    left, left_gap = np.zeros(vf.shape[1], np.int64), np.zeros(vf.shape[1])
+    occupied_lane_leaders(vf, vi, r.lane_offset, r.ref_length, I64(1), np.zeros(3, np.int64), leader, gap, left,
+                          left_gap)
+    assert (leader[0], gap[0]) == (-1, NO_LEADER_GAP) and (left[0], left_gap[0]) == (-1, NO_LEADER_GAP)
     # two vehicles: each is the other's leader AND follower around the loop
     sim.set_vehicles(0, s=[10.0, 3000.0], lane=[0, 0], v=[20.0, 20.0])
     L = r.ref_length
@@ -369,20 +516,23 @@ def test_lane_change_incentive_matches_reimplementation(states):
     assert unsafe > 50 and finite > 50
 
 
-@pytest.mark.parametrize("cut_in_share", [0.0, 0.05, 1.0])
-def test_decide_lane_change_matches_reimplementation(states, cut_in_share):
+@pytest.mark.parametrize("cut_in_share,risky,compete", [(0.0, 0.0, 0.0), (0.05, 0.0, 0.0), (1.0, 0.0, 0.0),
+                                                         (0.05, 1.0, 0.0), (0.05, 0.3, 1.0)])
+def test_decide_lane_change_matches_reimplementation(states, cut_in_share, risky, compete):
     road, cases = states
-    p = P._replace(cut_in_share=cut_in_share)
+    p = P._replace(cut_in_share=cut_in_share, risky_cut_in_share=risky, competition_share=compete)
     lane_offset, ref_length = road.lane_offset, road.ref_length
     key = np.uint64(0x1234_5678_9ABC_DEF1)
     decisions = {-1: 0, "left": 0, "right": 0}
     durations = set()
     for step, (vf, vi, count) in enumerate(cases):
+        contested = (step % 4) - 1 if compete > 0.0 else -1  # -1, 0, 1, 2 in turn
         for i in range(1, count):
             if vf[F_LC_DURATION, i] > 0.0:  # the caller only asks vehicles that are not changing lanes
                 continue
-            got = decide_lane_change(vf, vi, lane_offset, ref_length, p, I64(count), I64(i), key, I64(step + 40))
-            want = ref_decide(vf, vi, lane_offset, ref_length, p, count, i, key, step + 40)
+            got = decide_lane_change(vf, vi, lane_offset, ref_length, p, I64(count), I64(i), key, I64(step + 40),
+                                     I64(contested))
+            want = ref_decide(vf, vi, lane_offset, ref_length, p, count, i, key, step + 40, contested)
             assert got[0] == want[0] and got[1] == pytest.approx(want[1]), (step, i)
             durations.add(got[1])
             if got[0] < 0:
@@ -390,8 +540,28 @@ def test_decide_lane_change_matches_reimplementation(states, cut_in_share):
             else:
                 decisions["left" if got[0] > vi[I_LANE, i] else "right"] += 1
     assert min(decisions.values()) > 0, decisions  # both directions and "stay" occur
-    if cut_in_share == 0.05:
+    if cut_in_share == 0.05 and risky == 0.0:
         assert durations == {p.cut_in_duration, p.lane_change_duration}
+    if risky == 1.0:
+        assert p.risky_cut_in_duration in durations  # risky cut-ins happened in front of the moved egos
+
+
+def test_mobil_target_lane_matches_reimplementation_for_every_slot(states):
+    """The deterministic MOBIL decision (the `mobil` reference policy asks it for the ego, slot 0)."""
+    road, cases = states
+    lane_offset, ref_length = road.lane_offset, road.ref_length
+    p = P._replace(cut_in_share=0.0, risky_cut_in_share=0.0, competition_share=0.0)
+    moves = 0
+    for vf, vi, count in cases:
+        for i in range(count):
+            if vf[F_LC_DURATION, i] > 0.0:
+                continue
+            got = mobil_target_lane(vf, vi, lane_offset, ref_length, p, I64(count), I64(i), p.mobil_min_gap,
+                                    p.mobil_safe_brake)
+            want, _ = ref_decide(vf, vi, lane_offset, ref_length, p, count, i, np.uint64(1), 0)
+            assert got == want, i
+            moves += got >= 0
+    assert moves > 10
 
 
 def test_uniform01_matches_pure_python_splitmix64():
@@ -471,7 +641,8 @@ def test_detect_collisions_matches_brute_force(train_track):
         sim.set_vehicles(0, s=rng.uniform(-120.0, 120.0, n), lane=rng.integers(0, 3, n), v=np.full(n, 20.0),
                          length=rng.uniform(3.8, 12.0, n), width=rng.uniform(1.7, 2.5, n))
         vf[F_D, :n] += rng.uniform(-1.6, 1.6, n)
-        other, kind, new_traffic = detect_collisions(vf, vi, L, I64(n))
+        other, kind, new_traffic = detect_collisions(vf, vi, L, I64(n), P.lane_change_cooldown - P.cut_in_fault_time,
+                                                     P.lane_change_cooldown)
         overlapping = set()
         ego_partners = set()
         for i in range(n):
@@ -509,3 +680,21 @@ def test_road_pose_matches_geometry(train_track, eval_track):
             gx, gy, gh = frenet_to_world(a, s, d)
             assert (x, y) == pytest.approx((gx, gy), abs=1e-7)
             assert math.remainder(h - gh, 2.0 * math.pi) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_collision_kind_of_a_recent_cut_in(train_track):
+    """The ego runs into a car ahead in its lane: a cut-in if that car began moving into the lane less than
+    cut_in_fault_time ago (its lane-change cooldown says when), else the ego's rear-end."""
+    from hwysim.collisions import ego_collision_kind
+    from hwysim.state import COLLISION_CUT_IN, COLLISION_EGO_REAR_END, F_LC_COOLDOWN
+
+    sim = BatchSim(train_track, 1)
+    sim.set_vehicles(0, s=[100.0, 104.0], lane=[1, 1], v=[20.0, 10.0])
+    vf, vi = sim.state.vehicle_f[0], sim.state.vehicle_i[0]
+    full = P.lane_change_cooldown
+    recent = full - P.cut_in_fault_time
+    for cooldown, kind in ((full - 0.5, COLLISION_CUT_IN), (recent + 0.01, COLLISION_CUT_IN),
+                           (recent - 0.01, COLLISION_EGO_REAR_END), (0.0, COLLISION_EGO_REAR_END),
+                           (1.0e9, COLLISION_EGO_REAR_END)):  # a test's "never change" cooldown is no cut-in
+        vf[F_LC_COOLDOWN, 1] = cooldown
+        assert ego_collision_kind(vf, vi, sim.road.ref_length, I64(1), recent, full) == kind, cooldown
