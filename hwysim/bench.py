@@ -8,7 +8,14 @@ Figures (medians over repeats after warm-up; this machine is shared and noisy):
                               (slower mainly because each environment's ~20 KB of state leaves L1 between calls)
   compile_cold_s              fresh process, empty numba cache: import + first reset/step/poses
   compile_cached_s            fresh process, warm numba cache: the same
-  traffic_collisions_per_1e6_vehicle_steps   traffic-with-traffic collisions at 35 veh/km, cut-ins on
+  traffic_collisions_per_1e6_vehicle_steps   traffic-with-traffic collisions at 35 veh/km, cut-ins, risky
+                              cut-ins, competition and incidents on (all default params; the ego keeps its lane)
+  traffic_right_pass_share_above_60kmh   share of traffic-on-traffic passes of vehicles faster than 60 km/h that
+                              happen on the right (hwysim.traffic_stats.count_passes), 25 veh/km, after 20 s
+  non_ego_fault_collision_episode_share   share of full expert episodes (one lap) at 25 and 35 veh/km that end
+                              in a collision that is not the ego's fault (cut_in, rear_ended)
+  congested_episode_share_top_density   share of those episodes at 35 veh/km with the ego below 20 km/h for
+                              at least 10 s in a row
   collect_samples_per_s       `hwysim collect` end to end (expert, records, processing, shards), after compile
   dataset_bytes_per_sample    bytes on disk per processed sample
   raster_images_per_s_per_core   lane-ID images rendered per second on one thread (hwysim.bench_raster)
@@ -100,6 +107,60 @@ def measure_traffic_collisions(track_name: str = "train", n_envs: int = 32, step
         "traffic_collision_vehicle_steps": vehicle_steps,
         "cut_in_share": params.cut_in_share,
     }
+
+
+def measure_right_pass_share(track_name: str = "train", n_envs: int = 32, steps: int = 3000, density: float = 25.0,
+                             warmup_steps: int = 1000, seed: int = 2) -> dict:
+    """traffic_right_pass_share_above_60kmh over `steps` steps after a warm-up (the spawn puts cars side by side
+    at their desired speeds; the first seconds sort them out)."""
+    from hwysim.traffic_stats import PassCounter
+
+    sim = BatchSim(load_track(track_name), n_envs, max_density_per_km=density)
+    sim.reset(np.arange(n_envs), density, seed=seed)
+    keep = np.zeros(n_envs, np.int64)
+    sim.step(keep, n_substeps=warmup_steps)
+    counter = PassCounter(sim)
+    for _ in range(steps):
+        counter.before_step()
+        sim.step(keep)
+        counter.after_step()
+    totals = counter.totals.sum(axis=0)
+    return {"traffic_right_pass_share_above_60kmh": counter.right_share_above(),
+            "traffic_passes_above_60kmh": int(totals[0] + totals[1]),
+            "traffic_right_pass_share_all_speeds": float(totals[3] / max(totals[2] + totals[3], 1))}
+
+
+def measure_risk_and_congestion(track_name: str = "train", n_episodes: int = 100, densities=(25.0, 35.0),
+                                n_envs: int = 50, seed: int = 0) -> dict:
+    """Full expert episodes (rollout loop, expert.rule_based) at each density: collisions not the ego's fault,
+    congestion of the ego, Travel Assist interruptions."""
+    from expert.rule_based import ExpertPolicy
+    from hwysim.observe import Observer
+    from hwysim.rollout import EpisodeSpec, run_episodes
+    from hwysim.sim import DEFAULT_BEHAVIOUR_MIX
+    from hwysim.state import DONE_COLLISION, EGO_FAULT_KINDS
+    from hwysim.traffic_stats import CONGESTED_TIME, EpisodeStats
+
+    specs = [EpisodeSpec(episode=e, density=d, behaviour_mix=DEFAULT_BEHAVIOUR_MIX)
+             for d in densities for e in range(n_episodes)]
+    sim = BatchSim(load_track(track_name), min(n_envs, len(specs)), max_density_per_km=max(densities))
+    stats = EpisodeStats(sim)
+    run_episodes(sim, Observer(sim), ExpertPolicy(sim), specs, seed, [stats])
+    rows = stats.rows
+    non_ego = [r["done_reason"] == DONE_COLLISION and r["collision_kind"] not in EGO_FAULT_KINDS for r in rows]
+    top = [r for r in rows if r["density"] == max(densities)]
+    results = {
+        "non_ego_fault_collision_episode_share": float(np.mean(non_ego)),
+        "congested_episode_share_top_density": float(np.mean([r["longest_slow_s"] >= CONGESTED_TIME for r in top])),
+        "risk_episodes": len(rows),
+        "ta_interrupted_per_episode": float(np.mean([r["interrupted"] for r in rows])),
+        "ta_failed_per_episode": float(np.mean([r["failed"] for r in rows])),
+        "risk_traffic_collisions": int(sum(r["traffic_collisions"] for r in rows)),
+    }
+    for d in densities:
+        here = [x for x, r in zip(non_ego, rows) if r["density"] == d]
+        results[f"non_ego_fault_collision_episode_share_{d:g}"] = float(np.mean(here))
+    return results
 
 
 _COMPILE_PROBE = """
@@ -229,6 +290,8 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
 
     if quick:
         results.update(measure_traffic_collisions(track_name, n_envs=16, steps=1000))
+        results.update(measure_right_pass_share(track_name, n_envs=16, steps=1500))
+        results.update(measure_risk_and_congestion(track_name, n_episodes=32, n_envs=32))
         results.update(measure_collect(track_name, episodes=32, steps_per_episode=1000, n_envs=32))
         results["raster_images_per_s_per_core"] = measure_raster_images_per_s(n_images=1024, repeats=3)
         results.update(expert_quality(load_track(track_name), n_episodes=16, n_envs=16, max_steps=2000))
@@ -237,6 +300,8 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results["rrd_logging_overhead_fraction_expert"] = _rrd_overhead(repeats=3)
     else:
         results.update(measure_traffic_collisions(track_name, n_envs=64, steps=5000))
+        results.update(measure_right_pass_share(track_name))
+        results.update(measure_risk_and_congestion(track_name))
         results.update(measure_collect(track_name))
         results["raster_images_per_s_per_core"] = measure_raster_images_per_s(n_images=4096, repeats=7)
         results.update(expert_quality(load_track(track_name), n_episodes=100, n_envs=50, max_steps=10_000))

@@ -22,34 +22,53 @@ from numba import njit, prange
 
 from hwysim.jit import hot_kernel
 from hwysim.collisions import detect_collisions
-from hwysim.idm import STOPPED_DESIRED_SPEED, acc_acceleration, ballistic_update
+from hwysim.idm import (
+    EUROPEAN_BLEND, STOPPED_DESIRED_SPEED, acc_acceleration, ballistic_update, european_acceleration,
+    idm_acceleration,
+)
 from hwysim.kinematics import lateral_offset, refresh_vehicle
-from hwysim.mobil import decide_lane_change, european_idm
+from hwysim.mobil import decide_lane_change
 from hwysim.neighbors import occupied_lane_leaders, resort
 from hwysim.state import (
     BEHAVIOUR_EGO, DONE_COLLISION, DONE_LAP, DONE_TIMEOUT, EF_INCIDENT_END, EF_INCIDENT_START, EGO,
     EI_COLLISION_KIND, EI_COLLISION_WITH, EI_COUNT, EI_DONE, EI_DONE_REASON, EI_EVENTS, EI_INCIDENT_SLOT,
     EI_STEP, EI_TA_STATE, EI_TA_TARGET, EI_TRAFFIC_COLLISIONS, EV_COLLISION, EV_LAP, EV_TIMEOUT, F_ACCEL, F_D,
-    F_KAPPA, F_LC_COOLDOWN, F_LC_DURATION, F_LC_ELAPSED, F_S, F_TRAVELLED, F_V, F_V_DESIRED, I_BEHAVIOUR,
+    F_KAPPA, F_LC_COOLDOWN, F_LC_DURATION, F_LC_ELAPSED, F_S, F_TIME_GAP, F_TRAVELLED, F_V, F_V_DESIRED,
+    I_BEHAVIOUR,
     I_LANE, I_LANE_FROM, TA_INSTANTIATED, TA_READY_TO_CHANGE, TA_START_MOVEMENT,
 )
 from hwysim.travel_assist import lateral_progress, travel_assist_step
 
 
 @hot_kernel
-def vehicle_acceleration(vf, vi, params, i, leader, gap, left_leader, left_gap):
-    """Acceleration [m/s2] of slot i behind `leader` (slot or -1) at bumper gap `gap` [m].
+def accelerate_all(vf, vi, params, count, leader, gap, left_leader, left_gap):
+    """vf[F_ACCEL, i] for every slot i < count from the leaders of occupied_lane_leaders.
 
-    ACC for the ego; IDM for traffic, limited by the leader in the lane to the left (left_leader, slot or -1,
-    at left_gap [m]) under the European rule."""
-    v_leader = vf[F_V, leader] if leader >= 0 else 0.0
-    if vi[I_BEHAVIOUR, i] == BEHAVIOUR_EGO:
-        return acc_acceleration(
-            vf[F_V, i], vf[F_V_DESIRED, i], gap, v_leader, params.acc_max_accel, params.acc_comfort_brake,
-            params.acc_max_brake, params.acc_speed_gain, params.acc_time_gap, params.acc_min_gap,
-        )
-    v_left = vf[F_V, left_leader] if left_leader >= 0 else 0.0
-    return european_idm(vf, vi, params, i, gap, v_leader, left_leader, left_gap, v_left)
+    ACC for the ego; IDM for traffic behind `leader` at `gap`, limited by the nearest leader on the left
+    (left_leader, left_gap) under the European rule (hwysim.idm.european_acceleration; the same as
+    hwysim.mobil.european_idm). One call per step: the params NamedTuple is read once here, the per-vehicle
+    work only takes scalars (passing the NamedTuple to a function per vehicle copies it every time).
+    """
+    a_max, b, s0, b_max = params.idm_accel, params.idm_comfort_brake, params.idm_min_gap, params.max_brake
+    v_crit = params.congestion_speed
+    for i in range(count):
+        j = leader[i]
+        v_leader = vf[F_V, j] if j >= 0 else 0.0
+        v = vf[F_V, i]
+        v0 = vf[F_V_DESIRED, i]
+        if vi[I_BEHAVIOUR, i] == BEHAVIOUR_EGO:
+            a = acc_acceleration(v, v0, gap[i], v_leader, params.acc_max_accel, params.acc_comfort_brake,
+                                 params.acc_max_brake, params.acc_speed_gain, params.acc_time_gap, params.acc_min_gap)
+        else:
+            time_gap = vf[F_TIME_GAP, i]
+            a = idm_acceleration(v, v0, gap[i], v_leader, a_max, b, time_gap, s0, b_max)
+            k = left_leader[i]
+            if k >= 0:
+                v_left = vf[F_V, k]
+                if v_left > v_crit and v > v_left - EUROPEAN_BLEND:
+                    a_left = idm_acceleration(v, v0, left_gap[i], v_left, a_max, b, time_gap, s0, b_max)
+                    a = european_acceleration(a, a_left, v, v_left, v_crit, b)
+        vf[F_ACCEL, i] = a
 
 
 @hot_kernel
@@ -84,9 +103,10 @@ def contested_lane(vf, ei):
 
 
 @hot_kernel
-def move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params, i):
-    """Apply vf[F_ACCEL, i] for one step: speed, arc length (wrapped), distance, lateral motion, refresh."""
-    v_new, distance = ballistic_update(vf[F_V, i], vf[F_ACCEL, i], params.dt)
+def move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, dt, lookahead_brake, i):
+    """Apply vf[F_ACCEL, i] for one step of dt [s]: speed, arc length (wrapped), distance, lateral motion,
+    refresh (lookahead_brake [m/s2]: params.zone_lookahead_brake)."""
+    v_new, distance = ballistic_update(vf[F_V, i], vf[F_ACCEL, i], dt)
     ds_ref = distance / (1.0 - vf[F_KAPPA, i] * vf[F_D, i])
     s = vf[F_S, i] + ds_ref
     if s >= ref_length:
@@ -95,15 +115,15 @@ def move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params
     vf[F_V, i] = v_new
     vf[F_TRAVELLED, i] += ds_ref
     if vf[F_LC_COOLDOWN, i] > 0.0:
-        vf[F_LC_COOLDOWN, i] -= params.dt
+        vf[F_LC_COOLDOWN, i] -= dt
     if vf[F_LC_DURATION, i] > 0.0:
-        vf[F_LC_ELAPSED, i] += params.dt
+        vf[F_LC_ELAPSED, i] += dt
         if vf[F_LC_ELAPSED, i] >= vf[F_LC_DURATION, i] - 1e-9:
             vi[I_LANE_FROM, i] = vi[I_LANE, i]
             vf[F_LC_ELAPSED, i] = 0.0
             vf[F_LC_DURATION, i] = 0.0
     vf[F_D, i] = lateral_offset(vf, vi, lane_offset, i)
-    refresh_vehicle(vf, vi, ef, segs, zones, cells, ref_length, params.zone_lookahead_brake, i)
+    refresh_vehicle(vf, vi, ef, segs, zones, cells, ref_length, lookahead_brake, i)
 
 
 @hot_kernel
@@ -140,10 +160,10 @@ def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, p
             vf[F_LC_COOLDOWN, i] = params.lane_change_cooldown
 
     occupied_lane_leaders(vf, vi, lane_offset, ref_length, count, lane_last, leader, gap, left_leader, left_gap)
+    accelerate_all(vf, vi, params, count, leader, gap, left_leader, left_gap)
+    dt, lookahead_brake = params.dt, params.zone_lookahead_brake
     for i in range(count):
-        vf[F_ACCEL, i] = vehicle_acceleration(vf, vi, params, i, leader[i], gap[i], left_leader[i], left_gap[i])
-    for i in range(count):
-        move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params, i)
+        move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, dt, lookahead_brake, i)
     resort(vf, vi, count)
 
     other, kind, new_traffic = detect_collisions(vf, vi, ref_length, count,

@@ -22,14 +22,14 @@ from hwysim.mobil import UNSAFE, decide_lane_change, lane_change_incentive, mobi
 from hwysim.neighbors import (
     find_follower, find_leader, leader_in_occupied_lanes, left_leader, occupied_lane_leaders,
 )
-from hwysim.step import vehicle_acceleration
+from hwysim.step import accelerate_all
 from hwysim.params import SimParams
 from hwysim.rng import PURPOSE_CUT_IN, PURPOSE_SPAWN, uniform01
 from hwysim.road import kappa_at, limit_ahead
 from hwysim.sim import BatchSim
 from hwysim.neighbors import resort
 from hwysim.state import (
-    BEHAVIOUR_EGO, F_D, F_KAPPA, F_LC_DURATION, F_LC_ELAPSED, F_LENGTH, F_S, F_TIME_GAP, F_V,
+    BEHAVIOUR_EGO, F_ACCEL, F_D, F_KAPPA, F_LC_DURATION, F_LC_ELAPSED, F_LENGTH, F_S, F_TIME_GAP, F_V,
     F_V_DESIRED, F_WIDTH, I_BEHAVIOUR, I_COLLIDED, I_LANE, I_LANE_FROM, I_ORDER, I_RANK,
 )
 
@@ -460,8 +460,14 @@ def test_step_acceleration_of_traffic_matches_reference(states):
         leader, gap = np.zeros(capacity, np.int64), np.zeros(capacity)
         left, left_gap = np.zeros(capacity, np.int64), np.zeros(capacity)
         occupied_lane_leaders(vf, vi, lane_offset, ref_length, I64(count), last, leader, gap, left, left_gap)
+        out = vf.copy()
+        accelerate_all(out, vi, P, I64(count), leader, gap, left, left_gap)
+        v_lead = vf[F_V, leader[0]] if leader[0] >= 0 else 0.0
+        assert out[F_ACCEL, 0] == pytest.approx(ref_acc(
+            vf[F_V, 0], vf[F_V_DESIRED, 0], gap[0], v_lead, P.acc_max_accel, P.acc_comfort_brake, P.acc_max_brake,
+            P.acc_speed_gain, P.acc_time_gap, P.acc_min_gap), rel=1e-12, abs=1e-12)
         for i in range(1, count):
-            got = vehicle_acceleration(vf, vi, P, I64(i), leader[i], gap[i], left[i], left_gap[i])
+            got = out[F_ACCEL, i]
             v_lead = vf[F_V, leader[i]] if leader[i] >= 0 else 0.0
             want = ref_european_idm(vf, vi, P, i, gap[i], v_lead,
                                     ref_left_leader(vf, vi, lane_offset, ref_length, count, i, int(vi[I_LANE, i])))
