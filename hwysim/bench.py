@@ -130,7 +130,7 @@ def measure_right_pass_share(track_name: str = "train", n_envs: int = 32, steps:
             "traffic_right_pass_share_all_speeds": float(totals[3] / max(totals[2] + totals[3], 1))}
 
 
-def measure_risk_and_congestion(track_name: str = "train", n_episodes: int = 100, densities=(25.0, 35.0),
+def measure_risk_and_congestion(track_name: str = "train", n_episodes: int = 150, densities=(25.0, 35.0),
                                 n_envs: int = 50, seed: int = 0) -> dict:
     """Full expert episodes (rollout loop, expert.rule_based) at each density: collisions not the ego's fault,
     congestion of the ego, Travel Assist interruptions."""
@@ -156,6 +156,9 @@ def measure_risk_and_congestion(track_name: str = "train", n_episodes: int = 100
         "ta_interrupted_per_episode": float(np.mean([r["interrupted"] for r in rows])),
         "ta_failed_per_episode": float(np.mean([r["failed"] for r in rows])),
         "risk_traffic_collisions": int(sum(r["traffic_collisions"] for r in rows)),
+        "risk_ego_fault_collision_episode_share": float(np.mean(
+            [r["done_reason"] == DONE_COLLISION and r["collision_kind"] in EGO_FAULT_KINDS for r in rows])),
+        "risk_ego_min_speed_kmh": float(min(r["min_speed"] for r in rows) * 3.6),
     }
     for d in densities:
         here = [x for x, r in zip(non_ego, rows) if r["density"] == d]

@@ -58,7 +58,7 @@ class SimParams(NamedTuple):
     cut_in_duration: float = 1.5  # [s]
 
     # --- risk for the ego (hwysim.mobil): risky cut-ins in front of it, competition for its target lane ---
-    risky_cut_in_share: float = 0.01  # [-] probability that an eligible decision cuts in just ahead of the ego
+    risky_cut_in_share: float = 0.008  # [-] probability that an eligible decision cuts in just ahead of the ego
     risky_cut_in_max_gap: float = 8.0  # [m] eligible when the ego is at most this bumper gap behind
     risky_cut_in_duration: float = 1.0  # [s] lateral motion of a risky cut-in (late and fast)
     cut_in_fault_time: float = 3.0  # [s] a collision this soon after a vehicle began moving into the ego's

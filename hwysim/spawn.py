@@ -3,7 +3,11 @@
 Per lane, vehicles are laid out on the loop with random free space between them: each needs its length plus
 SPAWN_GAP_M (converted to reference metres with the lane's smallest length scale, so the gap holds on curves),
 and the remaining free space is split by sorted uniform draws. Initial speeds are the desired speeds, lowered
-where the gap to the leader is short so nobody starts inside its IDM safety gap.
+where the gap to the leader is short so nobody starts inside its IDM safety gap. The episode's incident
+(hwysim.step.apply_incident) is drawn here too.
+
+Every draw is named by (episode key, vehicle or lane index, purpose, draw) only, never by the batch's
+capacity or the environment slot, so an episode does not depend on the simulator it runs in.
 """
 from __future__ import annotations
 
