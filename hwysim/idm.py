@@ -33,8 +33,9 @@ def idm_acceleration(v, v_desired, gap, v_leader, accel_max, comfort_brake, time
     Below the desired speed the free-road term is IDM's a(1 - (v/v0)^4). Above it, IDM's term would brake by
     several g after a drop of the limit, and a floored version lags ~15 % behind a falling desired speed
     (it only reaches 1 m/s2 at v = 1.17 v0); instead the vehicle brakes proportionally to the excess,
-    reaching -comfort_brake at OVERSPEED_RAMP (5 %) over v0, so it tracks a falling limit within ~2.5 %. A desired speed below STOPPED_DESIRED_SPEED holds the
-    vehicle still (a broken-down car). The result is clipped to [-max_brake, accel_max].
+    reaching -comfort_brake at OVERSPEED_RAMP (5 %) over v0, so it tracks a falling limit within ~2.5 %.
+    A desired speed below STOPPED_DESIRED_SPEED holds the vehicle still (a broken-down car). The result is
+    clipped to [-max_brake, accel_max].
     """
     if v_desired < STOPPED_DESIRED_SPEED:
         free = -comfort_brake if v > 0.0 else 0.0
