@@ -1,11 +1,14 @@
 """One 20 ms step of every environment: Travel Assist, MOBIL decisions, IDM/ACC, motion, collisions.
 
 Order inside an environment (all sequential, so the result never depends on threads):
+  0. the incident (a broken-down vehicle, if the episode has one and it is active): its desired speed 0, and
+     a desired-speed cap for traffic in the zone behind it
   1. ego set speed -> desired speed; Travel Assist state machine (may start or reverse the ego's motion)
   2. traffic lane-change decisions (staggered: slot i decides when (step + i) % decision_steps == 0),
      applied at once so a later decider sees an earlier one in its target lane
-  3. accelerations of all vehicles from the state at the start of the step (leaders in occupied lanes,
-     found for all vehicles by one sweep through the s-order)
+  3. accelerations of all vehicles from the state at the start of the step (leaders in occupied lanes and
+     leaders in the lane to the left, found for all vehicles by one sweep through the s-order); traffic
+     obeys the European no-passing-on-the-right rule, the ego's ACC does not (its policy decides)
   4. ballistic motion along the lane (ds_ref = ds_lane / (1 - kappa d)), lateral motion, refresh
   5. restore the s-order; collisions; lap and step budget
 Environments are independent and run in parallel (`prange`; NUMBA_NUM_THREADS threads).
@@ -19,37 +22,91 @@ from numba import njit, prange
 
 from hwysim.jit import hot_kernel
 from hwysim.collisions import detect_collisions
-from hwysim.idm import STOPPED_DESIRED_SPEED, acc_acceleration, ballistic_update
+from hwysim.idm import (
+    EUROPEAN_BLEND, STOPPED_DESIRED_SPEED, acc_acceleration, ballistic_update, european_acceleration,
+    idm_acceleration,
+)
 from hwysim.kinematics import lateral_offset, refresh_vehicle
-from hwysim.mobil import decide_lane_change, vehicle_idm
+from hwysim.mobil import decide_lane_change
 from hwysim.neighbors import occupied_lane_leaders, resort
 from hwysim.state import (
-    BEHAVIOUR_EGO, DONE_COLLISION, DONE_LAP, DONE_TIMEOUT, EGO, EI_COLLISION_KIND, EI_COLLISION_WITH, EI_COUNT,
-    EI_DONE, EI_DONE_REASON, EI_EVENTS, EI_STEP, EI_TRAFFIC_COLLISIONS, EV_COLLISION, EV_LAP, EV_TIMEOUT,
-    F_ACCEL, F_D, F_KAPPA, F_LC_COOLDOWN, F_LC_DURATION, F_LC_ELAPSED, F_S, F_TRAVELLED, F_V, F_V_DESIRED,
-    I_BEHAVIOUR, I_LANE, I_LANE_FROM,
+    BEHAVIOUR_EGO, DONE_COLLISION, DONE_LAP, DONE_TIMEOUT, EF_INCIDENT_END, EF_INCIDENT_START, EGO,
+    EI_COLLISION_KIND, EI_COLLISION_WITH, EI_COUNT, EI_DONE, EI_DONE_REASON, EI_EVENTS, EI_INCIDENT_SLOT,
+    EI_STEP, EI_TA_STATE, EI_TA_TARGET, EI_TRAFFIC_COLLISIONS, EV_COLLISION, EV_LAP, EV_TIMEOUT, F_ACCEL, F_D,
+    F_KAPPA, F_LC_COOLDOWN, F_LC_DURATION, F_LC_ELAPSED, F_S, F_TIME_GAP, F_TRAVELLED, F_V, F_V_DESIRED,
+    I_BEHAVIOUR,
+    I_LANE, I_LANE_FROM, TA_INSTANTIATED, TA_READY_TO_CHANGE, TA_START_MOVEMENT,
 )
-from hwysim.travel_assist import travel_assist_step
+from hwysim.travel_assist import lateral_progress, travel_assist_step
 
 
 @hot_kernel
-def vehicle_acceleration(vf, vi, params, i, leader, gap):
-    """Acceleration [m/s2] of slot i behind `leader` (slot or -1) at bumper gap `gap` [m].
+def accelerate_all(vf, vi, params, count, leader, gap, left_leader, left_gap):
+    """vf[F_ACCEL, i] for every slot i < count from the leaders of occupied_lane_leaders.
 
-    ACC for the ego, IDM for traffic."""
-    v_leader = vf[F_V, leader] if leader >= 0 else 0.0
-    if vi[I_BEHAVIOUR, i] == BEHAVIOUR_EGO:
-        return acc_acceleration(
-            vf[F_V, i], vf[F_V_DESIRED, i], gap, v_leader, params.acc_max_accel, params.acc_comfort_brake,
-            params.acc_max_brake, params.acc_speed_gain, params.acc_time_gap, params.acc_min_gap,
-        )
-    return vehicle_idm(vf, vi, params, i, gap, v_leader)
+    ACC for the ego; IDM for traffic behind `leader` at `gap`, limited by the nearest leader on the left
+    (left_leader, left_gap) under the European rule (hwysim.idm.european_acceleration; the same as
+    hwysim.mobil.european_idm). One call per step: the params NamedTuple is read once here, the per-vehicle
+    work only takes scalars (passing the NamedTuple to a function per vehicle copies it every time).
+    """
+    a_max, b, s0, b_max = params.idm_accel, params.idm_comfort_brake, params.idm_min_gap, params.max_brake
+    v_crit = params.congestion_speed
+    for i in range(count):
+        j = leader[i]
+        v_leader = vf[F_V, j] if j >= 0 else 0.0
+        v = vf[F_V, i]
+        v0 = vf[F_V_DESIRED, i]
+        if vi[I_BEHAVIOUR, i] == BEHAVIOUR_EGO:
+            a = acc_acceleration(v, v0, gap[i], v_leader, params.acc_max_accel, params.acc_comfort_brake,
+                                 params.acc_max_brake, params.acc_speed_gain, params.acc_time_gap, params.acc_min_gap)
+        else:
+            time_gap = vf[F_TIME_GAP, i]
+            a = idm_acceleration(v, v0, gap[i], v_leader, a_max, b, time_gap, s0, b_max)
+            k = left_leader[i]
+            if k >= 0:
+                v_left = vf[F_V, k]
+                if v_left > v_crit and v > v_left - EUROPEAN_BLEND:
+                    a_left = idm_acceleration(v, v0, left_gap[i], v_left, a_max, b, time_gap, s0, b_max)
+                    a = european_acceleration(a, a_left, v, v_left, v_crit, b)
+        vf[F_ACCEL, i] = a
 
 
 @hot_kernel
-def move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params, i):
-    """Apply vf[F_ACCEL, i] for one step: speed, arc length (wrapped), distance, lateral motion, refresh."""
-    v_new, distance = ballistic_update(vf[F_V, i], vf[F_ACCEL, i], params.dt)
+def apply_incident(vf, ef, ei, ref_length, params, count, time):
+    """While the episode's incident is on (time [s] in [start, end)), the broken-down vehicle's desired speed
+    is 0 (it brakes comfortably to a stop and stays in its lane) and traffic from incident_zone behind it to
+    its front, in every lane, has its desired speed capped at incident_pass_speed (rubbernecking)."""
+    slot = ei[EI_INCIDENT_SLOT]
+    if slot <= 0 or time < ef[EF_INCIDENT_START] or time >= ef[EF_INCIDENT_END]:
+        return
+    s_incident = vf[F_S, slot]
+    for i in range(1, count):
+        ds = s_incident - vf[F_S, i]  # reference distance from i up to the incident
+        if ds < -0.5 * ref_length:
+            ds += ref_length
+        elif ds > 0.5 * ref_length:
+            ds -= ref_length
+        if -5.0 <= ds <= params.incident_zone and vf[F_V_DESIRED, i] > params.incident_pass_speed:
+            vf[F_V_DESIRED, i] = params.incident_pass_speed
+    vf[F_V_DESIRED, slot] = 0.0
+
+
+@hot_kernel
+def contested_lane(vf, ei):
+    """The lane the ego signals or starts a change into while traffic may still take it from it, else -1."""
+    state = ei[EI_TA_STATE]
+    if state == TA_INSTANTIATED or state == TA_READY_TO_CHANGE:
+        return ei[EI_TA_TARGET]
+    if state == TA_START_MOVEMENT and lateral_progress(vf, EGO) < 0.5:
+        return ei[EI_TA_TARGET]
+    return -1
+
+
+@hot_kernel
+def move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, dt, lookahead_brake, i):
+    """Apply vf[F_ACCEL, i] for one step of dt [s]: speed, arc length (wrapped), distance, lateral motion,
+    refresh (lookahead_brake [m/s2]: params.zone_lookahead_brake)."""
+    v_new, distance = ballistic_update(vf[F_V, i], vf[F_ACCEL, i], dt)
     ds_ref = distance / (1.0 - vf[F_KAPPA, i] * vf[F_D, i])
     s = vf[F_S, i] + ds_ref
     if s >= ref_length:
@@ -58,30 +115,33 @@ def move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params
     vf[F_V, i] = v_new
     vf[F_TRAVELLED, i] += ds_ref
     if vf[F_LC_COOLDOWN, i] > 0.0:
-        vf[F_LC_COOLDOWN, i] -= params.dt
+        vf[F_LC_COOLDOWN, i] -= dt
     if vf[F_LC_DURATION, i] > 0.0:
-        vf[F_LC_ELAPSED, i] += params.dt
+        vf[F_LC_ELAPSED, i] += dt
         if vf[F_LC_ELAPSED, i] >= vf[F_LC_DURATION, i] - 1e-9:
             vi[I_LANE_FROM, i] = vi[I_LANE, i]
             vf[F_LC_ELAPSED, i] = 0.0
             vf[F_LC_DURATION, i] = 0.0
     vf[F_D, i] = lateral_offset(vf, vi, lane_offset, i)
-    refresh_vehicle(vf, vi, ef, segs, zones, cells, ref_length, params.zone_lookahead_brake, i)
+    refresh_vehicle(vf, vi, ef, segs, zones, cells, ref_length, lookahead_brake, i)
 
 
 @hot_kernel
 def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, params, decision_steps,
-             lane_last, leader, gap):
+             lane_last, leader, gap, left_leader, left_gap):
     """Advance one environment by one step (no-op when its episode is done); ORs its EV_* bits into ei.
 
-    lane_last (L,) int64, leader (N,) int64 and gap (N,) float64 are scratch for occupied_lane_leaders.
+    lane_last (L,) int64, leader / left_leader (N,) int64 and gap / left_gap (N,) float64 are scratch for
+    occupied_lane_leaders.
     """
     if ei[EI_DONE] != 0:
         return
     count = ei[EI_COUNT]
     step = ei[EI_STEP]
+    apply_incident(vf, ef, ei, ref_length, params, count, step * params.dt)
     refresh_vehicle(vf, vi, ef, segs, zones, cells, ref_length, params.zone_lookahead_brake, EGO)
     events = travel_assist_step(vf, vi, ef, ei, lane_offset, ref_length, params, count)
+    contested = contested_lane(vf, ei)
 
     for i in range(1, count):
         if (step + i) % decision_steps != 0:
@@ -90,7 +150,8 @@ def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, p
             continue
         if vf[F_V_DESIRED, i] < STOPPED_DESIRED_SPEED:  # a broken-down car stays in its lane
             continue
-        target, duration = decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, step)
+        target, duration = decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, step,
+                                              contested)
         if target >= 0:
             vi[I_LANE_FROM, i] = vi[I_LANE, i]
             vi[I_LANE, i] = target
@@ -98,14 +159,16 @@ def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, p
             vf[F_LC_DURATION, i] = duration
             vf[F_LC_COOLDOWN, i] = params.lane_change_cooldown
 
-    occupied_lane_leaders(vf, vi, lane_offset, ref_length, count, lane_last, leader, gap)
+    occupied_lane_leaders(vf, vi, lane_offset, ref_length, count, lane_last, leader, gap, left_leader, left_gap)
+    accelerate_all(vf, vi, params, count, leader, gap, left_leader, left_gap)
+    dt, lookahead_brake = params.dt, params.zone_lookahead_brake
     for i in range(count):
-        vf[F_ACCEL, i] = vehicle_acceleration(vf, vi, params, i, leader[i], gap[i])
-    for i in range(count):
-        move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params, i)
+        move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, dt, lookahead_brake, i)
     resort(vf, vi, count)
 
-    other, kind, new_traffic = detect_collisions(vf, vi, ref_length, count)
+    other, kind, new_traffic = detect_collisions(vf, vi, ref_length, count,
+                                                 params.lane_change_cooldown - params.cut_in_fault_time,
+                                                 params.lane_change_cooldown)
     ei[EI_TRAFFIC_COLLISIONS] += new_traffic
     step += 1
     ei[EI_STEP] = step
@@ -140,6 +203,8 @@ def step_batch(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lan
         lane_last = np.empty(lane_offset.shape[0], np.int64)  # scratch of the leader sweep
         leader = np.empty(capacity, np.int64)
         gap = np.empty(capacity, np.float64)
+        left_leader = np.empty(capacity, np.int64)
+        left_gap = np.empty(capacity, np.float64)
         for _ in range(n_substeps):
             step_env(vehicle_f[e], vehicle_i[e], env_f[e], env_i[e], keys[e], segs, zones, cells, lane_offset,
-                     ref_length, params, decision_steps, lane_last, leader, gap)
+                     ref_length, params, decision_steps, lane_last, leader, gap, left_leader, left_gap)

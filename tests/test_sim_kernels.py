@@ -1,10 +1,12 @@
-"""Simulator kernels vs slow, obvious pure-Python references on random inputs and random states.
+"""Simulator kernels vs slow, obvious pure-Python references (tests/sim_reference.py) on random inputs and states.
 
-Covered: IDM / ACC / ballistic update (formulas written out), leader / follower search (brute force over
-all vehicles), MOBIL incentive and decision (a Python re-implementation on top of the brute-force
-neighbours), the counter-based random stream (pure-Python splitmix64), the road lookups of hwysim.road
-(vs hwysim.geometry), the zone look-ahead of the desired speed, the s-order and the collision detector
-(brute force over all pairs). Frenet <-> world is covered by tests/test_geometry.py.
+Covered: IDM / ACC / ballistic update (formulas written out), leader / follower search (brute force over all
+vehicles), the nearest leader on the left, the European no-passing-on-the-right rule, the asymmetric MOBIL
+incentive and decision (a Python re-implementation on top of the brute-force neighbours) with the risky cut-in
+and lane-competition decisions, the step's accelerations, the counter-based random stream (pure-Python
+splitmix64), the road lookups of hwysim.road (vs hwysim.geometry), the zone look-ahead of the desired speed,
+the s-order, the collision detector (brute force over all pairs) and the cut-in fault window.
+Frenet <-> world is covered by tests/test_geometry.py.
 """
 
 import math
@@ -14,156 +16,23 @@ import pytest
 
 from hwysim import geometry as geo
 from hwysim.collisions import detect_collisions
-from hwysim.idm import NO_LEADER_GAP, acc_acceleration, ballistic_update, idm_acceleration
-from hwysim.mobil import UNSAFE, decide_lane_change, lane_change_incentive
-from hwysim.neighbors import find_follower, find_leader, leader_in_occupied_lanes, occupied_lane_leaders
-from hwysim.params import SimParams
+from hwysim.idm import NO_LEADER_GAP, acc_acceleration, ballistic_update, european_acceleration, idm_acceleration
+from hwysim.mobil import decide_lane_change, lane_change_incentive, mobil_target_lane
+from hwysim.neighbors import (
+    find_follower, find_leader, leader_in_occupied_lanes, left_leader, occupied_lane_leaders, resort,
+)
 from hwysim.rng import PURPOSE_CUT_IN, PURPOSE_SPAWN, uniform01
 from hwysim.road import kappa_at, limit_ahead
 from hwysim.sim import BatchSim
 from hwysim.state import (
-    BEHAVIOUR_EGO, F_D, F_KAPPA, F_LC_DURATION, F_LC_ELAPSED, F_LENGTH, F_S, F_TIME_GAP, F_V,
-    F_V_DESIRED, F_WIDTH, I_BEHAVIOUR, I_COLLIDED, I_LANE, I_LANE_FROM, I_ORDER, I_RANK,
+    F_ACCEL, F_D, F_KAPPA, F_LC_DURATION, F_LC_ELAPSED, F_LENGTH, F_S, F_V, F_V_DESIRED, F_WIDTH, I_COLLIDED,
+    I_LANE, I_LANE_FROM, I_ORDER, I_RANK,
 )
-
-P = SimParams()
-I64 = np.int64
-
-
-# ---------------------------------------------------------------- pure-Python references
-
-def ref_idm(v, v0, gap, v_lead, a, b, T, s0, b_max):
-    """IDM (Treiber) with delta = 4 below v0; above v0 braking grows linearly to -b at 5 % over;
-    v0 < 0.01 = stand still; clip [-b_max, a]."""
-    if v0 < 0.01:
-        free = -b if v > 0.0 else 0.0
-    elif v <= v0:
-        free = a * (1.0 - (v / v0) ** 4)
-    else:
-        free = -b * min(1.0, (v / v0 - 1.0) / 0.05)
-    interaction = 0.0
-    if gap < NO_LEADER_GAP:
-        s_star = s0 + max(0.0, v * T + v * (v - v_lead) / (2.0 * math.sqrt(a * b)))
-        interaction = -a * (s_star / max(gap, 0.01)) ** 2
-    return min(max(free + interaction, -b_max), a)
-
-
-def ref_acc(v, v_set, gap, v_lead, a_max, b, b_max, k, T, s0):
-    """ACC: min(speed tracking k (v_set - v) clipped to [-b, a_max], IDM gap term a_max (1 - (s*/s)^2))."""
-    accel = min(max(k * (v_set - v), -b), a_max)
-    if gap < NO_LEADER_GAP:
-        s_star = s0 + max(0.0, v * T + v * (v - v_lead) / (2.0 * math.sqrt(a_max * b)))
-        accel = min(accel, a_max * (1.0 - (s_star / max(gap, 0.01)) ** 2))
-    accel = max(accel, -b_max)
-    if v <= 0.0 and accel < 0.0:
-        accel = 0.0
-    return accel
-
-
-def occupying(vf, vi, count, k):
-    """(count,) bool: the vehicle is (partly) in lane k (a lane changer occupies both its lanes)."""
-    return (vi[I_LANE, :count] == k) | ((vf[F_LC_DURATION, :count] > 0.0) & (vi[I_LANE_FROM, :count] == k))
-
-
-def ref_neighbour(vf, vi, lane_offset, ref_length, count, i, k, ahead):
-    """Nearest vehicle ahead (or behind) of i occupying lane k, by brute force over all vehicles.
-
-    Distance along the reference line with wrap-around of the loop, in [0, L); equal s is "ahead" for the
-    larger slot (the tie order of the simulator). Gap = distance * (1 - kappa_i * offset_k) - half lengths.
-    """
-    occ = occupying(vf, vi, count, k)
-    occ[i] = False
-    if not occ.any():
-        return -1, NO_LEADER_GAP, 0.0
-    s = vf[F_S, :count]
-    slots = np.arange(count)
-    ds = (s - s[i]) if ahead else (s[i] - s)
-    ds = np.where(ds < 0.0, ds + ref_length, ds)
-    tie_behind = (slots < i) if ahead else (slots > i)
-    ds = np.where((ds == 0.0) & tie_behind, ref_length, ds)
-    candidates = np.nonzero(occ)[0]
-    j = int(candidates[np.argmin(ds[candidates])])
-    gap = ds[j] * (1.0 - vf[F_KAPPA, i] * lane_offset[k]) - 0.5 * (vf[F_LENGTH, i] + vf[F_LENGTH, j])
-    return j, gap, vf[F_V, j]
-
-
-def ref_vehicle_idm(vf, vi, p, j, gap, v_lead):
-    T = p.acc_time_gap if vi[I_BEHAVIOUR, j] == BEHAVIOUR_EGO else vf[F_TIME_GAP, j]
-    return ref_idm(vf[F_V, j], vf[F_V_DESIRED, j], gap, v_lead, p.idm_accel, p.idm_comfort_brake, T,
-                   p.idm_min_gap, p.max_brake)
-
-
-def ref_gap(vf, lane_offset, ref_length, follower, leader, k):
-    ds = vf[F_S, leader] - vf[F_S, follower]
-    if ds < 0.0:
-        ds += ref_length
-    return ds * (1.0 - vf[F_KAPPA, follower] * lane_offset[k]) - 0.5 * (vf[F_LENGTH, follower] + vf[F_LENGTH, leader])
-
-
-def ref_incentive(vf, vi, lane_offset, ref_length, p, count, i, target, min_gap, safe_brake):
-    """MOBIL: own gain + politeness x (gains of the new and the old follower); UNSAFE if a gap or a brake fails."""
-    current = vi[I_LANE, i]
-    nl, gap_front, v_front = ref_neighbour(vf, vi, lane_offset, ref_length, count, i, target, True)
-    nf, gap_rear, _ = ref_neighbour(vf, vi, lane_offset, ref_length, count, i, target, False)
-    if gap_front < min_gap or gap_rear < min_gap:
-        return UNSAFE
-    own_new = ref_vehicle_idm(vf, vi, p, i, gap_front, v_front)
-    if own_new < -safe_brake:
-        return UNSAFE
-    ol, gap_old, v_old = ref_neighbour(vf, vi, lane_offset, ref_length, count, i, current, True)
-    own_old = ref_vehicle_idm(vf, vi, p, i, gap_old, v_old)
-    new_follower_gain = 0.0
-    if nf >= 0:
-        after = ref_vehicle_idm(vf, vi, p, nf, gap_rear, vf[F_V, i])
-        if after < -safe_brake:
-            return UNSAFE
-        if nl >= 0 and nl != nf:
-            before = ref_vehicle_idm(vf, vi, p, nf, ref_gap(vf, lane_offset, ref_length, nf, nl, target), v_front)
-        else:
-            before = ref_vehicle_idm(vf, vi, p, nf, NO_LEADER_GAP, 0.0)
-        new_follower_gain = after - before
-    old_follower_gain = 0.0
-    of, gap_behind, _ = ref_neighbour(vf, vi, lane_offset, ref_length, count, i, current, False)
-    if of >= 0:
-        before = ref_vehicle_idm(vf, vi, p, of, gap_behind, vf[F_V, i])
-        if ol >= 0 and ol != of:
-            after = ref_vehicle_idm(vf, vi, p, of, ref_gap(vf, lane_offset, ref_length, of, ol, current), v_old)
-        else:
-            after = ref_vehicle_idm(vf, vi, p, of, NO_LEADER_GAP, 0.0)
-        old_follower_gain = after - before
-    return own_new - own_old + p.mobil_politeness * (new_follower_gain + old_follower_gain)
-
-
-MASK64 = (1 << 64) - 1
-
-
-def ref_splitmix64(x):
-    z = (x + 0x9E3779B97F4A7C15) & MASK64
-    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & MASK64
-    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & MASK64
-    return z ^ (z >> 31)
-
-
-def ref_uniform01(key, step, vehicle, purpose, draw):
-    counter = (step << 28) | (vehicle << 12) | (purpose << 8) | draw
-    return (ref_splitmix64(int(key) ^ ref_splitmix64(counter)) >> 11) / 2.0 ** 53
-
-
-def ref_decide(vf, vi, lane_offset, ref_length, p, count, i, key, step):
-    abrupt = ref_uniform01(key, step, i, int(PURPOSE_CUT_IN), 0) < p.cut_in_share
-    min_gap = p.cut_in_min_gap if abrupt else p.mobil_min_gap
-    safe_brake = p.cut_in_safe_brake if abrupt else p.mobil_safe_brake
-    current = int(vi[I_LANE, i])
-    best, best_margin = -1, 0.0
-    candidates = [(current + 1, p.mobil_threshold + p.mobil_keep_right_bias),  # left first
-                  (current - 1, p.mobil_threshold - p.mobil_keep_right_bias)]
-    for target, threshold in candidates:
-        if 0 <= target < len(lane_offset):
-            incentive = ref_incentive(vf, vi, lane_offset, ref_length, p, count, i, target, min_gap, safe_brake)
-            margin = incentive - threshold
-            if margin > best_margin:
-                best, best_margin = target, margin
-    return best, (p.cut_in_duration if abrupt else p.lane_change_duration)
+from hwysim.step import accelerate_all
+from sim_reference import (
+    I64, P, UNSAFE, occupying, ref_acc, ref_decide, ref_european, ref_european_idm, ref_idm, ref_incentive,
+    ref_left_leader, ref_neighbour, ref_uniform01, ref_vehicle_idm,
+)
 
 
 # ---------------------------------------------------------------- random states
@@ -197,6 +66,21 @@ def states(train_track):
             vf[F_LC_DURATION, i] = 3.5
             vf[F_LC_ELAPSED, i] = rng.uniform(0.0, 3.5)
         out.append((vf, vi, count))
+    # the ego moved to just behind a traffic car in a lane next to it, faster (the risky cut-in's situation)
+    for vf0, vi0, count in list(out[1:]):
+        for _ in range(3):
+            vf, vi = vf0.copy(), vi0.copy()
+            j = int(rng.integers(1, count))
+            lane = int(vi[I_LANE, j]) + int(rng.choice([-1, 1]))
+            lane = lane if 0 <= lane < n_lanes else int(vi[I_LANE, j]) - (lane - int(vi[I_LANE, j]))
+            vi[I_LANE, 0] = vi[I_LANE_FROM, 0] = lane
+            vf[F_LC_DURATION, 0] = vf[F_LC_ELAPSED, 0] = 0.0
+            vf[F_D, 0] = sim.road.lane_offset[lane]
+            gap = rng.uniform(-1.0, 9.0)
+            vf[F_S, 0] = (vf[F_S, j] - 0.5 * (vf[F_LENGTH, 0] + vf[F_LENGTH, j]) - gap) % sim.road.ref_length
+            vf[F_V, 0] = vf[F_V, j] + rng.uniform(-2.0, 8.0)
+            resort(vf, vi, I64(count))
+            out.append((vf, vi, count))
     return sim.road, out
 
 
@@ -312,17 +196,79 @@ def test_leader_in_occupied_lanes_matches_brute_force(states):
 def test_occupied_lane_leaders_sweep_matches_per_vehicle_search(states):
     road, cases = states
     lane_offset, ref_length = road.lane_offset, road.ref_length
-    changers = 0
+    changers = lefts = 0
     for vf, vi, count in cases:
         capacity = vf.shape[1]
         last = np.full(len(lane_offset), 99, np.int64)
         leader, gap = np.full(capacity, 99, np.int64), np.full(capacity, np.nan)
-        occupied_lane_leaders(vf, vi, lane_offset, ref_length, I64(count), last, leader, gap)
+        left, left_gap = np.full(capacity, 99, np.int64), np.full(capacity, np.nan)
+        occupied_lane_leaders(vf, vi, lane_offset, ref_length, I64(count), last, leader, gap, left, left_gap)
         for i in range(count):
             j, g, _ = leader_in_occupied_lanes(vf, vi, lane_offset, ref_length, I64(count), I64(i))
             assert (leader[i], gap[i]) == (j, g), i  # bit-identical: the step's results do not change
+            j, g, _ = left_leader(vf, vi, lane_offset, ref_length, I64(count), I64(i), vi[I_LANE, i])
+            assert (left[i], left_gap[i]) == (j, g), i
             changers += vf[F_LC_DURATION, i] > 0.0
-    assert changers > 0
+            lefts += j >= 0
+    assert changers > 0 and lefts > 100
+
+
+def test_left_leader_matches_brute_force(states):
+    road, cases = states
+    lane_offset, ref_length = road.lane_offset, road.ref_length
+    two_lanes_over = 0
+    for vf, vi, count in cases:
+        for i in range(count):
+            for lane in range(len(lane_offset)):
+                got = left_leader(vf, vi, lane_offset, ref_length, I64(count), I64(i), I64(lane))
+                want = ref_left_leader(vf, vi, lane_offset, ref_length, count, i, lane)
+                assert got[0] == want[0] and got[2] == want[2], (i, lane)
+                assert got[1] == pytest.approx(want[1], rel=1e-12, abs=1e-9)
+                two_lanes_over += got[0] >= 0 and lane == 0 and not occupying(vf, vi, count, 1)[got[0]]
+    assert two_lanes_over > 0  # the nearest leader on the left may be two lanes over
+
+
+def test_european_acceleration_matches_formula():
+    rng = np.random.default_rng(8)
+    limited = 0
+    for _ in range(4000):
+        a_own, a_left = rng.uniform(-9.0, 1.5), rng.uniform(-9.0, 1.5)
+        v_left = rng.choice([rng.uniform(0.0, 35.0), P.congestion_speed])
+        v = v_left + rng.uniform(-3.0, 3.0)
+        got = european_acceleration(a_own, a_left, v, v_left, P.congestion_speed, P.idm_comfort_brake)
+        want = ref_european(a_own, a_left, v, v_left, P)
+        assert got == pytest.approx(want, rel=1e-12, abs=1e-12)
+        assert got <= a_own and got >= min(a_own, -P.idm_comfort_brake)  # never more, never harsher than b
+        limited += got < a_own
+    assert limited > 100
+
+
+def test_step_acceleration_of_traffic_matches_reference(states):
+    """The step's acceleration: ACC for the ego, IDM behind the occupied-lane leader limited by the nearest
+    leader on the left (European rule) for traffic."""
+    road, cases = states
+    lane_offset, ref_length = road.lane_offset, road.ref_length
+    limited = 0
+    for vf, vi, count in cases:
+        capacity = vf.shape[1]
+        last = np.zeros(len(lane_offset), np.int64)
+        leader, gap = np.zeros(capacity, np.int64), np.zeros(capacity)
+        left, left_gap = np.zeros(capacity, np.int64), np.zeros(capacity)
+        occupied_lane_leaders(vf, vi, lane_offset, ref_length, I64(count), last, leader, gap, left, left_gap)
+        out = vf.copy()
+        accelerate_all(out, vi, P, I64(count), leader, gap, left, left_gap)
+        v_lead = vf[F_V, leader[0]] if leader[0] >= 0 else 0.0
+        assert out[F_ACCEL, 0] == pytest.approx(ref_acc(
+            vf[F_V, 0], vf[F_V_DESIRED, 0], gap[0], v_lead, P.acc_max_accel, P.acc_comfort_brake, P.acc_max_brake,
+            P.acc_speed_gain, P.acc_time_gap, P.acc_min_gap), rel=1e-12, abs=1e-12)
+        for i in range(1, count):
+            got = out[F_ACCEL, i]
+            v_lead = vf[F_V, leader[i]] if leader[i] >= 0 else 0.0
+            want = ref_european_idm(vf, vi, P, i, gap[i], v_lead,
+                                    ref_left_leader(vf, vi, lane_offset, ref_length, count, i, int(vi[I_LANE, i])))
+            assert got == pytest.approx(want, rel=1e-12, abs=1e-12), i
+            limited += got < ref_vehicle_idm(vf, vi, P, i, gap[i], v_lead) - 1e-9
+    assert limited > 0
 
 
 def test_neighbours_of_a_lone_vehicle(train_track):
@@ -333,8 +279,10 @@ def test_neighbours_of_a_lone_vehicle(train_track):
     for kernel in (find_leader, find_follower):
         assert kernel(vf, vi, r.lane_offset, r.ref_length, I64(1), I64(0), I64(1)) == (-1, NO_LEADER_GAP, 0.0)
     leader, gap = np.zeros(vf.shape[1], np.int64), np.zeros(vf.shape[1])
-    occupied_lane_leaders(vf, vi, r.lane_offset, r.ref_length, I64(1), np.zeros(3, np.int64), leader, gap)
-    assert (leader[0], gap[0]) == (-1, NO_LEADER_GAP)
+    left, left_gap = np.zeros(vf.shape[1], np.int64), np.zeros(vf.shape[1])
+    occupied_lane_leaders(vf, vi, r.lane_offset, r.ref_length, I64(1), np.zeros(3, np.int64), leader, gap, left,
+                          left_gap)
+    assert (leader[0], gap[0]) == (-1, NO_LEADER_GAP) and (left[0], left_gap[0]) == (-1, NO_LEADER_GAP)
     # two vehicles: each is the other's leader AND follower around the loop
     sim.set_vehicles(0, s=[10.0, 3000.0], lane=[0, 0], v=[20.0, 20.0])
     L = r.ref_length
@@ -369,20 +317,23 @@ def test_lane_change_incentive_matches_reimplementation(states):
     assert unsafe > 50 and finite > 50
 
 
-@pytest.mark.parametrize("cut_in_share", [0.0, 0.05, 1.0])
-def test_decide_lane_change_matches_reimplementation(states, cut_in_share):
+@pytest.mark.parametrize("cut_in_share,risky,compete", [(0.0, 0.0, 0.0), (0.05, 0.0, 0.0), (1.0, 0.0, 0.0),
+                                                         (0.05, 1.0, 0.0), (0.05, 0.3, 1.0)])
+def test_decide_lane_change_matches_reimplementation(states, cut_in_share, risky, compete):
     road, cases = states
-    p = P._replace(cut_in_share=cut_in_share)
+    p = P._replace(cut_in_share=cut_in_share, risky_cut_in_share=risky, competition_share=compete)
     lane_offset, ref_length = road.lane_offset, road.ref_length
     key = np.uint64(0x1234_5678_9ABC_DEF1)
     decisions = {-1: 0, "left": 0, "right": 0}
     durations = set()
     for step, (vf, vi, count) in enumerate(cases):
+        contested = (step % 4) - 1 if compete > 0.0 else -1  # -1, 0, 1, 2 in turn
         for i in range(1, count):
             if vf[F_LC_DURATION, i] > 0.0:  # the caller only asks vehicles that are not changing lanes
                 continue
-            got = decide_lane_change(vf, vi, lane_offset, ref_length, p, I64(count), I64(i), key, I64(step + 40))
-            want = ref_decide(vf, vi, lane_offset, ref_length, p, count, i, key, step + 40)
+            got = decide_lane_change(vf, vi, lane_offset, ref_length, p, I64(count), I64(i), key, I64(step + 40),
+                                     I64(contested))
+            want = ref_decide(vf, vi, lane_offset, ref_length, p, count, i, key, step + 40, contested)
             assert got[0] == want[0] and got[1] == pytest.approx(want[1]), (step, i)
             durations.add(got[1])
             if got[0] < 0:
@@ -390,8 +341,28 @@ def test_decide_lane_change_matches_reimplementation(states, cut_in_share):
             else:
                 decisions["left" if got[0] > vi[I_LANE, i] else "right"] += 1
     assert min(decisions.values()) > 0, decisions  # both directions and "stay" occur
-    if cut_in_share == 0.05:
+    if cut_in_share == 0.05 and risky == 0.0:
         assert durations == {p.cut_in_duration, p.lane_change_duration}
+    if risky == 1.0:
+        assert p.risky_cut_in_duration in durations  # risky cut-ins happened in front of the moved egos
+
+
+def test_mobil_target_lane_matches_reimplementation_for_every_slot(states):
+    """The deterministic MOBIL decision (the `mobil` reference policy asks it for the ego, slot 0)."""
+    road, cases = states
+    lane_offset, ref_length = road.lane_offset, road.ref_length
+    p = P._replace(cut_in_share=0.0, risky_cut_in_share=0.0, competition_share=0.0)
+    moves = 0
+    for vf, vi, count in cases:
+        for i in range(count):
+            if vf[F_LC_DURATION, i] > 0.0:
+                continue
+            got = mobil_target_lane(vf, vi, lane_offset, ref_length, p, I64(count), I64(i), p.mobil_min_gap,
+                                    p.mobil_safe_brake)
+            want, _ = ref_decide(vf, vi, lane_offset, ref_length, p, count, i, np.uint64(1), 0)
+            assert got == want, i
+            moves += got >= 0
+    assert moves > 10
 
 
 def test_uniform01_matches_pure_python_splitmix64():
@@ -471,7 +442,8 @@ def test_detect_collisions_matches_brute_force(train_track):
         sim.set_vehicles(0, s=rng.uniform(-120.0, 120.0, n), lane=rng.integers(0, 3, n), v=np.full(n, 20.0),
                          length=rng.uniform(3.8, 12.0, n), width=rng.uniform(1.7, 2.5, n))
         vf[F_D, :n] += rng.uniform(-1.6, 1.6, n)
-        other, kind, new_traffic = detect_collisions(vf, vi, L, I64(n))
+        other, kind, new_traffic = detect_collisions(vf, vi, L, I64(n), P.lane_change_cooldown - P.cut_in_fault_time,
+                                                     P.lane_change_cooldown)
         overlapping = set()
         ego_partners = set()
         for i in range(n):
@@ -509,3 +481,21 @@ def test_road_pose_matches_geometry(train_track, eval_track):
             gx, gy, gh = frenet_to_world(a, s, d)
             assert (x, y) == pytest.approx((gx, gy), abs=1e-7)
             assert math.remainder(h - gh, 2.0 * math.pi) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_collision_kind_of_a_recent_cut_in(train_track):
+    """The ego runs into a car ahead in its lane: a cut-in if that car began moving into the lane less than
+    cut_in_fault_time ago (its lane-change cooldown says when), else the ego's rear-end."""
+    from hwysim.collisions import ego_collision_kind
+    from hwysim.state import COLLISION_CUT_IN, COLLISION_EGO_REAR_END, F_LC_COOLDOWN
+
+    sim = BatchSim(train_track, 1)
+    sim.set_vehicles(0, s=[100.0, 104.0], lane=[1, 1], v=[20.0, 10.0])
+    vf, vi = sim.state.vehicle_f[0], sim.state.vehicle_i[0]
+    full = P.lane_change_cooldown
+    recent = full - P.cut_in_fault_time
+    for cooldown, kind in ((full - 0.5, COLLISION_CUT_IN), (recent + 0.01, COLLISION_CUT_IN),
+                           (recent - 0.01, COLLISION_EGO_REAR_END), (0.0, COLLISION_EGO_REAR_END),
+                           (1.0e9, COLLISION_EGO_REAR_END)):  # a test's "never change" cooldown is no cut-in
+        vf[F_LC_COOLDOWN, 1] = cooldown
+        assert ego_collision_kind(vf, vi, sim.road.ref_length, I64(1), recent, full) == kind, cooldown
