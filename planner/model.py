@@ -2,11 +2,11 @@
 
 One model definition, `Planner`, covers the five variants by name (`ModelConfig.variant`):
 
-    mlp               flattened object history + image vector -> MLP              (no attention)
-    transformer       attention over time only                                    (no aux losses)
-    transformer_aux   attention over time only, aux heads trained                 (aux losses)
-    transformer_swap  blocks alternate attention over time / over features        (no aux losses)
-    swap_aux          the paper's SwapTransformer: swap blocks + aux heads        (aux losses)
+    mlp               flattened object history + image vector -> MLP                  (no attention)
+    transformer       time blocks only: attention over the T frame tokens            (no aux losses)
+    transformer_aux   time blocks only, aux heads trained                             (aux losses)
+    transformer_swap  blocks alternate time / feature attention (the paper's swap)    (no aux losses)
+    swap_aux          the paper's SwapTransformer: swap blocks + aux heads            (aux losses)
 
 All variants output the same dict; the aux heads exist in every variant (so every checkpoint has one
 layout) but their losses are only counted for aux variants (see `uses_aux` and planner/losses.py). So in
@@ -27,35 +27,35 @@ Outputs:
     bezier       (B, 4, 2)              control points C1..C4 of a quartic Bezier curve (C0 = origin)
     car_network  (B, 21, 21)            pairwise distances ego + 20 vehicles (order as in the target)
 
-Attention torso (transformer variants). The object history is kept as a 4-D token tensor
-(B, T, N, D): every scalar feature is its own token, embedded with a per-feature weight
-(FT-Transformer style: token = x * W_f), plus a learned time positional encoding (T, D) and a learned
-feature positional encoding (N, D), added BEFORE the torso. Absent vehicles' cells and frames before
-the episode start use a learned per-feature "missing" embedding instead of x * W_f, and are masked out
-as attention keys (time attention ignores missing frames; feature attention ignores absent vehicles).
-A time block attends over the T tokens independently for every (sample, feature); a feature block attends
-over the N tokens independently for every (sample, frame). Each block permutes to its sequence layout,
-attends, and permutes back, so the tensor between blocks is always (B, T, N, D) and always lines up with
-the positional encoding it was built with. Swap variants alternate time, feature, time, ...; the
-`transformer` variants use time blocks only (the paper's naive transformer is the same network without the
-swap, which makes the ablation clean).
+Attention torso (the paper's layout, its code's bugs fixed). The object history stays ONE (B, T, F) tensor
+of scalars between blocks; there is no per-scalar embedding.
+  - Embedding: cells that hold no value (absent vehicles, frames before the episode start) are replaced by
+    a learned per-feature "missing" value (F,), then a learned positional table P (T, F) is added BEFORE
+    the torso: row P[t] is frame t's time encoding (a vector of width F, the width of a frame token) and
+    column P[:, f] is feature f's encoding (width T, the width of a feature token), so one table is both
+    the time and the feature positional encoding, and it lines up with whichever layout a block uses.
+  - Time block: the T frame tokens of width F. Pre-LayerNorm over F, q/k/v = Linear(F, 3 A) (the
+    block's own projection to the attention width A; paper preset A = 512, 8 heads of 64), heads split
+    with a view + permute to (B, H, T, A/H), scaled dot-product attention over the T frames (frames
+    before the episode start are masked keys), heads merged back, Linear(A, F), residual; then a
+    per-token FFN F -> ff -> F, residual. Features of a frame meet in every projection (a frame token
+    carries all 106 of them); frames meet only through attention.
+  - Feature block: the same on the transpose (B, F, T): F feature tokens of width T (each feature's 6-frame
+    history), q/k/v = Linear(T, 3 A), attention over the 106 features (vehicle slots absent in every frame
+    are masked keys; the ego features never are), Linear(A, T), residual, FFN T -> ff -> T, residual, and
+    transposed back. Time steps of one feature meet in the projections; features meet only through
+    attention.
+  Every block returns (B, T, F), so the orientation after the torso is the readout's for any number of
+  blocks, and the positional table always matches the tensor it was added to.
 
-Image tokens (design choice). The image encoder sees the 6-frame stack as 6 channels and returns one
-vector per sample. A linear layer maps it to `image_tokens` extra feature tokens PER FRAME,
-(B, T, n_img, D) (distinct per frame: the encoder saw all frames and can unmix them), which are appended
-to the object tokens: N = 106 + n_img. They get the same time and feature positional encodings. So every
-token in the torso, object or image, is indexed (b, t, n), the locality of every block is exact (a time
-block mixes only (b, *, n), a feature block only (b, t, *)), and the image reaches the object tokens through
-feature attention in every feature block instead of only at the end.
+Image (as in the paper's figure: a CNN encoder beside the attention module). The image encoder sees the
+6-frame stack as 6 channels and returns one vector per sample, (B, image_dim); it joins the torso output at
+the readout.
 
-Inference shortcut: in eval mode the leading time blocks skip the (sample, feature) columns that are absent
-in every frame, whose output is the same for every sample (Planner.leading_time_blocks).
-
-Readout. Only the newest frame's tokens are read out, so the last block computes only them (its time
-attention uses frame 0 as the one query, all frames as keys). After the torso and a final LayerNorm the
-tokens of the newest frame, (B, N, D), are reshaped to (B, N * D) (a plain reshape of a tensor whose last
-two axes are (token, channel): no mixing of tokens across heads) and go through a shared linear "neck" to
-the four head MLPs.
+Readout. After a final LayerNorm over F, the whole torso output (B, T, F) is flattened to (B, T*F) (636
+values; the older frames have attended to the newest and vice versa), concatenated with the image vector
+and mapped by a shared linear "neck" to the four head MLPs. The `mlp` variant replaces the torso and neck by
+an MLP on the flattened inputs and the image vector.
 """
 
 from __future__ import annotations
@@ -110,12 +110,11 @@ class ModelConfig:
     # image encoder
     image_encoder: str = "resnet18"  # one of IMAGE_ENCODERS
     cnn_channels: tuple[int, ...] = (16, 32, 64, 64)  # SmallCNN only
-    image_tokens: int = 4  # extra feature tokens per frame made from the image vector
     # attention torso
-    d_model: int = 64  # D, embedding width of every token
-    n_heads: int = 8
+    attn_dim: int = 512  # A: width of q, k and v in every block (the paper's 512)
+    n_heads: int = 8  # heads of A / n_heads each
     n_blocks: int = 5
-    ff_dim: int = 256  # hidden width of each block's MLP
+    ff_dim: int = 512  # hidden width of each block's per-token FFN
     dropout: float = 0.1
     # readout and heads
     neck_dim: int = 256
@@ -130,22 +129,18 @@ class ModelConfig:
         _check_name("variant", self.variant, VARIANTS)
         _check_name("image encoder", self.image_encoder, IMAGE_ENCODERS)
         for name in ("n_frames", "n_ego_features", "n_vehicles", "n_vehicle_features", "image_height",
-                     "image_width", "d_model", "n_heads", "n_blocks", "ff_dim", "neck_dim", "head_hidden",
-                     "mlp_hidden", "image_tokens", "n_future", "n_classes", "n_control_points"):
+                     "image_width", "attn_dim", "n_heads", "n_blocks", "ff_dim", "neck_dim", "head_hidden",
+                     "mlp_hidden", "n_future", "n_classes", "n_control_points"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.d_model % self.n_heads != 0:
-            raise ValueError(f"ModelConfig.d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
+        if self.attn_dim % self.n_heads != 0:
+            raise ValueError(f"ModelConfig.attn_dim ({self.attn_dim}) must be divisible by n_heads ({self.n_heads})")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"ModelConfig.dropout must be in [0, 1), got {self.dropout}")
 
     @property
     def n_features(self) -> int:  # F = 6 + 20 * 5 = 106 scalar object features per frame
         return self.n_ego_features + self.n_vehicles * self.n_vehicle_features
-
-    @property
-    def n_tokens(self) -> int:  # N = F + image tokens, tokens per frame in the torso
-        return self.n_features + self.image_tokens
 
     @property
     def n_nodes(self) -> int:  # 21 car-network nodes: ego + 20 vehicles
@@ -177,14 +172,14 @@ class ModelConfig:
         return cls(**data)
 
 
-# Preset numbers. `paper`: the paper's code (ResNet-18 image encoder, 5 encoder blocks, 8 heads, hidden 64).
-# `small`: CPU-friendly (SmallCNN 16/32/64/64, 3 blocks = time/feature/time for swap, 2 heads of 16, hidden
-# 32; 2 heads rather than 4 of 8 dims: CPU attention with 8-dim heads was ~35 % slower at inference).
+# Preset numbers. `paper`: the paper's (ResNet-18 image encoder, 5 encoder blocks, q/k/v 512 wide, 8 heads).
+# `small`: CPU-friendly (SmallCNN 8/16/32/32: 1.6x the training throughput of 16/32/64/64 on 2 cores; 3 blocks =
+# time/feature/time for swap; q/k/v 64 wide in 2 heads).
 PRESET_SETTINGS = {
-    "paper": dict(image_encoder="resnet18", image_tokens=4, d_model=64, n_heads=8, n_blocks=5, ff_dim=256,
-                  dropout=0.1, neck_dim=256, head_hidden=128, mlp_hidden=512),
-    "small": dict(image_encoder="small_cnn", cnn_channels=(16, 32, 64, 64), image_tokens=2, d_model=32,
-                  n_heads=2, n_blocks=3, ff_dim=64, dropout=0.0, neck_dim=64, head_hidden=64, mlp_hidden=128),
+    "paper": dict(image_encoder="resnet18", attn_dim=512, n_heads=8, n_blocks=5, ff_dim=512, dropout=0.1,
+                  neck_dim=256, head_hidden=128, mlp_hidden=512),
+    "small": dict(image_encoder="small_cnn", cnn_channels=(8, 16, 32, 32), attn_dim=64, n_heads=2, n_blocks=3,
+                  ff_dim=128, dropout=0.0, neck_dim=128, head_hidden=64, mlp_hidden=256),
 }
 
 
@@ -195,44 +190,13 @@ def make_config(variant: str, preset: str = "paper", **overrides) -> ModelConfig
     return ModelConfig(variant=variant, **{**PRESET_SETTINGS[preset], **overrides})
 
 
-class SelfAttention(nn.Module):
-    """Standard multi-head self-attention over the middle axis of (S, L, D) with a key-validity mask."""
+class SwapBlock(nn.Module):
+    """One pre-LayerNorm transformer encoder block over one layout of the (B, T, F) tensor.
 
-    def __init__(self, d_model: int, n_heads: int, dropout: float):
-        super().__init__()
-        self.n_heads = n_heads
-        self.qkv = nn.Linear(d_model, 3 * d_model)
-        self.proj = nn.Linear(d_model, d_model)
-        self.dropout = dropout
-
-    def forward(self, x: torch.Tensor, key_valid: torch.Tensor, n_queries: int | None = None) -> torch.Tensor:
-        # x: (S, L, D) S independent sequences of L tokens; key_valid: (S, L) bool, >= 1 True per row.
-        # n_queries: only the first n_queries tokens of each sequence are queries (default: all L); the
-        # result is then (S, n_queries, D), equal to the first n_queries rows of the full result.
-        S, L, D = x.shape
-        H = self.n_heads
-        Q = L if n_queries is None else n_queries
-        if Q == L:
-            qkv = self.qkv(x).view(S, L, 3, H, D // H)  # (S, L, 3, H, Dh)
-            q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # 3 x (S, H, L, Dh): heads split per token
-        else:
-            w, b = self.qkv.weight, self.qkv.bias  # (3D, D), (3D,): rows [q; k; v]
-            q = F.linear(x[:, :Q], w[:D], b[:D]).view(S, Q, H, D // H).transpose(1, 2)  # (S, H, Q, Dh)
-            kv = F.linear(x, w[D:], b[D:]).view(S, L, 2, H, D // H)  # (S, L, 2, H, Dh)
-            k, v = kv.permute(2, 0, 3, 1, 4).unbind(0)  # 2 x (S, H, L, Dh)
-        mask = key_valid[:, None, None, :]  # (S, 1, 1, L), True = may attend
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask,
-                                           dropout_p=self.dropout if self.training else 0.0)  # (S, H, Q, Dh)
-        y = y.transpose(1, 2).reshape(S, Q, D)  # (S, Q, D): heads concatenated back per token
-        return self.proj(y)  # (S, Q, D)
-
-
-class AttentionBlock(nn.Module):
-    """Pre-LayerNorm transformer encoder block over one axis of the token tensor (B, T, N, D).
-
-    axis="time":    for every (b, n), attend over the T tokens (b, *, n); missing frames are masked keys.
-    axis="feature": for every (b, t), attend over the N tokens (b, t, *); absent vehicles are masked keys.
-    Input and output are both (B, T, N, D).
+    axis="time":    tokens are the T frames, each of width F; keys masked by frame_valid (B, T).
+    axis="feature": tokens are the F features, each of width T (the transpose); keys masked by
+                    feature_valid (B, F).
+    Input and output are both (B, T, F).
     """
 
     def __init__(self, cfg: ModelConfig, axis: str):
@@ -240,36 +204,34 @@ class AttentionBlock(nn.Module):
         if axis not in ("time", "feature"):
             raise ValueError(f"unknown attention axis {axis!r}; allowed: time, feature")
         self.axis = axis
-        self.norm1 = nn.LayerNorm(cfg.d_model)
-        self.attn = SelfAttention(cfg.d_model, cfg.n_heads, cfg.dropout)
-        self.norm2 = nn.LayerNorm(cfg.d_model)
-        self.mlp = nn.Sequential(nn.Linear(cfg.d_model, cfg.ff_dim), nn.GELU(), nn.Linear(cfg.ff_dim, cfg.d_model))
+        width = cfg.n_features if axis == "time" else cfg.n_frames  # W: token width
+        self.n_heads, self.attn_dim, self.dropout = cfg.n_heads, cfg.attn_dim, cfg.dropout
+        self.norm1 = nn.LayerNorm(width)
+        self.qkv = nn.Linear(width, 3 * cfg.attn_dim)  # the block's own projection W -> 3 A
+        self.proj = nn.Linear(cfg.attn_dim, width)  # A -> W, back to the token width
+        self.norm2 = nn.LayerNorm(width)
+        self.ffn = nn.Sequential(nn.Linear(width, cfg.ff_dim), nn.GELU(), nn.Linear(cfg.ff_dim, width))
         self.drop = nn.Dropout(cfg.dropout)
 
-    def forward(self, x: torch.Tensor, frame_valid: torch.Tensor, token_valid: torch.Tensor,
-                newest_only: bool = False) -> torch.Tensor:
-        # x: (B, T, N, D); frame_valid: (B, T) bool; token_valid: (B, T, N) bool (feature-attention keys).
-        # newest_only: compute only the output of frame 0, (B, 1, N, D) (all frames still serve as time keys);
-        # the readout needs nothing else, so the last block skips 5/6 of its work.
-        B, T, N, D = x.shape
-        if self.axis == "time":
-            seq = x.permute(0, 2, 1, 3).reshape(B * N, T, D)  # (B*N, T, D)
-            key_valid = frame_valid[:, None, :].expand(B, N, T).reshape(B * N, T)  # (B*N, T)
-            n_queries = 1 if newest_only else T
-            seq = self.time_sequences(seq, key_valid, n_queries)  # (B*N, Q, D)
-            return seq.reshape(B, N, n_queries, D).permute(0, 2, 1, 3)  # (B, Q, N, D)
-        if newest_only:  # feature attention is per frame: frame 0 alone gives the same result
-            x, token_valid, T = x[:, :1], token_valid[:, :1], 1
-        seq = x.reshape(B * T, N, D)  # (B*T, N, D)
-        key_valid = token_valid.reshape(B * T, N)  # (B*T, N)
-        seq = seq + self.drop(self.attn(self.norm1(seq), key_valid))  # (B*T, N, D)
-        seq = seq + self.drop(self.mlp(self.norm2(seq)))  # (B*T, N, D)
-        return seq.reshape(B, T, N, D)  # (B, T, N, D)
+    def attention(self, seq: torch.Tensor, key_valid: torch.Tensor) -> torch.Tensor:
+        """Multi-head self-attention: seq (B, L, W) tokens, key_valid (B, L) bool -> (B, L, W)."""
+        B, L, _ = seq.shape
+        H, A = self.n_heads, self.attn_dim
+        qkv = self.qkv(seq).view(B, L, 3, H, A // H)  # (B, L, 3, H, Dh)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # 3 x (B, H, L, Dh): heads split per token
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=key_valid[:, None, None, :],
+                                           dropout_p=self.dropout if self.training else 0.0)  # (B, H, L, Dh)
+        return self.proj(y.transpose(1, 2).reshape(B, L, A))  # (B, L, A) heads merged per token -> (B, L, W)
 
-    def time_sequences(self, seq: torch.Tensor, key_valid: torch.Tensor, n_queries: int) -> torch.Tensor:
-        """A time block on S independent sequences: (S, T, D) tokens, (S, T) valid keys -> (S, n_queries, D)."""
-        seq_q = seq[:, :n_queries] + self.drop(self.attn(self.norm1(seq), key_valid, n_queries))  # (S, Q, D)
-        return seq_q + self.drop(self.mlp(self.norm2(seq_q)))  # (S, Q, D)
+    def forward(self, x: torch.Tensor, frame_valid: torch.Tensor, feature_valid: torch.Tensor) -> torch.Tensor:
+        # x: (B, T, F); frame_valid: (B, T) bool; feature_valid: (B, F) bool
+        if self.axis == "time":
+            seq, key_valid = x, frame_valid  # (B, T, F): T tokens of width F
+        else:
+            seq, key_valid = x.transpose(1, 2), feature_valid  # (B, F, T): F tokens of width T
+        seq = seq + self.drop(self.attention(self.norm1(seq), key_valid))  # (B, L, W)
+        seq = seq + self.drop(self.ffn(self.norm2(seq)))  # (B, L, W)
+        return seq if self.axis == "time" else seq.transpose(1, 2)  # (B, T, F)
 
 
 class Head(nn.Module):
@@ -289,7 +251,7 @@ class Planner(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
         self.cfg = cfg
-        T, Fo, N, D = cfg.n_frames, cfg.n_features, cfg.n_tokens, cfg.d_model
+        T, Fo = cfg.n_frames, cfg.n_features
         self.image_encoder = make_image_encoder(cfg.image_encoder, cfg.n_frames, cfg.cnn_channels)
         image_dim = self.image_encoder.out_dim
         if cfg.variant == "mlp":
@@ -300,16 +262,11 @@ class Planner(nn.Module):
                 nn.Linear(cfg.mlp_hidden, cfg.neck_dim), nn.GELU(),
             )
         else:
-            self.value_weight = nn.Parameter(torch.empty(Fo, D))  # (F, D) per-feature scalar embedding
-            self.missing = nn.Parameter(torch.empty(Fo, D))  # (F, D) embedding of absent cells
-            self.time_pe = nn.Parameter(torch.empty(T, D))  # (T, D) time positional encoding
-            self.feature_pe = nn.Parameter(torch.empty(N, D))  # (N, D) feature positional encoding
-            for parameter in (self.value_weight, self.missing, self.time_pe, self.feature_pe):
-                nn.init.normal_(parameter, std=0.02)
-            self.image_proj = nn.Linear(image_dim, T * cfg.image_tokens * D)  # image vector -> tokens per frame
-            self.blocks = nn.ModuleList(AttentionBlock(cfg, axis) for axis in cfg.block_axes)
-            self.final_norm = nn.LayerNorm(D)
-            self.neck = nn.Sequential(nn.Linear(N * D, cfg.neck_dim), nn.GELU(), nn.Dropout(cfg.dropout))
+            self.missing = nn.Parameter(torch.zeros(Fo))  # (F,) value of cells that hold no value
+            self.position = nn.Parameter(0.02 * torch.randn(T, Fo))  # (T, F) time (rows) + feature (cols) PE
+            self.blocks = nn.ModuleList(SwapBlock(cfg, axis) for axis in cfg.block_axes)
+            self.final_norm = nn.LayerNorm(Fo)
+            self.neck = nn.Sequential(nn.Linear(T * Fo + image_dim, cfg.neck_dim), nn.GELU(), nn.Dropout(cfg.dropout))
         self.lane_change_head = Head(cfg.neck_dim, cfg.head_hidden, cfg.n_future * cfg.n_classes)
         self.speed_head = Head(cfg.neck_dim, cfg.head_hidden, cfg.n_future)
         self.bezier_head = Head(cfg.neck_dim, cfg.head_hidden, cfg.n_control_points * 2)
@@ -344,87 +301,38 @@ class Planner(nn.Module):
         vehicle_valid = vehicle_valid.expand(B, T, cfg.n_vehicles, cfg.n_vehicle_features)  # (B, T, 20, 5)
         return torch.cat([ego_valid, vehicle_valid.reshape(B, T, -1)], dim=2)  # (B, T, F)
 
-    def embed(self, objects, frame_mask, object_mask, images):
-        """Inputs -> (tokens (B, T, N, D), frame_valid (B, T), key_valid (B, T, N)); PE is added here."""
+    def embed(self, objects, frame_mask, object_mask):
+        """Inputs -> (x (B, T, F) with the positional table added, frame_valid (B, T), feature_valid (B, F))."""
         cfg = self.cfg
-        B, T, Fo = objects.shape
-        frame_mask = frame_mask.bool()
-        cell_valid = self.token_validity(frame_mask, object_mask.bool())  # (B, T, F)
-        objects = torch.where(cell_valid, objects, torch.zeros_like(objects))  # (B, T, F); NaN-safe in backward
-        values = objects[..., None] * self.value_weight  # (B, T, F, D)
-        tokens = torch.where(cell_valid[..., None], values, self.missing)  # (B, T, F, D)
-        # feature-attention keys: ego cells always (so no row is empty), vehicle cells only where present
-        key_valid = cell_valid.clone()  # (B, T, F)
-        key_valid[:, :, : cfg.n_ego_features] = True
-        image_vector = self.image_encoder(images)  # (B, image_dim)
-        image_tokens = self.image_proj(image_vector).view(B, T, cfg.image_tokens, cfg.d_model)  # (B, T, n_img, D)
-        tokens = torch.cat([tokens, image_tokens], dim=2)  # (B, T, N, D), N = F + n_img
-        image_valid = torch.ones(B, T, cfg.image_tokens, dtype=torch.bool, device=objects.device)  # (B, T, n_img)
-        key_valid = torch.cat([key_valid, image_valid], dim=2)  # (B, T, N)
-        tokens = tokens + self.time_pe[None, :, None, :] + self.feature_pe[None, None, :, :]  # (B, T, N, D)
-        return tokens, frame_mask, key_valid
+        frame_valid = frame_mask.bool()  # (B, T)
+        cell_valid = self.token_validity(frame_valid, object_mask.bool())  # (B, T, F)
+        x = torch.where(cell_valid, objects, self.missing)  # (B, T, F); NaN-safe: absent cells never read
+        feature_valid = cell_valid.any(dim=1)  # (B, F): a feature token with a value in some frame
+        feature_valid[:, : cfg.n_ego_features] = True  # ego tokens always (no row of keys is empty)
+        return x + self.position, frame_valid, feature_valid  # (B, T, F)
 
-    def absent_column_tokens(self) -> torch.Tensor:
-        """(N, T, D): the tokens of feature n at every frame when its cell is absent in all of them (as embed
-        builds them: the "missing" embedding plus both positional encodings; image columns are never absent)."""
-        cfg = self.cfg
-        missing = torch.cat([self.missing, self.missing.new_zeros(cfg.image_tokens, cfg.d_model)])  # (N, D)
-        return missing[:, None, :] + self.time_pe[None, :, :] + self.feature_pe[:, None, :]  # (N, T, D)
+    def torso(self, x, frame_valid, feature_valid) -> torch.Tensor:
+        """(B, T, F) -> (B, T, F) through every block."""
+        for block in self.blocks:
+            x = block(x, frame_valid, feature_valid)  # (B, T, F)
+        return x
 
-    def leading_time_blocks(self, x, frame_valid, key_valid) -> tuple[torch.Tensor, int]:
-        """Run the torso's leading time blocks, computing only the columns that can differ between samples.
-
-        A time block mixes only the T tokens of one (sample, feature) column. A column whose cells are absent
-        in all T frames of a sample whose T frames all exist holds the same tokens in every such sample, so
-        its output is that of `absent_column_tokens` through the same blocks, computed once. Most vehicle
-        slots are empty on a highway (3-5 of 20 are within 100 m at 15-25 veh/km), so this skips ~70 % of
-        the first block. Inference only (with dropout the columns would differ). Returns (the tokens after
-        those blocks, (B, T, N, D), or (B, 1, N, D) if they include the last block; how many blocks ran).
-        """
-        B, T, N, D = x.shape
-        n_lead = 0
-        while n_lead < len(self.blocks) and self.blocks[n_lead].axis == "time":
-            n_lead += 1
-        last = len(self.blocks) - 1
-        live = key_valid.any(dim=1) | ~frame_valid.all(dim=1, keepdim=True)  # (B, N) columns to compute
-        seq = x.transpose(1, 2)[live]  # (M, T, D) the live columns
-        seq_keys = frame_valid[:, None, :].expand(B, N, T)[live]  # (M, T)
-        absent = self.absent_column_tokens()  # (N, T, D)
-        absent_keys = frame_valid.new_ones(N, T)  # (N, T)
-        for index in range(n_lead):
-            n_queries = 1 if index == last else T
-            seq = self.blocks[index].time_sequences(seq, seq_keys, n_queries)  # (M, Q, D)
-            absent = self.blocks[index].time_sequences(absent, absent_keys, n_queries)  # (N, Q, D)
-        out = absent[None].expand(B, N, absent.shape[1], D).clone()  # (B, N, Q, D)
-        out[live] = seq
-        return out.transpose(1, 2), n_lead  # (B, Q, N, D)
-
-    def encode(self, objects, frame_mask, object_mask, images, fold_absent: bool = True) -> torch.Tensor:
-        """Inputs -> (B, neck_dim) shared representation for the heads.
-
-        fold_absent: in eval mode, compute the leading time blocks only for the columns that are not absent
-        throughout (see leading_time_blocks); False runs every column (the same result, for tests).
-        """
-        cfg = self.cfg
+    def encode(self, objects, frame_mask, object_mask, images) -> torch.Tensor:
+        """Inputs -> (B, neck_dim) shared representation for the heads."""
         B = objects.shape[0]
-        if cfg.variant == "mlp":
+        image_vector = self.image_encoder(images)  # (B, image_dim)
+        if self.cfg.variant == "mlp":
             cell_valid = self.token_validity(frame_mask.bool(), object_mask.bool())  # (B, T, F)
             flat = torch.cat([
                 torch.where(cell_valid, objects, torch.zeros_like(objects)).reshape(B, -1),  # (B, T*F), absent = 0
                 frame_mask.float(),  # (B, T)
                 object_mask.float().reshape(B, -1),  # (B, T*20)
-                self.image_encoder(images),  # (B, image_dim)
+                image_vector,  # (B, image_dim)
             ], dim=1)
             return self.trunk(flat)  # (B, neck_dim)
-        x, frame_valid, key_valid = self.embed(objects, frame_mask, object_mask, images)  # (B, T, N, D)
-        last = len(self.blocks) - 1
-        start = 0
-        if fold_absent and not self.training and self.blocks[0].axis == "time":
-            x, start = self.leading_time_blocks(x, frame_valid, key_valid)  # (B, T or 1, N, D)
-        for index in range(start, len(self.blocks)):
-            x = self.blocks[index](x, frame_valid, key_valid, newest_only=index == last)  # last: (B, 1, N, D)
-        newest = self.final_norm(x[:, 0])  # (B, N, D): frame 0 (time t), always valid, has attended to the history
-        return self.neck(newest.reshape(B, -1))  # (B, N*D) -> (B, neck_dim)
+        x = self.torso(*self.embed(objects, frame_mask, object_mask))  # (B, T, F)
+        flat = torch.cat([self.final_norm(x).reshape(B, -1), image_vector], dim=1)  # (B, T*F + image_dim)
+        return self.neck(flat)  # (B, neck_dim)
 
     def forward(self, objects, frame_mask, object_mask, images) -> dict[str, torch.Tensor]:
         self.check_inputs(objects, frame_mask, object_mask, images)

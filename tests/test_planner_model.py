@@ -1,4 +1,4 @@
-"""Planner model: shapes, config, swap locality, masking, overfitting, determinism (CPU, small preset)."""
+"""Planner model: shapes, config, interaction structure of the torso, masking, overfitting, determinism."""
 
 import json
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from planner.losses import planner_loss
-from planner.model import (PRESETS, VARIANTS, AttentionBlock, ModelConfig, Planner, make_config, uses_aux,
+from planner.model import (PRESETS, VARIANTS, ModelConfig, Planner, SwapBlock, make_config, uses_aux,
                            uses_swap)
 
 T, F, V = 6, 106, 20
@@ -69,12 +69,12 @@ def test_output_shapes_paper(variant):
 
 def test_paper_preset_numbers():
     cfg = make_config("swap_aux", "paper")
-    assert (cfg.image_encoder, cfg.n_blocks, cfg.n_heads, cfg.d_model) == ("resnet18", 5, 8, 64)
+    assert (cfg.image_encoder, cfg.n_blocks, cfg.n_heads, cfg.attn_dim) == ("resnet18", 5, 8, 512)
     assert cfg.block_axes == ("time", "feature", "time", "feature", "time")
     assert make_config("transformer", "paper").block_axes == ("time",) * 5
     assert make_config("mlp", "paper").block_axes == ()
     small = make_config("swap_aux", "small")
-    assert (small.image_encoder, small.d_model, small.n_heads) == ("small_cnn", 32, 2)
+    assert (small.image_encoder, small.attn_dim, small.n_heads) == ("small_cnn", 64, 2)
     assert 2 <= small.n_blocks <= 4
 
 
@@ -118,104 +118,150 @@ def test_wrong_input_shape_raises():
         model(objects, frame_mask, object_mask, images[:, :, :64])
 
 
-# ---------------------------------------------------------------- swap locality
+# ---------------------------------------------------------------- interaction structure
 
-def changed_tokens(a, b):
-    """(B, T, N, D) x 2 -> (B, T, N) bool: which tokens differ."""
-    return (a - b).abs().amax(dim=-1) > 1e-6
+def changed(a, b):
+    """(B, T, F) x 2 -> (B, T, F) bool: which cells differ."""
+    return (a - b).abs() > 1e-6
 
 
-def test_swap_blocks_are_local():
-    torch.manual_seed(0)
-    model = Planner(make_config("swap_aux", "small")).eval()
-    objects, frame_mask, object_mask, images = make_inputs(B=3, all_valid=True)
-    b, t, f = 1, 2, 6 + 5 * 3 + 1  # sample 1, frame t-2 s, vehicle 3's x
-    perturbed = objects.clone()
-    perturbed[b, t, f] += 1.5
+def block_inputs(B=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(B, T, F, generator=g)  # (B, T, F), positional table already added
+    return x, torch.ones(B, T, dtype=torch.bool), torch.ones(B, F, dtype=torch.bool)
+
+
+def test_paper_preset_attention_width():
+    cfg = make_config("swap_aux", "paper")
+    assert (cfg.attn_dim, cfg.n_heads) == (512, 8)  # the paper's q/k/v 512 wide, 8 heads
+    model = Planner(cfg)
     time_block, feature_block = model.blocks[0], model.blocks[1]
-    assert (time_block.axis, feature_block.axis) == ("time", "feature")
-    with torch.no_grad():
-        x0, frame_valid, key_valid = model.embed(objects, frame_mask, object_mask, images)  # (B, T, N, D)
-        x1, _, _ = model.embed(perturbed, frame_mask, object_mask, images)
-        # the embedding (with its positional encoding) is per cell: only token (b, t, f) moves
-        only_cell = torch.zeros(x0.shape[:3], dtype=torch.bool)
-        only_cell[b, t, f] = True
-        assert torch.equal(changed_tokens(x0, x1), only_cell)
-        # time block: only (b, *, f) changes, and all T of them do
-        y0, y1 = time_block(x0, frame_valid, key_valid), time_block(x1, frame_valid, key_valid)
-        expected = torch.zeros_like(only_cell)
-        expected[b, :, f] = True
-        assert torch.equal(changed_tokens(y0, y1), expected)
-        # feature block: only (b, t, *) changes, and all N of them do
-        z0, z1 = feature_block(x0, frame_valid, key_valid), feature_block(x1, frame_valid, key_valid)
-        expected = torch.zeros_like(only_cell)
-        expected[b, t, :] = True
-        assert torch.equal(changed_tokens(z0, z1), expected)
+    assert tuple(time_block.qkv.weight.shape) == (3 * 512, F)  # frame tokens of width F -> q, k, v
+    assert tuple(feature_block.qkv.weight.shape) == (3 * 512, T)  # feature tokens of width T -> q, k, v
+    assert tuple(time_block.proj.weight.shape) == (F, 512) and tuple(feature_block.proj.weight.shape) == (T, 512)
 
 
-def test_attention_block_locality_on_raw_tokens():
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_attention_runs_over_the_paper_tokens(variant, monkeypatch):
+    """Every attention call of a forward pass: time blocks attend over T frame tokens, feature blocks over F
+    feature tokens (swap variants alternate, starting with time); mlp calls no attention at all."""
+    seen = []
+    original = torch.nn.functional.scaled_dot_product_attention
+
+    def spy(q, k, v, **kwargs):
+        seen.append(tuple(q.shape))  # (B, H, L, A / H)
+        return original(q, k, v, **kwargs)
+
+    monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", spy)
     torch.manual_seed(0)
-    cfg = make_config("swap_aux", "small")
-    B, N, D = 2, 9, cfg.d_model
-    x0 = torch.randn(B, T, N, D)
-    x1 = x0.clone()
-    x1[0, 4, 7] += torch.randn(D)
-    frame_valid = torch.ones(B, T, dtype=torch.bool)
-    token_valid = torch.ones(B, T, N, dtype=torch.bool)
-    for axis, index in (("time", (0, slice(None), 7)), ("feature", (0, 4, slice(None)))):
-        block = AttentionBlock(cfg, axis).eval()
-        with torch.no_grad():
-            diff = changed_tokens(block(x0, frame_valid, token_valid), block(x1, frame_valid, token_valid))
-        expected = torch.zeros(B, T, N, dtype=torch.bool)
-        expected[index] = True
-        assert torch.equal(diff, expected), axis
+    cfg = make_config(variant, "small")
+    model = Planner(cfg).eval()
+    with torch.no_grad():
+        model(*make_inputs(B=2))
+    head = cfg.attn_dim // cfg.n_heads
+    expected = [(2, cfg.n_heads, T if axis == "time" else F, head) for axis in cfg.block_axes]
+    assert seen == expected
+    if variant == "mlp":
+        assert seen == [] and not any(isinstance(m, SwapBlock) for m in model.modules())
+    elif uses_swap(variant):
+        assert cfg.block_axes[:3] == ("time", "feature", "time")
+    else:
+        assert set(cfg.block_axes) == {"time"}
+
+
+def test_time_block_mixes_the_features_of_a_frame_token():
+    """Only frame 0 is a key: frame 3's output depends on frame 3 alone, and on all 106 of its features."""
+    torch.manual_seed(0)
+    block = SwapBlock(make_config("transformer", "small"), "time").eval()
+    x, frame_valid, feature_valid = block_inputs()
+    frame_valid[:, 1:] = False
+    perturbed = x.clone()
+    perturbed[1, 3, 6 + 5 * 2 + 1] += 1.5  # sample 1, frame t-3 s, vehicle 2's x
+    with torch.no_grad():
+        diff = changed(block(x, frame_valid, feature_valid), block(perturbed, frame_valid, feature_valid))
+    expected = torch.zeros(3, T, F, dtype=torch.bool)
+    expected[1, 3, :] = True  # the whole frame token, no other frame, no other sample
+    assert torch.equal(diff, expected)
+    # with every frame a key, the perturbation reaches every frame and feature of sample 1 (attention)
+    frame_valid[:] = True
+    with torch.no_grad():
+        diff = changed(block(x, frame_valid, feature_valid), block(perturbed, frame_valid, feature_valid))
+    expected[1] = True
+    assert torch.equal(diff, expected)
+
+
+def test_feature_block_mixes_the_time_steps_of_a_feature_token():
+    """Only the ego features are keys: a vehicle feature's output depends on its own 6 values alone."""
+    torch.manual_seed(0)
+    block = SwapBlock(make_config("swap_aux", "small"), "feature").eval()
+    x, frame_valid, feature_valid = block_inputs()
+    feature_valid[:, 6:] = False
+    f = 6 + 5 * 4 + 0  # vehicle 4's speed
+    perturbed = x.clone()
+    perturbed[2, 1, f] -= 2.0
+    with torch.no_grad():
+        diff = changed(block(x, frame_valid, feature_valid), block(perturbed, frame_valid, feature_valid))
+    expected = torch.zeros(3, T, F, dtype=torch.bool)
+    expected[2, :, f] = True  # the whole feature token (all 6 frames), no other feature, no other sample
+    assert torch.equal(diff, expected)
+    feature_valid[:] = True
+    with torch.no_grad():
+        diff = changed(block(x, frame_valid, feature_valid), block(perturbed, frame_valid, feature_valid))
+    expected[2] = True
+    assert torch.equal(diff, expected)
 
 
 @pytest.mark.parametrize("axis", ["time", "feature"])
-def test_newest_only_block_equals_frame_0_of_the_full_block(axis):
+def test_blocks_are_equivariant_over_their_tokens_only(axis):
+    """A time block commutes with reordering frames (its tokens), not features; a feature block the reverse."""
     torch.manual_seed(0)
-    block = AttentionBlock(make_config("swap_aux", "small"), axis).eval()
-    tokens = torch.randn(3, T, 9, block.norm1.normalized_shape[0])  # (B, T, N, D)
-    frame_valid = torch.ones(3, T, dtype=torch.bool)
-    frame_valid[1, 2:] = False  # sample 1's old frames are missing keys
-    token_valid = torch.rand(3, T, 9) > 0.3
-    token_valid[..., 0] = True
+    block = SwapBlock(make_config("swap_aux", "small"), axis).eval()
+    x, frame_valid, feature_valid = block_inputs()
+    frames, features = torch.randperm(T), torch.randperm(F)
     with torch.no_grad():
-        full = block(tokens, frame_valid, token_valid)  # (B, T, N, D)
-        newest = block(tokens, frame_valid, token_valid, newest_only=True)  # (B, 1, N, D)
-    assert newest.shape == (3, 1, 9, tokens.shape[-1])
-    torch.testing.assert_close(newest[:, 0], full[:, 0], rtol=1e-5, atol=1e-6)
+        y = block(x, frame_valid, feature_valid)
+        by_frames = block(x[:, frames], frame_valid, feature_valid)
+        by_features = block(x[:, :, features], frame_valid, feature_valid)
+    tokens, channels = (by_frames, by_features) if axis == "time" else (by_features, by_frames)
+    reference_tokens, reference_channels = ((y[:, frames], y[:, :, features]) if axis == "time"
+                                            else (y[:, :, features], y[:, frames]))
+    torch.testing.assert_close(tokens, reference_tokens, rtol=1e-4, atol=1e-5)
+    assert not torch.allclose(channels, reference_channels, atol=1e-3)
 
 
-@pytest.mark.parametrize("variant", ["transformer", "swap_aux"])
-def test_model_output_equals_the_unpruned_torso(variant):
-    """The last block computes frame 0 only; the outputs equal running every block on every frame."""
-    torch.manual_seed(0)
-    model = Planner(make_config(variant, "small")).eval()
-    inputs = make_inputs(B=3)
-    with torch.no_grad():
-        out = model(*inputs)
-        x, frame_valid, key_valid = model.embed(*inputs)
-        for block in model.blocks:
-            x = block(x, frame_valid, key_valid)  # (B, T, N, D), every frame
-        h = model.neck(model.final_norm(x)[:, 0].reshape(3, -1))
-        torch.testing.assert_close(out["speed"], model.speed_head(h), rtol=1e-5, atol=1e-5)
-        torch.testing.assert_close(out["lane_change"], model.lane_change_head(h).view(3, 5, 4), rtol=1e-5, atol=1e-5)
-
-
-@pytest.mark.parametrize("variant", ["swap_aux", "transformer"])
-def test_folding_absent_columns_gives_the_same_encoding(variant):
-    """Eval mode computes the leading time blocks only for columns not absent throughout: same result."""
+@pytest.mark.parametrize("variant", [v for v in VARIANTS if v != "mlp"])
+def test_features_interact_in_every_attention_variant(variant):
+    """The issue's probe: the ego speed now moves every one of the 6 x 106 torso outputs of its sample."""
     torch.manual_seed(0)
     model = Planner(make_config(variant, "small")).eval()
-    objects, frame_mask, object_mask, images = make_inputs(B=6)
-    object_mask[:] = (torch.arange(V) < torch.tensor([0, 1, 3, 5, 20, 2])[:, None])[:, None, :]  # nearest first
-    object_mask[3, 4:, 5] = True  # a vehicle that was near only in old frames keeps its column live
-    frame_mask[5, 3:] = False  # an episode start: its absent columns see other keys, so they stay live
+    objects, frame_mask, object_mask, images = make_inputs(B=3, all_valid=True)
+    perturbed = objects.clone()
+    perturbed[0, 0, 0] += 1.0  # sample 0, ego speed now
     with torch.no_grad():
-        folded = model.encode(objects, frame_mask, object_mask, images)
-        full = model.encode(objects, frame_mask, object_mask, images, fold_absent=False)
-    torch.testing.assert_close(folded, full, rtol=1e-5, atol=1e-6)
+        y0 = model.torso(*model.embed(objects, frame_mask, object_mask))
+        y1 = model.torso(*model.embed(perturbed, frame_mask, object_mask))
+    diff = changed(y0, y1)
+    assert diff[0].all() and not diff[1:].any()
+
+
+@pytest.mark.parametrize("n_blocks", [1, 2, 3, 4])
+def test_torso_keeps_the_readout_orientation_for_any_depth(n_blocks):
+    torch.manual_seed(0)
+    model = Planner(make_config("swap_aux", "small", n_blocks=n_blocks)).eval()
+    inputs = make_inputs(B=2)
+    x, frame_valid, feature_valid = model.embed(*inputs[:3])
+    assert tuple(model.torso(x, frame_valid, feature_valid).shape) == (2, T, F)
+    with torch.no_grad():
+        assert tuple(model(*inputs)["speed"].shape) == (2, 5)
+
+
+def test_positional_table_is_added_before_the_torso():
+    torch.manual_seed(0)
+    model = Planner(make_config("transformer", "small")).eval()
+    objects, frame_mask, object_mask, images = make_inputs(B=2, all_valid=True)
+    with torch.no_grad():
+        x, _, _ = model.embed(objects, frame_mask, object_mask)
+    torch.testing.assert_close(x, objects + model.position)
 
 
 def test_swap_model_mixes_time_and_keeps_samples_apart():
@@ -223,7 +269,7 @@ def test_swap_model_mixes_time_and_keeps_samples_apart():
     model = Planner(make_config("swap_aux", "small")).eval()
     objects, frame_mask, object_mask, images = make_inputs(B=3)
     perturbed = objects.clone()
-    perturbed[0, 4, 0] += 2.0  # sample 0, ego speed at t-4 s: reaches the outputs only via time attention
+    perturbed[0, 4, 0] += 2.0  # sample 0, ego speed at t-4 s
     with torch.no_grad():
         out0 = model(objects, frame_mask, object_mask, images)
         out1 = model(perturbed, frame_mask, object_mask, images)
@@ -289,4 +335,4 @@ def test_same_seed_same_weights_and_loss():
     assert loss_a == loss_b
     torch.manual_seed(124)
     other = Planner(make_config("swap_aux", "small")).state_dict()
-    assert not torch.equal(other["value_weight"], state_a["value_weight"])
+    assert not torch.equal(other["position"], state_a["position"])

@@ -1,0 +1,70 @@
+"""Parameters and forward FLOPs per sample of every planner variant and preset.
+
+    python -m planner.flops            # Markdown table (the one in the README)
+
+FLOPs are counted by torch.utils.flop_counter.FlopCounterMode on one forward pass of a batch of 8 in eval
+mode, divided by 8: matrix multiplies, convolutions and attention, 2 FLOPs per multiply-add (norms,
+activations and element-wise work are not counted). The counter does not see inside CPU
+scaled_dot_product_attention, so its two products are added by formula: 4 L^2 A FLOPs per block and sample
+(L tokens: T = 6 for a time block, F = 106 for a feature block; A the q/k/v width). "torso" is the attention
+blocks alone (the object history), "image" the image encoder alone.
+"""
+from __future__ import annotations
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from planner.model import PRESETS, VARIANTS, Planner, make_config
+
+BATCH = 8
+
+
+def _inputs(cfg, batch: int = BATCH):
+    """Valid random inputs at the real sizes: (objects, frame_mask, object_mask, images)."""
+    g = torch.Generator().manual_seed(0)
+    T, F, V = cfg.n_frames, cfg.n_features, cfg.n_vehicles
+    return (torch.randn(batch, T, F, generator=g), torch.ones(batch, T, dtype=torch.bool),
+            torch.ones(batch, T, V, dtype=torch.bool),
+            torch.rand(batch, T, cfg.image_height, cfg.image_width, generator=g))
+
+
+def _count(fn) -> int:
+    counter = FlopCounterMode(display=False)
+    with counter, torch.no_grad():
+        fn()
+    return int(counter.get_total_flops())
+
+
+def model_costs(variant: str, preset: str) -> dict:
+    """{"parameters", "forward_flops", "torso_flops", "image_flops"} per sample for one variant and preset."""
+    torch.manual_seed(0)
+    model = Planner(make_config(variant, preset)).eval()
+    inputs = _inputs(model.cfg)
+    total = _count(lambda: model(*inputs))
+    image = _count(lambda: model.image_encoder(inputs[3]))
+    torso = 0
+    if variant != "mlp":
+        embedded = model.embed(*inputs[:3])
+        torso = _count(lambda: model.torso(*embedded))
+        cfg = model.cfg
+        attention = sum(4 * (cfg.n_frames if axis == "time" else cfg.n_features) ** 2 * cfg.attn_dim
+                        for axis in cfg.block_axes)
+        torso += attention * BATCH
+        total += attention * BATCH
+    return {"parameters": model.num_parameters(), "forward_flops": total // BATCH,
+            "torso_flops": torso // BATCH, "image_flops": image // BATCH}
+
+
+def table() -> str:
+    lines = ["| preset | variant | parameters | forward FLOPs / sample | of which torso | of which image |",
+             "|---|---|---:|---:|---:|---:|"]
+    for preset in PRESETS:
+        for variant in VARIANTS:
+            c = model_costs(variant, preset)
+            lines.append(f"| {preset} | {variant} | {c['parameters']:,} | {c['forward_flops'] / 1e6:,.2f} M | "
+                         f"{c['torso_flops'] / 1e6:,.2f} M | {c['image_flops'] / 1e6:,.2f} M |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(table())
