@@ -17,7 +17,10 @@ One sample (a batch adds a leading B):
                                        normaliser's lookup table), or the raw uint8 with image_dtype="uint8"
                                        (the trainer ships uint8 and converts on the device: 4x less to move)
     lane_change      (5,) int64        future_label: 0 keep, 1 left, 2 right, 3 transition
-    speed            (5,) float32      normalised future_speed
+    speed            (5,) float32      normalised speed targets: speed_target "future" (the paper's): the
+                                       ego's realised speed at t+0.5 ... t+2.5 s (future_speed); "set": the
+                                       expert's set speed at t, t+0.5 ... t+2.0 s (set_speed rows 25 steps
+                                       apart, the last sample of the episode where the episode ends first)
     future_points    (5, 2) float32    normalised future_xy (per-axis scale, no shift)
     car_network      (21, 21) float32  normalised ego + 20 objects distance matrix (0 outside the mask)
     car_network_mask (21, 21) bool     both nodes exist
@@ -118,12 +121,38 @@ def class_counts(dataset, rows, n_classes: int = 4) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------- dataset
+SPEED_TARGETS = ("future", "set")
+SET_SPEED_SPACING_STEPS = 25  # 0.5 s at 50 Hz, the spacing of the future labels
+
+
+def episode_end_of_row(dataset) -> np.ndarray:
+    """(n_samples,) int64: one past the last row of each row's episode."""
+    counts = np.asarray(dataset.episodes["samples"], np.int64)
+    return np.repeat(np.asarray(dataset.episodes["start_row"], np.int64) + counts, counts)
+
+
+def set_speed_targets(dataset, rows, episode_end=None) -> np.ndarray:
+    """(B, 5) float32 [m/s]: the expert's set speed at t, t+0.5 s, ... t+2.0 s of each row (the times of
+    future_label), taken from the rows 25 steps apart in the same episode, clamped to its last sample.
+    episode_end: episode_end_of_row(dataset), if already computed."""
+    rows = np.asarray(rows, np.int64)
+    episode_end = episode_end_of_row(dataset) if episode_end is None else episode_end
+    future = rows[:, None] + SET_SPEED_SPACING_STEPS * np.arange(5)[None, :]  # (B, 5)
+    future = np.minimum(future, episode_end[rows][:, None] - 1)
+    return dataset.take("set_speed", future.reshape(-1)).reshape(future.shape).astype(np.float32)
+
+
 class PlannerData(torch.utils.data.Dataset):
     """Samples of the given rows of a hwysim dataset; see the module docstring for the fields."""
 
-    def __init__(self, dataset, rows, normaliser: Normaliser, track, image_dtype: str = "float32"):
+    def __init__(self, dataset, rows, normaliser: Normaliser, track, image_dtype: str = "float32",
+                 speed_target: str = "future"):
         if image_dtype not in ("float32", "uint8"):
             raise ValueError(f"image_dtype must be float32 or uint8, got {image_dtype!r}")
+        if speed_target not in SPEED_TARGETS:
+            raise ValueError(f"speed_target must be one of {', '.join(SPEED_TARGETS)}, got {speed_target!r}")
+        self.speed_target = speed_target
+        self.episode_end = episode_end_of_row(dataset) if speed_target == "set" else None
         self.dataset = dataset
         self.rows = np.asarray(rows, np.int64)
         self.normaliser = normaliser
@@ -154,13 +183,17 @@ class PlannerData(torch.utils.data.Dataset):
         if self.image_dtype == "float32":
             images = norm.images(images)
         dist, cn_mask = ds.car_network(rows)  # (B, 21, 21)
+        if self.speed_target == "future":
+            speed = ds.take("future_speed", rows)  # (B, 5) [m/s]
+        else:
+            speed = set_speed_targets(ds, rows, self.episode_end)  # (B, 5) [m/s]
         return {
             "objects": torch.from_numpy(objects),
             "frame_mask": torch.from_numpy(frame_valid),
             "object_mask": torch.from_numpy(object_mask),
             "images": torch.from_numpy(np.ascontiguousarray(images)),
             "lane_change": torch.from_numpy(ds.take("future_label", rows).astype(np.int64)),
-            "speed": torch.from_numpy(norm.speed(ds.take("future_speed", rows))),
+            "speed": torch.from_numpy(norm.speed(speed)),  # (B, 5)
             "future_points": torch.from_numpy(norm.points(ds.take("future_xy", rows))),
             "car_network": torch.from_numpy(norm.car_network(dist, cn_mask)),
             "car_network_mask": torch.from_numpy(cn_mask),

@@ -15,7 +15,10 @@ points at +0.5, +1.0, ..., +2.5 s are compared with B(t_i) at t_i = i / 5, i = 1
 point at t = 1). Each point is weighted by w_i = exp(1 / (K - i)) - 1 with i = 0..4 indexing the points and
 K = 5 (the number of points): w = (e^0.2 - 1, e^0.25 - 1, e^(1/3) - 1, e^0.5 - 1, e - 1)
   ~= (0.221, 0.284, 0.396, 0.649, 1.718), finite and increasing, so farther points weigh more. The weights are
-not normalised. L_BZ = mean over samples, points and both coordinates of w_i * (B(t_i) - p_i)^2.
+not normalised. L_BZ = mean over samples, points and both coordinates of w_i * (B(t_i) - p_i)^2, in METRES
+(square metres), as the paper's: the loader's per-axis scaled points and the predicted control points are
+multiplied back by the normaliser's points_scale (sx, sy) [m] first (a Bezier curve commutes with a per-axis
+scaling). Without that, 1 m of lateral error would cost (sx / sy)^2 ~ 330 times 1 m of longitudinal error.
 """
 
 from __future__ import annotations
@@ -82,10 +85,17 @@ def speed_loss(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return F.mse_loss(predicted, target.to(predicted))
 
 
-def bezier_loss(control: torch.Tensor, future_points: torch.Tensor, weights: torch.Tensor | None = None) -> torch.Tensor:
-    """L_BZ: control (B, 4, 2), future_points (B, n, 2) -> scalar (see module docstring)."""
+def bezier_loss(control: torch.Tensor, future_points: torch.Tensor, weights: torch.Tensor | None = None,
+                points_scale=None) -> torch.Tensor:
+    """L_BZ: control (B, 4, 2), future_points (B, n, 2) -> scalar (see module docstring).
+
+    points_scale: (2,) metres per unit of both inputs (the normaliser's points_scale); None: already metres.
+    """
     n = future_points.shape[1]
     weights = bezier_weights(n) if weights is None else weights  # K = n = 5
+    if points_scale is not None:
+        scale = torch.as_tensor(points_scale, dtype=control.dtype, device=control.device)  # (2,) [m / unit]
+        control, future_points = control * scale, future_points.to(control) * scale  # [m]
     curve = bezier_points(control, bezier_times(n))  # (B, n, 2)
     squared = (curve - future_points.to(curve)) ** 2  # (B, n, 2)
     return (squared * weights.to(curve)[None, :, None]).mean()
@@ -115,8 +125,11 @@ def inverse_frequency_weights(counts) -> torch.Tensor:
     return weights.float()
 
 
-def planner_loss(outputs: dict, targets: dict, variant: str, class_weights: torch.Tensor | None = None) -> dict:
+def planner_loss(outputs: dict, targets: dict, variant: str, class_weights: torch.Tensor | None = None,
+                 points_scale=None) -> dict:
     """Loss pieces and their plain sum (the paper's total, all coefficients 1).
+
+    points_scale: (2,) [m] the normaliser's points scale, so that L_BZ is in metres (None: points in metres).
 
     Returns {"lane_change", "speed", "total"} and, for aux variants only, also {"bezier", "car_network"};
     for non-aux variants the aux outputs are not used at all (no gradient reaches the aux heads).
@@ -126,7 +139,7 @@ def planner_loss(outputs: dict, targets: dict, variant: str, class_weights: torc
         "speed": speed_loss(outputs["speed"], targets["speed"]),
     }
     if uses_aux(variant):
-        pieces["bezier"] = bezier_loss(outputs["bezier"], targets["future_points"])
+        pieces["bezier"] = bezier_loss(outputs["bezier"], targets["future_points"], points_scale=points_scale)
         pieces["car_network"] = car_network_loss(outputs["car_network"], targets["car_network"],
                                                  targets["car_network_mask"])
     pieces["total"] = sum(pieces.values())

@@ -136,5 +136,17 @@ def classification_metrics(confusion: torch.Tensor, prefix: str = "lc") -> dict:
     return out
 
 
+SELECTION_SPEED_WEIGHT = 0.1  # per m/s: 1 m/s of step-0 speed error costs as much as 0.1 of step-0 macro-F1
+
+
+def selection_score(record: dict) -> float | None:
+    """Score of a validation record for picking best.pt (higher is better): step-0 lane-change macro-F1 minus
+    0.1 x step-0 speed MAE [m/s] (the two outputs the closed-loop policy acts on); None without validation."""
+    f1, mae = record.get("val_lc0_macro_f1"), record.get("val_speed0_mae")
+    if not (is_finite_number(f1) and is_finite_number(mae)):
+        return None
+    return float(f1) - SELECTION_SPEED_WEIGHT * float(mae)
+
+
 def is_finite_number(value) -> bool:
     return isinstance(value, (int, float)) and math.isfinite(value)

@@ -1,8 +1,8 @@
 """`hwysim train`: supervised training of the planner variants (SPEC section 6).
 
     hwysim train --data DATA --out RUN --model swap_aux [--preset small|paper] [--epochs 10] [--batch-size 256]
-                 [--lr 1e-4] [--seed 0] [--workers 0] [--val-fraction 0.1] [--max-steps N] [--resume [CKPT]]
-                 [--device auto|cpu|cuda]
+                 [--lr 1e-4] [--seed 0] [--workers 0] [--val-fraction 0.1] [--max-steps N] [--val-every N]
+                 [--speed-target future|set] [--resume [CKPT]] [--device auto|cpu|cuda]
     python -m torch.distributed.run --nproc_per_node 2 -m hwysim.cli train ...   # DDP, unchanged flags
 
 What a run does
@@ -14,10 +14,16 @@ What a run does
        fits the normalisation on the training split (planner/normalise.py) and the inverse-frequency class
        weights of the cross-entropy from the training split's future_label counts over all 5 steps
        (w_c = n / (C n_c), planner/losses.py); prints the parameter count and the class weights.
-    3. Trains with Adam (lr 1e-4, batch 256 per process by default): loss = planner_loss (CE + MSE speed, plus
-       Bezier and car network for the aux variants). A tqdm bar shows samples/s (all ranks together).
-    4. After each epoch (and when --max-steps stops it mid-epoch): validation metrics (planner/metrics.py),
-       then RUN/checkpoint.pt (atomic; planner/checkpoint.py lists its contents), RUN/metrics.jsonl
+    3. Trains with Adam (the paper's: lr 1e-4, betas (0.5, 0.999), batch 256 per process by default): loss =
+       planner_loss (CE + MSE speed, plus Bezier in metres and car network for the aux variants). The speed
+       head learns --speed-target: "future" (the paper's, the ego's realised speed at +0.5 ... +2.5 s) or
+       "set" (the expert's set speed at t ... t+2.0 s, what the policy feeds back as the set speed; see the
+       README for the measurement). A tqdm bar shows samples/s (all ranks together).
+    4. After each epoch, every --val-every steps and when --max-steps stops it: validation metrics
+       (planner/metrics.py), then RUN/checkpoint.pt (atomic; planner/checkpoint.py lists its contents); when
+       the validation score (metrics.selection_score: step-0 macro-F1 - 0.1 x step-0 speed MAE [m/s]) is the
+       best so far, the same payload also as RUN/best.pt (without validation every checkpoint is the
+       best); RUN/metrics.jsonl
        (one JSON object per epoch, rewritten atomically from the checkpoint's history) and
        RUN/training.rrd (a Rerun recording of the curves: train/* on the `step` timeline, epoch/* and val/*
        on `step` and `epoch`; rebuilt whole each time, so a resumed run still has one complete file;
@@ -59,20 +65,23 @@ from hwysim.errors import ConfigError
 from planner.checkpoint import (CheckpointError, check_resume, dataset_identity, load_checkpoint, rng_state,
                                 save_checkpoint, set_rng_state)
 from planner.data import INPUT_KEYS, TARGET_KEYS, EpochBatchSampler, PlannerData, class_counts, make_loader
-from planner.data import make_per_sample_loader, split_episodes
+from planner.data import SPEED_TARGETS, make_per_sample_loader, split_episodes
 from planner.losses import inverse_frequency_weights, planner_loss
-from planner.metrics import CLASS_NAMES, MetricAccumulator
+from planner.metrics import CLASS_NAMES, MetricAccumulator, selection_score
 from planner.model import PRESETS, VARIANTS, ModelConfig, Planner, make_config, uses_aux
 from planner.normalise import OBJECT_COLUMNS, Normaliser
 
 CHECKPOINT_NAME = "checkpoint.pt"
+BEST_NAME = "best.pt"
+ADAM_BETAS = (0.5, 0.999)  # the paper's code
 METRICS_NAME = "metrics.jsonl"
 RERUN_NAME = "training.rrd"
-RUN_FILES = (CHECKPOINT_NAME, METRICS_NAME, RERUN_NAME)
-DEFAULTS = {"preset": "small", "batch_size": 256, "lr": 1e-4, "seed": 0, "val_fraction": 0.1}
+RUN_FILES = (CHECKPOINT_NAME, BEST_NAME, METRICS_NAME, RERUN_NAME)
+DEFAULTS = {"preset": "small", "batch_size": 256, "lr": 1e-4, "seed": 0, "val_fraction": 0.1,
+            "speed_target": "future"}
 # dataset columns the trainer reads (checked up front)
 NEEDED_COLUMNS = tuple(OBJECT_COLUMNS) + ("ego_x", "ego_y", "ego_heading", "future_xy", "future_speed",
-                                          "future_label")
+                                          "future_label", "set_speed")
 
 
 @dataclass
@@ -88,6 +97,8 @@ class TrainOptions:
     workers: int = 0
     max_steps: int | None = None
     val_fraction: float | None = None  # None: 0.1, or the checkpoint's
+    speed_target: str | None = None  # None: "future", or the checkpoint's
+    val_every: int | None = None  # optimiser steps between validations (and checkpoints) within an epoch
     resume: str | None = None  # a checkpoint path, or "auto" for OUT/checkpoint.pt
     device: str = "auto"
     limit_train_batches: int | None = None  # batches per epoch and process (smoke tests)
@@ -102,10 +113,13 @@ class TrainOptions:
             raise ConfigError(f"unknown --model {self.model!r}; allowed: {', '.join(VARIANTS)}")
         if self.preset is not None and self.preset not in PRESETS:
             raise ConfigError(f"unknown --preset {self.preset!r}; allowed: {', '.join(PRESETS)}")
+        if self.speed_target is not None and self.speed_target not in SPEED_TARGETS:
+            raise ConfigError(f"unknown --speed-target {self.speed_target!r}; allowed: {', '.join(SPEED_TARGETS)}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ConfigError(f"unknown --device {self.device!r}; allowed: auto, cpu, cuda")
         checks = [("--epochs", self.epochs, 1), ("--workers", self.workers, 0), ("--log-every", self.log_every, 1)]
         for flag, value, low in checks + [("--batch-size", self.batch_size, 1), ("--max-steps", self.max_steps, 1),
+                                          ("--val-every", self.val_every, 1),
                                           ("--limit-train-batches", self.limit_train_batches, 1),
                                           ("--limit-val-batches", self.limit_val_batches, 0),
                                           ("--seed", self.seed, 0)]:
@@ -181,11 +195,12 @@ def _resolve_settings(opts: TrainOptions, checkpoint: dict | None) -> dict:
         if checkpoint is None:
             settings[key] = default if given is None else given
         elif given is None:
-            settings[key] = previous[key]
+            settings[key] = previous.get(key, default)
         else:
-            if key != "lr" and given != previous[key]:
+            before = previous.get(key, default)
+            if key != "lr" and given != before:
                 flag = "--" + key.replace("_", "-")
-                raise CheckpointError(f"--resume: the checkpoint was trained with {flag} {previous[key]}, not "
+                raise CheckpointError(f"--resume: the checkpoint was trained with {flag} {before}, not "
                                       f"{given}; leave {flag} out to continue it")
             settings[key] = given
     return settings
@@ -236,12 +251,13 @@ def write_rerun(path: Path, curves: dict, history: list[dict], recording_id: str
             rec.send_columns(f"train/{name}", indexes=[rr.TimeColumn("step", sequence=steps)],
                              columns=rr.Scalars.columns(scalars=[float(p[1]) for p in points]))
     full = [r for r in history if not r.get("partial")]
-    if full:
-        keys = sorted({k for r in full for k, v in r.items()
+    if history:  # epoch means of the training loss from whole epochs; validation from every record
+        keys = sorted({k for r in history for k, v in r.items()
                        if (k.startswith("train_") or k.startswith("val_")) and isinstance(v, (int, float))
                        and not isinstance(v, bool)})
         for key in keys:
-            rows = [r for r in full if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])]
+            pool = full if key.startswith("train_") else history
+            rows = [r for r in pool if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])]
             if not rows:
                 continue
             entity = ("epoch/" + key[len("train_"):]) if key.startswith("train_") else "val/" + key[len("val_"):]
@@ -273,7 +289,7 @@ def evaluate(module: Planner, data: PlannerData, sampler: EpochBatchSampler, nor
     for batch in make_loader(data, sampler, workers=workers, pin_memory=device.type == "cuda"):
         inputs, targets = _to_device(batch, device, normaliser)
         outputs = module(**inputs)
-        losses = planner_loss(outputs, targets, variant, class_weights)
+        losses = planner_loss(outputs, targets, variant, class_weights, normaliser.points_scale)
         accumulator.update(outputs, targets, {k: float(v) for k, v in losses.items()})
     accumulator.all_reduce()
     module.train(was_training)
@@ -366,12 +382,13 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
     torch.manual_seed(seed)
     model = Planner(config).to(device)
     n_params = model.num_parameters()
-    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr, betas=ADAM_BETAS)
     epoch, batch_in_epoch, global_step = 0, 0, 0
     history: list[dict] = []
     curves: dict[str, list] = {key: [] for key in _loss_keys(variant)}
     epoch_sums = torch.zeros(len(_loss_keys(variant)) + 1, dtype=torch.float64)  # pieces..., n_batches
     recording_id = f"hwysim-train-{uuid.uuid4()}"
+    best = {"score": None, "step": None, "epoch": None}  # the validation score of RUN/best.pt
     if checkpoint is not None:
         try:
             model.load_state_dict(checkpoint["model_state"])
@@ -387,6 +404,7 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
         curves.update(_curves_from_tensors(checkpoint.get("curves", {})))
         epoch_sums = checkpoint.get("epoch_sums", epoch_sums).double().clone()
         recording_id = checkpoint["train_config"].get("recording_id", recording_id)
+        best = dict(checkpoint.get("best", best))
         set_rng_state(checkpoint["rng"])
     net = model
     if world > 1:
@@ -396,19 +414,22 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
                                       find_unused_parameters=not uses_aux(variant))
     class_weights = weights.to(device)
     image_dtype = "uint8" if device.type == "cuda" else "float32"  # GPU: ship uint8, convert on the device
-    train_data = PlannerData(dataset, split.train_rows, normaliser, track, image_dtype=image_dtype)
-    val_data = PlannerData(dataset, split.val_rows, normaliser, track, image_dtype=image_dtype)
+    speed_target = str(settings["speed_target"])
+    train_data = PlannerData(dataset, split.train_rows, normaliser, track, image_dtype, speed_target)
+    val_data = PlannerData(dataset, split.val_rows, normaliser, track, image_dtype, speed_target)
+    points_scale = torch.as_tensor(normaliser.points_scale, device=device)  # (2,) [m] for L_BZ in metres
     sampler = EpochBatchSampler(len(train_data), batch_size, seed=seed, shuffle=True, rank=rank, world_size=world,
                                 drop_last=True, limit=opts.limit_train_batches)
     val_sampler = EpochBatchSampler(len(val_data), batch_size, shuffle=False, rank=rank, world_size=world,
                                     pad=False, limit=opts.limit_val_batches)
     train_config = {"variant": variant, "preset": preset, **settings, "epochs": opts.epochs, "world_size": world,
                     "limit_train_batches": opts.limit_train_batches, "recording_id": recording_id,
-                    "log_every": opts.log_every}
+                    "log_every": opts.log_every, "val_every": opts.val_every, "adam_betas": list(ADAM_BETAS)}
     if is_main:
         n_train_ep, n_val_ep = len(split.train_episodes), len(split.val_episodes)
         print(f"train: {variant} ({preset} preset), {n_params:,} parameters, device {device}, {world} process(es), "
-              f"batch {batch_size} per process, lr {lr:g}, seed {seed}")
+              f"batch {batch_size} per process, Adam lr {lr:g} betas {ADAM_BETAS}, seed {seed}, speed target "
+              f"{speed_target}")
         print(f"data: {dataset.root}: train {n_train_ep} episode(s) / {len(train_data):,} samples, validation "
               f"{n_val_ep} episode(s) / {len(val_data):,} samples (split by episode)")
         shown = ", ".join(f"{name} {float(w):.3f} (n={int(c):,})" for name, w, c in zip(CLASS_NAMES, weights, counts))
@@ -424,9 +445,11 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
     loss_keys = _loss_keys(variant)
     rerun_written = None
     stop = False
+    pause = False  # --val-every: leave the batch loop to validate and checkpoint, then continue the epoch
     t_start = time.perf_counter()
     samples_seen = 0
     while epoch < opts.epochs and not stop:
+        pause = False
         sampler.set_epoch(epoch, batch_in_epoch)
         n_batches = len(sampler.all_batches())
         loader = make_loader(train_data, sampler, workers=opts.workers, pin_memory=device.type == "cuda",
@@ -445,7 +468,7 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
         for batch in loader:
             inputs, targets = _to_device(batch, device, normaliser)
             outputs = net(**inputs)
-            losses = planner_loss(outputs, targets, variant, class_weights)
+            losses = planner_loss(outputs, targets, variant, class_weights, points_scale)
             optimizer.zero_grad(set_to_none=True)
             losses["total"].backward()
             optimizer.step()
@@ -469,6 +492,9 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
             if opts.max_steps is not None and global_step >= opts.max_steps:
                 stop = True
                 break
+            if opts.val_every is not None and global_step % opts.val_every == 0 and batch_in_epoch < n_batches:
+                pause = True
+                break
         if bar is not None:
             bar.close()
         epoch_sums[:-1] += running.cpu()
@@ -481,6 +507,11 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
             val_sampler.set_epoch(0)
             metrics = evaluate(model, val_data, val_sampler, normaliser, variant, class_weights, device, opts.workers)
             record.update({f"val_{k}": v for k, v in metrics.items()})
+        score = selection_score(record)
+        record["val_score"] = score
+        is_best = score is None or best["score"] is None or score > best["score"]
+        if is_best:
+            best = {"score": score, "step": global_step, "epoch": record["epoch"]}
         history.append(record)
         if finished:
             epoch += 1
@@ -499,21 +530,23 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
                 "dataset": identity,
                 "split": {"train_episodes": [int(e) for e in split.train_episodes],
                           "val_episodes": [int(e) for e in split.val_episodes]},
-                "train_config": train_config,
+                "train_config": train_config, "best": dict(best),
                 "versions": {"torch": str(torch.__version__), "hwysim": _hwysim_version()},
             }
+            if is_best:  # first, so that a kill between the two writes never leaves best.pt behind the history
+                save_checkpoint(out / BEST_NAME, payload)
             save_checkpoint(out / CHECKPOINT_NAME, payload)
             write_metrics_jsonl(out / METRICS_NAME, history)
             if opts.rerun:
                 rerun_written = write_rerun(out / RERUN_NAME, curves, history, recording_id)
-            print(_summary_line(record, out))
+            print(_summary_line(record, out) + (f" (best: {out / BEST_NAME})" if is_best else ""))
         if world > 1:
             import torch.distributed as dist
 
             dist.barrier()
     if is_main and opts.rerun and rerun_written is False:
         print("train: rerun-sdk is not installed; no training.rrd written (pip install rerun-sdk)")
-    return {"out": str(out), "epochs_done": epoch, "global_step": global_step, "history": history,
+    return {"out": str(out), "epochs_done": epoch, "global_step": global_step, "history": history, "best": best,
             "parameters": n_params, "class_weights": [float(w) for w in weights], "class_counts": [int(c) for c in counts],
             "seconds": time.perf_counter() - t_start, "samples": samples_seen * world}
 
@@ -615,7 +648,7 @@ def measure_train_samples_per_s(data_dir, preset: str = "small", variant: str = 
     data = _bench_data(data_dir, "uint8")
     torch.manual_seed(0)
     model = Planner(make_config(variant, preset)).to(dev)
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, betas=ADAM_BETAS)
     sampler = EpochBatchSampler(len(data), batch_size, seed=0)
     batches = [batch for _, batch in zip(range(min(warmup + steps, len(sampler))), make_loader(data, sampler))]
     weights = torch.ones(4, device=dev)
@@ -625,7 +658,7 @@ def measure_train_samples_per_s(data_dir, preset: str = "small", variant: str = 
         if dev.type == "cuda":
             torch.cuda.synchronize()
         t0 = time.perf_counter()
-        losses = planner_loss(model(**inputs), targets, variant, weights)
+        losses = planner_loss(model(**inputs), targets, variant, weights, data.normaliser.points_scale)
         optimizer.zero_grad(set_to_none=True)
         losses["total"].backward()
         optimizer.step()

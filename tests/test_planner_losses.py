@@ -71,6 +71,30 @@ def test_bezier_loss_by_hand():
     assert bezier_loss(control, exact).item() == pytest.approx(0.0, abs=1e-12)
 
 
+def test_bezier_loss_is_in_metres():
+    """Hand example, points scale (20 m, 2 m): a straight 20 m curve against points 1 m to its left, the last
+    also 1 m farther ahead. In metres every 1 m error costs w_i, laterally or longitudinally alike."""
+    scale = torch.tensor([20.0, 2.0], dtype=torch.float64)  # [m] per unit, x and y
+    control_m = torch.tensor([[[5.0, 0.0], [10.0, 0.0], [15.0, 0.0], [20.0, 0.0]]], dtype=torch.float64)
+    # the curve passes x = 4, 8, 12, 16, 20 m at t = 0.2 ... 1.0 (evenly spaced control points), y = 0
+    future_m = torch.tensor([[[4.0, 1.0], [8.0, 1.0], [12.0, 1.0], [16.0, 1.0], [21.0, 1.0]]], dtype=torch.float64)
+    w = [math.exp(1 / (5 - i)) - 1 for i in range(5)]
+    expected = (sum(w) * 1.0 ** 2 + w[4] * 1.0 ** 2) / (1 * 5 * 2)  # [m^2]: 5 lateral + 1 longitudinal errors
+    loss = bezier_loss(control_m / scale, future_m / scale, points_scale=scale)
+    assert loss.item() == pytest.approx(expected, rel=1e-6)
+    assert bezier_loss(control_m, future_m).item() == pytest.approx(expected, rel=1e-6)  # already metres
+    # the unscaled loss would weigh the lateral metre (20 / 2)^2 = 100 times the longitudinal one
+    unscaled = bezier_loss(control_m / scale, future_m / scale).item()
+    assert unscaled == pytest.approx((sum(w) / 2.0 ** 2 + w[4] / 20.0 ** 2) / 10, rel=1e-6)
+    outputs = {"lane_change": torch.zeros(1, 5, 4), "speed": torch.zeros(1, 5),
+               "bezier": (control_m / scale).float(), "car_network": torch.zeros(1, 21, 21)}
+    targets = {"lane_change": torch.zeros(1, 5, dtype=torch.long), "speed": torch.zeros(1, 5),
+               "future_points": (future_m / scale).float(), "car_network": torch.zeros(1, 21, 21),
+               "car_network_mask": torch.zeros(1, 21, 21, dtype=torch.bool)}
+    pieces = planner_loss(outputs, targets, "swap_aux", points_scale=scale.float())
+    assert pieces["bezier"].item() == pytest.approx(expected, rel=1e-5)
+
+
 def test_car_network_loss_ignores_absent_vehicles():
     torch.manual_seed(0)
     node_valid = torch.zeros(2, 21, dtype=torch.bool)

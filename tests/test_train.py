@@ -87,11 +87,13 @@ def test_checkpoint_loads_weights_only_and_carries_everything(runs, data_dir):
     assert [r["epoch"] for r in raw["history"]] == [1, 2]
     assert raw["history"][-1]["val_lc_accuracy"] is not None and raw["history"][-1]["val_ade"] > 0
     assert raw["train_config"]["seed"] == 7 and raw["train_config"]["lr"] == 1e-4
+    assert tuple(raw["optimizer_state"]["param_groups"][0]["betas"]) == (0.5, 0.999)  # the paper's Adam
+    assert raw["train_config"]["speed_target"] == "future"
     lines = [json.loads(line) for line in (full / "metrics.jsonl").read_text().splitlines()]
     assert [line["epoch"] for line in lines] == [1, 2]
     assert lines[-1]["train_loss_total"] == raw["history"][-1]["train_loss_total"]
     assert (full / "training.rrd").read_bytes()[:4] == b"RRF2"  # a Rerun recording
-    assert sorted(p.name for p in full.iterdir()) == ["checkpoint.pt", "metrics.jsonl", "training.rrd"]
+    assert sorted(p.name for p in full.iterdir()) == ["best.pt", "checkpoint.pt", "metrics.jsonl", "training.rrd"]
     # inference: the checkpoint alone rebuilds the model and its normalisation
     model, normaliser, _ = load_planner(full / "checkpoint.pt")
     from hwysim.dataset.reader import Dataset
@@ -103,6 +105,54 @@ def test_checkpoint_loads_weights_only_and_carries_everything(runs, data_dir):
     with torch.no_grad():
         out = model(batch["objects"], batch["frame_mask"], batch["object_mask"], batch["images"])
     assert tuple(out["lane_change"].shape) == (2, 5, 4)
+
+
+def test_best_checkpoint_holds_the_best_validation_score(runs):
+    from planner.metrics import selection_score
+
+    full = runs[0]
+    last = load_checkpoint(full / "checkpoint.pt")
+    best = load_checkpoint(full / "best.pt")
+    scores = [r["val_score"] for r in last["history"]]
+    assert all(s == selection_score(r) and s is not None for s, r in zip(scores, last["history"]))
+    winner = last["history"][scores.index(max(scores))]
+    assert best["global_step"] == winner["step"] == last["best"]["step"]
+    assert best["best"]["score"] == max(scores) == last["best"]["score"]
+    assert best["history"][-1]["val_score"] == max(scores)
+
+
+def test_val_every_validates_mid_epoch_without_changing_training(runs, data_dir, tmp_path):
+    out = tmp_path / "val_every"
+    assert train_cli("--data", data_dir, "--out", out, "--model", "swap_aux", "--seed", "7", *COMMON,
+                     "--val-every", "1") == 0
+    run = load_checkpoint(out / "checkpoint.pt")
+    assert [(r["step"], r["partial"]) for r in run["history"]] == [(1, True), (2, False), (3, True), (4, False)]
+    assert all(r["val_lc_accuracy"] is not None for r in run["history"])
+    full = load_checkpoint(runs[0] / "checkpoint.pt")  # the same run validated once per epoch
+    for key in full["model_state"]:
+        assert torch.equal(full["model_state"][key], run["model_state"][key]), key
+
+
+def test_set_speed_targets_follow_the_expert_set_speed(data_dir, tmp_path):
+    import numpy as np
+
+    from hwysim.dataset.reader import Dataset
+    from planner.data import set_speed_targets
+
+    ds = Dataset(data_dir)
+    start, count = int(ds.episodes["start_row"][1]), int(ds.episodes["samples"][1])
+    rows = np.array([start, start + 30, start + count - 60, start + count - 1])
+    targets = set_speed_targets(ds, rows)  # (4, 5)
+    set_speed = ds.take("set_speed", np.arange(start, start + count))  # the episode's set speeds
+    local = rows - start
+    expected = set_speed[np.minimum(local[:, None] + 25 * np.arange(5), count - 1)]
+    assert np.array_equal(targets, expected)
+    assert np.all(targets[3] == set_speed[-1])  # the last sample: its own set speed throughout
+    assert np.array_equal(targets[0], set_speed[[0, 25, 50, 75, 100]])
+    out = tmp_path / "set"
+    assert train_cli("--data", data_dir, "--out", out, "--model", "mlp", *COMMON, "--speed-target", "set",
+                     "--max-steps", "1") == 0
+    assert load_checkpoint(out / "checkpoint.pt")["train_config"]["speed_target"] == "set"
 
 
 def test_torchrun_two_processes_write_one_checkpoint(data_dir, tmp_path):
@@ -122,7 +172,7 @@ def test_torchrun_two_processes_write_one_checkpoint(data_dir, tmp_path):
         pytest.fail("torchrun did not finish in 240 s")
     done = subprocess.CompletedProcess(cmd, process.returncode, stdout, stderr)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt", "metrics.jsonl", "training.rrd"]
+    assert sorted(p.name for p in out.iterdir()) == ["best.pt", "checkpoint.pt", "metrics.jsonl", "training.rrd"]
     checkpoint = load_checkpoint(out / "checkpoint.pt")
     assert checkpoint["train_config"]["world_size"] == 2 and checkpoint["global_step"] == 4
     assert len((out / "metrics.jsonl").read_text().splitlines()) == 2
@@ -187,6 +237,11 @@ CASES = {
                                     "already holds a training run"),
     "resume with another seed": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux", "--resume",
                                                   "--seed", "8"], "--seed 7"),
+    "resume with another speed target": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux",
+                                                          "--resume", "--speed-target", "set"],
+                                         "--speed-target future"),
+    "unknown speed target": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux", "--speed-target",
+                                              "limit"], "invalid choice"),
 }
 
 

@@ -10,7 +10,12 @@ PRESETS = ("paper", "small")  # = planner.model.PRESETS
 
 
 def register(sub) -> None:
-    p = sub.add_parser("train", help="train the SwapTransformer or a baseline on a dataset (needs torch)")
+    p = sub.add_parser(
+        "train", help="train the SwapTransformer or a baseline on a dataset (needs torch)",
+        description="Train one planner variant. Parameters and forward FLOPs per sample of every variant and "
+                    "preset: python -m planner.flops (the table is in the README, section The planner).",
+        epilog="Writes RUN/checkpoint.pt (latest), RUN/best.pt (best validation score: step-0 macro-F1 - 0.1 x "
+               "step-0 speed MAE in m/s), RUN/metrics.jsonl and RUN/training.rrd.")
     p.add_argument("--data", required=True, help="dataset directory (from hwysim collect)")
     p.add_argument("--out", required=True, help="run directory: checkpoint.pt, metrics.jsonl, training.rrd")
     p.add_argument("--model", required=True, choices=VARIANTS, help="variant: " + ", ".join(VARIANTS))
@@ -24,6 +29,12 @@ def register(sub) -> None:
     p.add_argument("--val-fraction", type=float, default=None,
                    help="share of EPISODES held out for validation (default: 0.1)")
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps in total")
+    p.add_argument("--val-every", type=int, default=None, metavar="STEPS",
+                   help="also validate and checkpoint every STEPS optimiser steps (default: once per epoch)")
+    p.add_argument("--speed-target", choices=("future", "set"), default=None,
+                   help="what the speed head learns: future = the ego's realised speed at +0.5..2.5 s (the "
+                        "paper's), set = the expert's set speed at t..t+2.0 s (default: future; on --resume the "
+                        "checkpoint's)")
     p.add_argument("--resume", nargs="?", const="auto", default=None, metavar="CHECKPOINT",
                    help="continue a run (default checkpoint: OUT/checkpoint.pt)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default: auto")
@@ -48,7 +59,8 @@ def run(args) -> int:
     options = TrainOptions(
         data=args.data, out=args.out, model=args.model, preset=args.preset, epochs=args.epochs,
         batch_size=args.batch_size, lr=args.lr, seed=args.seed, workers=args.workers, max_steps=args.max_steps,
-        val_fraction=args.val_fraction, resume=args.resume, device=args.device,
+        val_fraction=args.val_fraction, resume=args.resume, device=args.device, val_every=args.val_every,
+        speed_target=args.speed_target,
         limit_train_batches=args.limit_train_batches, limit_val_batches=args.limit_val_batches,
         log_every=args.log_every, progress=not args.no_progress, verify=args.verify, rerun=not args.no_rerun)
     train(options)
