@@ -16,13 +16,13 @@ class OneLineParser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     from hwysim.commands import (
-        bench, collect, demo, eval as eval_command, record, simulate, stats, track, train, view,
+        ablation, bench, collect, demo, eval as eval_command, record, simulate, stats, track, train, view,
     )
 
     parser = OneLineParser(prog="hwysim", description="Fast vectorised highway traffic simulator and learned "
                                                       "tactical planner (the SwapTransformer pipeline).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
-    for module in (demo, collect, stats, train, eval_command, record, view, simulate, bench, track):
+    for module in (demo, collect, stats, train, eval_command, ablation, record, view, simulate, bench, track):
         module.register(sub)
     return parser
 

@@ -1,0 +1,236 @@
+"""`hwysim ablation`: every variant x seed trained on one dataset with one budget, then the Table 2 protocol.
+
+    hwysim ablation --data DATA --out DIR [--variants all] [--seeds 3] [--preset small] [--samples N] ...
+    hwysim ablation --data DATA --out DIR --print-commands    # per-run commands for a scheduler, nothing run
+    hwysim ablation --out DIR                                 # only assemble (every run trained and evaluated)
+
+Layout of DIR (every step is a plain `hwysim` command, run in this process with the argv it prints):
+    ablation.json                  the settings (written first; later calls with --out alone read them)
+    runs/<variant>-seed<s>/        `hwysim train --max-steps ceil(samples / batch) ...`: checkpoint.pt, best.pt, ...
+    runs/<variant>-seed<s>/eval/   `hwysim eval --checkpoint .../best.pt ...`: results.json, table.md
+    reference/<policy>/            `hwysim eval --policy <policy> ...` for every built-in policy of `hwysim eval`
+    table.md, offline.md, results.json, curves.png, curves.rrd   (planner/ablation_report.py)
+    timing.json                    wall seconds of every step this driver ran
+
+Resume. A run is finished when its checkpoint.pt has reached the step budget; an unfinished one continues with
+`--resume` (exact, planner/train.py); a folder without checkpoint.pt starts afresh. An evaluation is finished
+when its results.json exists. So a killed ablation, started again with the same command, redoes only what
+was not finished.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import shlex
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+from hwysim.errors import ConfigError
+
+SETTINGS_NAME = "ablation.json"
+TIMING_NAME = "timing.json"
+ALL_VARIANTS = ("mlp", "transformer", "transformer_aux", "transformer_swap", "swap_aux")  # planner.model.VARIANTS
+
+
+def reference_policies() -> list[str]:
+    """The built-in policies `hwysim eval --policy` offers (expert today; keep-lane, mobil, ... as they join)."""
+    from hwysim.cli import build_parser
+
+    parser = build_parser()
+    for action in parser._subparsers._group_actions:  # argparse keeps sub-commands here
+        sub = action.choices.get("eval") if hasattr(action, "choices") and action.choices else None
+        if sub is not None:
+            for option in sub._actions:
+                if option.dest == "policy" and option.choices:
+                    return list(option.choices)
+    return ["expert"]
+
+
+@dataclass
+class AblationSettings:
+    data: str
+    variants: list
+    seeds: int = 3
+    preset: str = "small"
+    samples: int = 250_000  # samples seen per run (every run the same)
+    batch_size: int = 256
+    val_every: int | None = None  # None: 5 validations per run
+    val_batches: int = 16  # validation batches per validation (16 x 256 = 4,096 samples)
+    workers: int = 0
+    speed_target: str = "future"
+    episodes: int = 50  # per density
+    densities: list = None
+    eval_seed: int = 0
+    eval_envs: int = 50
+    eval_max_steps: int = 20_000
+    track: str = "eval"
+
+    @property
+    def max_steps(self) -> int:
+        return int(math.ceil(self.samples / self.batch_size))
+
+    @property
+    def validation_every(self) -> int:
+        return self.val_every or max(1, self.max_steps // 5)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "AblationSettings":
+        return cls(**data)
+
+
+def run_name(variant: str, seed: int) -> str:
+    return f"{variant}-seed{seed}"
+
+
+def runs_of(settings: AblationSettings) -> list[tuple[str, int]]:
+    return [(variant, seed) for variant in settings.variants for seed in range(settings.seeds)]
+
+
+def train_argv(settings: AblationSettings, out: Path, variant: str, seed: int, resume: bool = False) -> list[str]:
+    argv = ["train", "--data", settings.data, "--out", str(out / "runs" / run_name(variant, seed)),
+            "--model", variant, "--preset", settings.preset, "--seed", str(seed),
+            "--batch-size", str(settings.batch_size), "--max-steps", str(settings.max_steps),
+            "--epochs", "1000000", "--val-every", str(settings.validation_every),
+            "--limit-val-batches", str(settings.val_batches), "--workers", str(settings.workers),
+            "--speed-target", settings.speed_target, "--no-progress"]
+    return argv + (["--resume"] if resume else [])
+
+
+def _eval_common(settings: AblationSettings) -> list[str]:
+    return ["--episodes", str(settings.episodes), "--densities", ",".join(f"{d:g}" for d in settings.densities),
+            "--seed", str(settings.eval_seed), "--envs", str(settings.eval_envs), "--max-steps",
+            str(settings.eval_max_steps), "--track", settings.track]
+
+
+def eval_argv(settings: AblationSettings, out: Path, variant: str, seed: int, progress: bool = False) -> list[str]:
+    run = out / "runs" / run_name(variant, seed)
+    argv = ["eval", "--checkpoint", str(run / "best.pt"), "--out", str(run / "eval"), *_eval_common(settings)]
+    return argv + ([] if progress else ["--no-progress"])
+
+
+def reference_argv(settings: AblationSettings, out: Path, policy: str, progress: bool = False) -> list[str]:
+    argv = ["eval", "--policy", policy, "--out", str(out / "reference" / policy), *_eval_common(settings)]
+    return argv + ([] if progress else ["--no-progress"])
+
+
+def run_finished(settings: AblationSettings, run: Path) -> bool:
+    """True when run/checkpoint.pt has reached the step budget (and best.pt exists)."""
+    if not (run / "checkpoint.pt").is_file() or not (run / "best.pt").is_file():
+        return False
+    import torch
+
+    try:
+        step = int(torch.load(run / "checkpoint.pt", weights_only=True, map_location="cpu")["global_step"])
+    except Exception:  # unreadable: train --resume reports it properly
+        return False
+    return step >= settings.max_steps
+
+
+def eval_finished(folder: Path) -> bool:
+    return (folder / "results.json").is_file()
+
+
+def commands(settings: AblationSettings, out: Path) -> list[str]:
+    """Shell lines: every train command, then every evaluation (each needs its run's train line first)."""
+    prog = [sys.executable, "-m", "hwysim.cli"]
+    lines = [shlex.join(prog + train_argv(settings, out, v, s)) for v, s in runs_of(settings)]
+    lines += [shlex.join(prog + eval_argv(settings, out, v, s)) for v, s in runs_of(settings)]
+    lines += [shlex.join(prog + reference_argv(settings, out, p)) for p in reference_policies()]
+    return lines
+
+
+# ---------------------------------------------------------------------------------------------- settings on disk
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def load_or_store_settings(out: Path, given: AblationSettings | None) -> AblationSettings:
+    """The folder's settings: stored on the first call; a later call must give the same ones (or none)."""
+    path = out / SETTINGS_NAME
+    stored = None
+    if path.is_file():
+        try:
+            stored = AblationSettings.from_dict(json.loads(path.read_text()))
+        except (ValueError, TypeError) as error:
+            raise ConfigError(f"{path}: unreadable ablation settings ({error})") from None
+    if given is None:
+        if stored is None:
+            raise ConfigError(f"--out {out} holds no ablation ({SETTINGS_NAME} missing); pass --data to start one")
+        return stored
+    if stored is not None and asdict(stored) != asdict(given):
+        changed = sorted(k for k in asdict(given) if asdict(given)[k] != asdict(stored)[k])
+        raise ConfigError(f"--out {out} holds an ablation with other settings ({', '.join(changed)}); use "
+                          f"another --out or the same flags")
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(path, asdict(given))
+    return given
+
+
+# ---------------------------------------------------------------------------------------------- running
+def _cli(argv: list[str]) -> None:
+    from hwysim.cli import main
+
+    code = main(argv)
+    if code != 0:
+        raise ConfigError(f"`hwysim {shlex.join(argv)}` failed with exit status {code}")
+
+
+def _timed(timing: dict, key: str, out: Path, fn) -> None:
+    t0 = time.perf_counter()
+    fn()
+    timing[key] = timing.get(key, 0.0) + time.perf_counter() - t0
+    _write_json(out / TIMING_NAME, timing)
+
+
+def run_all(settings: AblationSettings, out: Path, progress: bool = True) -> dict:
+    """Train and evaluate whatever is not finished (in the order of `commands`); returns the timing dict."""
+    timing = json.loads((out / TIMING_NAME).read_text()) if (out / TIMING_NAME).is_file() else {}
+    references = reference_policies()
+    steps = [("train", v, s) for v, s in runs_of(settings)] + [("eval", v, s) for v, s in runs_of(settings)]
+    steps += [("reference", p, None) for p in references]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(steps), unit="step", desc="ablation", dynamic_ncols=True, file=sys.stderr)
+    for kind, name, seed in steps:
+        if bar is not None:
+            bar.set_postfix_str(f"{kind} {name}" + ("" if seed is None else f" seed {seed}"))
+        if kind == "train":
+            run = out / "runs" / run_name(name, seed)
+            if not run_finished(settings, run):
+                resume = (run / "checkpoint.pt").is_file()
+                if not resume and run.exists():
+                    shutil.rmtree(run)  # killed before its first checkpoint: nothing to keep
+                _timed(timing, f"train/{run.name}", out,
+                       lambda: _cli(train_argv(settings, out, name, seed, resume=resume)))
+        elif kind == "eval":
+            run = out / "runs" / run_name(name, seed)
+            if not eval_finished(run / "eval"):
+                _timed(timing, f"eval/{run.name}", out, lambda: _cli(eval_argv(settings, out, name, seed, progress)))
+        elif not eval_finished(out / "reference" / name):
+            _timed(timing, f"reference/{name}", out, lambda: _cli(reference_argv(settings, out, name, progress)))
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    return timing
+
+
+def missing_steps(settings: AblationSettings, out: Path) -> list[str]:
+    """What assembling needs but is not there (unfinished runs or evaluations)."""
+    missing = []
+    for variant, seed in runs_of(settings):
+        run = out / "runs" / run_name(variant, seed)
+        if not run_finished(settings, run):
+            missing.append(f"train {run.name}")
+        elif not eval_finished(run / "eval"):
+            missing.append(f"eval {run.name}")
+    missing += [f"reference {p}" for p in reference_policies() if not eval_finished(out / "reference" / p)]
+    return missing

@@ -1,0 +1,120 @@
+"""`hwysim ablation`: a tiny end-to-end run, killed mid-way and resumed; --print-commands runs as printed."""
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hwysim.cli import main
+from planner.ablation_report import bootstrap_interval
+
+TINY = ["--variants", "mlp,transformer", "--seeds", "2", "--samples", "8", "--batch-size", "4", "--val-batches", "1",
+        "--episodes", "1", "--densities", "5,15,25", "--eval-max-steps", "250", "--eval-envs", "3", "--no-progress"]
+RUNS = ("mlp-seed0", "mlp-seed1", "transformer-seed0", "transformer-seed1")
+
+
+def digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def check_reports(out: Path) -> None:
+    table = (out / "table.md").read_text()
+    for name in ("mlp", "transformer", "expert"):
+        assert f"| {name} |" in table, name
+    assert "Speed diff (m/s) @ 25" in table and "Right passes @ 5" in table
+    offline = (out / "offline.md").read_text()
+    assert "| mlp |" in offline and "| transformer |" in offline and "macro-F1 (step 0)" in offline
+    results = json.loads((out / "results.json").read_text())
+    assert sorted(f"{r['variant']}-seed{r['seed']}" for r in results["runs"]) == sorted(RUNS)
+    assert all(r["steps"] == 2 for r in results["runs"])
+    keys = {(e["policy"], e["density"]) for e in results["summary"]}
+    assert keys == {(p, d) for p in ("mlp", "transformer", "expert") for d in (5.0, 15.0, 25.0)}
+    assert all(e["episodes"] == (2 if e["policy"] != "expert" else 1) for e in results["summary"])
+    assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "curves.rrd").read_bytes()[:4] == b"RRF2"
+
+
+@pytest.mark.slow
+def test_tiny_ablation_killed_and_resumed(planner_tiny_dataset, tmp_path):
+    out = tmp_path / "ablation"
+    cmd = [sys.executable, "-m", "hwysim.cli", "ablation", "--data", str(planner_tiny_dataset), "--out", str(out),
+           *TINY]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    process = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env,
+                               start_new_session=True)
+    deadline = time.time() + 300
+    try:  # kill it once the third run has started (so the first two are finished)
+        while not (out / "runs" / RUNS[2]).exists():
+            assert process.poll() is None, process.stderr.read().decode()[-2000:]
+            assert time.time() < deadline, "the first two runs took over 300 s"
+            time.sleep(0.05)
+    finally:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+    from planner.ablation import AblationSettings, run_finished
+
+    settings = AblationSettings.from_dict(json.loads((out / "ablation.json").read_text()))
+    done = [run for run in RUNS if run_finished(settings, out / "runs" / run)]
+    assert done[:2] == list(RUNS[:2]) and len(done) < len(RUNS), done
+    assert not (out / "table.md").exists()
+    before = {run: digest(out / "runs" / run / "checkpoint.pt") for run in done[:2]}
+    assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *TINY]) == 0
+    for run, value in before.items():  # finished runs are not retrained
+        assert digest(out / "runs" / run / "checkpoint.pt") == value, run
+    check_reports(out)
+    # assembling again from the folder alone gives the same table
+    table = (out / "table.md").read_text()
+    assert main(["ablation", "--out", str(out)]) == 0
+    assert (out / "table.md").read_text() == table
+
+
+@pytest.mark.slow
+def test_print_commands_run_as_printed(planner_tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "printed"
+    one_run = [*TINY, "--variants", "transformer", "--seeds", "1"]  # each line is a fresh process: keep it short
+    assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *one_run,
+                 "--print-commands"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 1 + 1 + 1  # the training, its evaluation, the expert reference
+    assert all(" train " in line for line in lines[:4]) and all(" eval " in line for line in lines[4:])
+    assert not (out / "runs").exists()  # nothing run
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    for line in lines:  # as a scheduler would: each line on its own in a shell
+        done = subprocess.run(line, shell=True, capture_output=True, text=True, env=env, timeout=300)
+        assert done.returncode == 0, (line, done.stderr[-2000:])
+    assert main(["ablation", "--out", str(out)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    assert [(r["variant"], r["seed"], r["steps"]) for r in results["runs"]] == [("transformer", 0, 2)]
+    assert {e["policy"] for e in results["summary"]} == {"transformer", "expert"}
+    assert "| transformer |" in (out / "table.md").read_text()
+
+
+def test_assembling_an_unfinished_folder_is_one_error_line(planner_tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "unfinished"
+    assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *TINY,
+                 "--print-commands"]) == 0
+    capsys.readouterr()
+    assert main(["ablation", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not finished (train mlp-seed0" in err[0]
+    assert main(["ablation", "--out", str(tmp_path / "empty")]) == 2
+    assert "holds no ablation" in capsys.readouterr().err
+    # other settings for the same folder are refused, naming what changed
+    assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *TINY, "--seeds", "3",
+                 "--print-commands"]) == 2
+    assert "other settings (seeds)" in capsys.readouterr().err
+    assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), "--variants", "mlp,lstm"]) == 2
+    assert "unknown lstm" in capsys.readouterr().err
+
+
+def test_bootstrap_interval_over_seeds():
+    assert bootstrap_interval([200.0]) is None
+    low, high = bootstrap_interval([200.0, 210.0, 220.0])
+    assert 200.0 <= low < 210.0 < high <= 220.0
+    assert bootstrap_interval([5.0, 5.0]) == [5.0, 5.0]
