@@ -14,8 +14,11 @@ Figures (medians over repeats after warm-up; this machine is shared and noisy):
   raster_images_per_s_per_core   lane-ID images rendered per second on one thread (hwysim.bench_raster)
   expert_*                    the expert's closed-loop quality on `train` at 5-35 veh/km (expert.quality)
   loader_samples_per_s_per_worker   planner batches (6-frame history + 6 rendered images per sample), one worker
-  train_samples_per_s_small_cpu / _paper_cpu   optimiser steps of swap_aux, batch 64, on this CPU
+  train_samples_per_s_small_cpu   optimiser steps (forward + backward + Adam) of small swap_aux, batch 256 (the
+                              training default), on this CPU, batches prepared beforehand (target >= 3,000)
+  train_samples_per_s_paper_cpu   the same for the paper preset (ResNet-18), batch 64 (target >= 150)
   eval_policy_decisions_per_s_small  small swap_aux decisions (history, 6 images, forward) per second, batched
+                              over 50 environments deciding every step (target >= 5,000)
   eval_episodes_per_min_expert       full expert episodes on the eval track at 15 veh/km per minute
   rrd_logging_overhead_fraction      share of rollout time spent recording .rrd files (viz.bench), small planner
                                      deciding every 0.1 s (`hwysim eval --rrd`, `hwysim record --checkpoint`)
@@ -168,7 +171,7 @@ def measure_planner(quick: bool) -> dict:
         results["loader_samples_per_s_per_worker"] = measure_loader_samples_per_s_per_worker(
             data, batch_size=256, batches=3 if quick else 10)
         results["train_samples_per_s_small_cpu"] = measure_train_samples_per_s(
-            data, "small", batch_size=64, steps=3 if quick else 5)
+            data, "small", batch_size=256, steps=3 if quick else 5)
         results["train_samples_per_s_paper_cpu"] = measure_train_samples_per_s(
             data, "paper", batch_size=64, steps=1 if quick else 3, warmup=1)
         ds = Dataset(data)

@@ -61,7 +61,7 @@ class AblationSettings:
     val_every: int | None = None  # None: 5 validations per run
     val_batches: int = 16  # validation batches per validation (16 x 256 = 4,096 samples)
     workers: int = 0
-    speed_target: str = "future"
+    speed_target: str = "set"
     episodes: int = 50  # per density
     densities: list = None
     eval_seed: int = 0

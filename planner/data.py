@@ -146,7 +146,7 @@ class PlannerData(torch.utils.data.Dataset):
     """Samples of the given rows of a hwysim dataset; see the module docstring for the fields."""
 
     def __init__(self, dataset, rows, normaliser: Normaliser, track, image_dtype: str = "float32",
-                 speed_target: str = "future"):
+                 speed_target: str = "set"):
         if image_dtype not in ("float32", "uint8"):
             raise ValueError(f"image_dtype must be float32 or uint8, got {image_dtype!r}")
         if speed_target not in SPEED_TARGETS:

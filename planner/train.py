@@ -16,9 +16,10 @@ What a run does
        (w_c = n / (C n_c), planner/losses.py); prints the parameter count and the class weights.
     3. Trains with Adam (the paper's: lr 1e-4, betas (0.5, 0.999), batch 256 per process by default): loss =
        planner_loss (CE + MSE speed, plus Bezier in metres and car network for the aux variants). The speed
-       head learns --speed-target: "future" (the paper's, the ego's realised speed at +0.5 ... +2.5 s) or
-       "set" (the expert's set speed at t ... t+2.0 s, what the policy feeds back as the set speed; see the
-       README for the measurement). A tqdm bar shows samples/s (all ranks together).
+       head learns --speed-target: "set" (default: the expert's set speed at t ... t+2.0 s, which is what the
+       policy feeds back as the set speed) or "future" (the paper's: the ego's realised speed at +0.5 ...
+       +2.5 s, on average 1.9 m/s below the set speed behind leaders, so fed back it compounds; the README
+       has the measurement). A tqdm bar shows samples/s (all ranks together).
     4. After each epoch, every --val-every steps and when --max-steps stops it: validation metrics
        (planner/metrics.py), then RUN/checkpoint.pt (atomic; planner/checkpoint.py lists its contents); when
        the validation score (metrics.selection_score: step-0 macro-F1 - 0.1 x step-0 speed MAE [m/s]) is the
@@ -78,7 +79,7 @@ METRICS_NAME = "metrics.jsonl"
 RERUN_NAME = "training.rrd"
 RUN_FILES = (CHECKPOINT_NAME, BEST_NAME, METRICS_NAME, RERUN_NAME)
 DEFAULTS = {"preset": "small", "batch_size": 256, "lr": 1e-4, "seed": 0, "val_fraction": 0.1,
-            "speed_target": "future"}
+            "speed_target": "set"}
 # dataset columns the trainer reads (checked up front)
 NEEDED_COLUMNS = tuple(OBJECT_COLUMNS) + ("ego_x", "ego_y", "ego_heading", "future_xy", "future_speed",
                                           "future_label", "set_speed")
@@ -97,7 +98,7 @@ class TrainOptions:
     workers: int = 0
     max_steps: int | None = None
     val_fraction: float | None = None  # None: 0.1, or the checkpoint's
-    speed_target: str | None = None  # None: "future", or the checkpoint's
+    speed_target: str | None = None  # None: "set", or the checkpoint's
     val_every: int | None = None  # optimiser steps between validations (and checkpoints) within an epoch
     resume: str | None = None  # a checkpoint path, or "auto" for OUT/checkpoint.pt
     device: str = "auto"

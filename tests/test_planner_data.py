@@ -73,8 +73,15 @@ def test_normalisation_applied_and_invertible(tiny):
         for slot in np.flatnonzero(present):
             assert raw[k, 6 + 5 * slot + 1] == pytest.approx(float(ds.take("obj_x", [r])[0, slot]), abs=1e-3)
             assert raw[k, 6 + 5 * slot + 2] == pytest.approx(float(ds.take("obj_y", [r])[0, slot]), abs=1e-3)
-    speed = sample["speed"].numpy() * norm.speed_std + norm.speed_mean
-    np.testing.assert_allclose(speed, ds.take("future_speed", [row])[0], atol=1e-3)
+    speed = sample["speed"].numpy() * norm.speed_std + norm.speed_mean  # default target: the expert's set speed
+    start = int(ds.episode_start_of_row[row])
+    last = start + int(ds.episodes["samples"][list(ds.episodes["start_row"]).index(start)]) - 1
+    set_rows = [min(row + 25 * k, last) for k in range(5)]  # t, t+0.5 s, ... t+2.0 s, clamped to the episode
+    assert set_rows[-1] == last  # this row is near its episode's end: the clamp is exercised
+    np.testing.assert_allclose(speed, ds.take("set_speed", set_rows), atol=1e-3)
+    future = PlannerData(ds, split.train_rows, norm, track, speed_target="future")[position]["speed"].numpy()
+    np.testing.assert_allclose(future * norm.speed_std + norm.speed_mean, ds.take("future_speed", [row])[0],
+                               atol=1e-3)
     np.testing.assert_allclose(sample["future_points"].numpy() * norm.points_scale, ds.take("future_xy", [row])[0],
                                atol=1e-3)
     # normalised features are O(1) on the training split; the scales are stored and round-trip exactly

@@ -88,7 +88,7 @@ def test_checkpoint_loads_weights_only_and_carries_everything(runs, data_dir):
     assert raw["history"][-1]["val_lc_accuracy"] is not None and raw["history"][-1]["val_ade"] > 0
     assert raw["train_config"]["seed"] == 7 and raw["train_config"]["lr"] == 1e-4
     assert tuple(raw["optimizer_state"]["param_groups"][0]["betas"]) == (0.5, 0.999)  # the paper's Adam
-    assert raw["train_config"]["speed_target"] == "future"
+    assert raw["train_config"]["speed_target"] == "set"  # the default
     lines = [json.loads(line) for line in (full / "metrics.jsonl").read_text().splitlines()]
     assert [line["epoch"] for line in lines] == [1, 2]
     assert lines[-1]["train_loss_total"] == raw["history"][-1]["train_loss_total"]
@@ -150,9 +150,9 @@ def test_set_speed_targets_follow_the_expert_set_speed(data_dir, tmp_path):
     assert np.all(targets[3] == set_speed[-1])  # the last sample: its own set speed throughout
     assert np.array_equal(targets[0], set_speed[[0, 25, 50, 75, 100]])
     out = tmp_path / "set"
-    assert train_cli("--data", data_dir, "--out", out, "--model", "mlp", *COMMON, "--speed-target", "set",
+    assert train_cli("--data", data_dir, "--out", out, "--model", "mlp", *COMMON, "--speed-target", "future",
                      "--max-steps", "1") == 0
-    assert load_checkpoint(out / "checkpoint.pt")["train_config"]["speed_target"] == "set"
+    assert load_checkpoint(out / "checkpoint.pt")["train_config"]["speed_target"] == "future"
 
 
 def test_torchrun_two_processes_write_one_checkpoint(data_dir, tmp_path):
@@ -238,8 +238,8 @@ CASES = {
     "resume with another seed": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux", "--resume",
                                                   "--seed", "8"], "--seed 7"),
     "resume with another speed target": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux",
-                                                          "--resume", "--speed-target", "set"],
-                                         "--speed-target future"),
+                                                          "--resume", "--speed-target", "future"],
+                                         "--speed-target set"),
     "unknown speed target": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux", "--speed-target",
                                               "limit"], "invalid choice"),
 }

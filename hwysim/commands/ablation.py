@@ -29,8 +29,8 @@ def register(sub) -> None:
                    help="steps between validations (default: a fifth of the run)")
     p.add_argument("--val-batches", type=int, default=16, help="batches per validation (default: 16)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers of every run (default: 0)")
-    p.add_argument("--speed-target", choices=("future", "set"), default="future",
-                   help="speed head target of every run (hwysim train --speed-target; default: future)")
+    p.add_argument("--speed-target", choices=("future", "set"), default="set",
+                   help="speed head target of every run (hwysim train --speed-target; default: set)")
     p.add_argument("--episodes", type=int, default=50, help="evaluation episodes per density (default: 50)")
     p.add_argument("--densities", default="5,15,25", help="comma-separated vehicles/km (default: 5,15,25)")
     p.add_argument("--eval-seed", type=int, default=0, help="seed of the evaluation episodes (default: 0)")

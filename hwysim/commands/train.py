@@ -32,9 +32,9 @@ def register(sub) -> None:
     p.add_argument("--val-every", type=int, default=None, metavar="STEPS",
                    help="also validate and checkpoint every STEPS optimiser steps (default: once per epoch)")
     p.add_argument("--speed-target", choices=("future", "set"), default=None,
-                   help="what the speed head learns: future = the ego's realised speed at +0.5..2.5 s (the "
-                        "paper's), set = the expert's set speed at t..t+2.0 s (default: future; on --resume the "
-                        "checkpoint's)")
+                   help="what the speed head learns: set = the expert's set speed at t..t+2.0 s (what the "
+                        "policy feeds back as the set speed), future = the ego's realised speed at +0.5..2.5 s "
+                        "(the paper's) (default: set; on --resume the checkpoint's)")
     p.add_argument("--resume", nargs="?", const="auto", default=None, metavar="CHECKPOINT",
                    help="continue a run (default checkpoint: OUT/checkpoint.pt)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default: auto")
