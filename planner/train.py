@@ -75,6 +75,7 @@ from planner.normalise import OBJECT_COLUMNS, Normaliser
 CHECKPOINT_NAME = "checkpoint.pt"
 BEST_NAME = "best.pt"
 ADAM_BETAS = (0.5, 0.999)  # the paper's code
+VAL_ORDER_SEED = 0x7A11D  # seed of the validation order, independent of --seed
 METRICS_NAME = "metrics.jsonl"
 RERUN_NAME = "training.rrd"
 RUN_FILES = (CHECKPOINT_NAME, BEST_NAME, METRICS_NAME, RERUN_NAME)
@@ -421,8 +422,10 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
     points_scale = torch.as_tensor(normaliser.points_scale, device=device)  # (2,) [m] for L_BZ in metres
     sampler = EpochBatchSampler(len(train_data), batch_size, seed=seed, shuffle=True, rank=rank, world_size=world,
                                 drop_last=True, limit=opts.limit_train_batches)
-    val_sampler = EpochBatchSampler(len(val_data), batch_size, shuffle=False, rank=rank, world_size=world,
-                                    pad=False, limit=opts.limit_val_batches)
+    # validation in one fixed shuffled order (the same for every seed and run): the full set gives the same
+    # metrics in any order, and --limit-val-batches then picks samples from every validation episode
+    val_sampler = EpochBatchSampler(len(val_data), batch_size, seed=VAL_ORDER_SEED, shuffle=True, rank=rank,
+                                    world_size=world, pad=False, limit=opts.limit_val_batches)
     train_config = {"variant": variant, "preset": preset, **settings, "epochs": opts.epochs, "world_size": world,
                     "limit_train_batches": opts.limit_train_batches, "recording_id": recording_id,
                     "log_every": opts.log_every, "val_every": opts.val_every, "adam_betas": list(ADAM_BETAS)}
