@@ -58,6 +58,7 @@ class AblationSettings:
     preset: str = "small"
     samples: int = 250_000  # samples seen per run (every run the same)
     batch_size: int = 256
+    lr: float = 1e-4
     val_every: int | None = None  # None: 5 validations per run
     val_batches: int = 16  # validation batches per validation (16 x 256 = 4,096 samples)
     workers: int = 0
@@ -93,7 +94,8 @@ def runs_of(settings: AblationSettings) -> list[tuple[str, int]]:
 def train_argv(settings: AblationSettings, out: Path, variant: str, seed: int, resume: bool = False) -> list[str]:
     argv = ["train", "--data", settings.data, "--out", str(out / "runs" / run_name(variant, seed)),
             "--model", variant, "--preset", settings.preset, "--seed", str(seed),
-            "--batch-size", str(settings.batch_size), "--max-steps", str(settings.max_steps),
+            "--batch-size", str(settings.batch_size), "--lr", repr(float(settings.lr)),
+            "--max-steps", str(settings.max_steps),
             "--epochs", "1000000", "--val-every", str(settings.validation_every),
             "--limit-val-batches", str(settings.val_batches), "--workers", str(settings.workers),
             "--speed-target", settings.speed_target, "--no-progress"]
