@@ -59,6 +59,7 @@ class AblationSettings:
     samples: int = 250_000  # samples seen per run (every run the same)
     batch_size: int = 256
     lr: float = 1e-4
+    bezier_weight: float = 1.0
     val_every: int | None = None  # None: 5 validations per run
     val_batches: int = 16  # validation batches per validation (16 x 256 = 4,096 samples)
     workers: int = 0
@@ -95,6 +96,7 @@ def train_argv(settings: AblationSettings, out: Path, variant: str, seed: int, r
     argv = ["train", "--data", settings.data, "--out", str(out / "runs" / run_name(variant, seed)),
             "--model", variant, "--preset", settings.preset, "--seed", str(seed),
             "--batch-size", str(settings.batch_size), "--lr", repr(float(settings.lr)),
+            "--bezier-weight", repr(float(settings.bezier_weight)),
             "--max-steps", str(settings.max_steps),
             "--epochs", "1000000", "--val-every", str(settings.validation_every),
             "--limit-val-batches", str(settings.val_batches), "--workers", str(settings.workers),

@@ -32,7 +32,8 @@ OFFLINE_METRICS = (("val_lc0_macro_f1", "macro-F1 (step 0)", 3), ("val_lc_macro_
                    ("val_lc0_recall_keep", "recall keep", 3), ("val_lc0_recall_left", "recall left", 3),
                    ("val_lc0_recall_right", "recall right", 3), ("val_lc0_recall_transition", "recall transition", 3),
                    ("val_speed0_mae", "speed MAE step 0 (m/s)", 2), ("val_speed_mae", "speed MAE (m/s)", 2),
-                   ("val_ade", "ADE (m)", 2), ("val_fde", "FDE (m)", 2), ("val_car_network_mae", "car-network MAE (m)", 2))
+                   ("val_ade", "ADE (m)", 2), ("val_fde", "FDE (m)", 2),
+                   ("val_car_network_mae", "car-network MAE (m)", 2))
 BOOTSTRAP_RESAMPLES = 10_000
 
 

@@ -126,10 +126,11 @@ def inverse_frequency_weights(counts) -> torch.Tensor:
 
 
 def planner_loss(outputs: dict, targets: dict, variant: str, class_weights: torch.Tensor | None = None,
-                 points_scale=None) -> dict:
-    """Loss pieces and their plain sum (the paper's total, all coefficients 1).
+                 points_scale=None, bezier_weight: float = 1.0) -> dict:
+    """Loss pieces and their sum (the paper's total: all coefficients 1).
 
     points_scale: (2,) [m] the normaliser's points scale, so that L_BZ is in metres (None: points in metres).
+    bezier_weight: coefficient of L_BZ in the total (the pieces are reported unweighted).
 
     Returns {"lane_change", "speed", "total"} and, for aux variants only, also {"bezier", "car_network"};
     for non-aux variants the aux outputs are not used at all (no gradient reaches the aux heads).
@@ -142,5 +143,5 @@ def planner_loss(outputs: dict, targets: dict, variant: str, class_weights: torc
         pieces["bezier"] = bezier_loss(outputs["bezier"], targets["future_points"], points_scale=points_scale)
         pieces["car_network"] = car_network_loss(outputs["car_network"], targets["car_network"],
                                                  targets["car_network_mask"])
-    pieces["total"] = sum(pieces.values())
+    pieces["total"] = sum(value * (bezier_weight if key == "bezier" else 1.0) for key, value in pieces.items())
     return pieces

@@ -38,11 +38,11 @@ of scalars between blocks; there is no per-scalar embedding.
     block's own projection to the attention width A; paper preset A = 512, 8 heads of 64), heads split
     with a view + permute to (B, H, T, A/H), scaled dot-product attention over the T frames (frames
     before the episode start are masked keys), heads merged back, Linear(A, F), residual; then a
-    per-token FFN F -> ff -> F, residual. Features of a frame meet in every projection (a frame token
+    per-token FFN F -> 4 F -> F, residual. Features of a frame meet in every projection (a frame token
     carries all 106 of them); frames meet only through attention.
   - Feature block: the same on the transpose (B, F, T): F feature tokens of width T (each feature's 6-frame
     history), q/k/v = Linear(T, 3 A), attention over the 106 features (vehicle slots absent in every frame
-    are masked keys; the ego features never are), Linear(A, T), residual, FFN T -> ff -> T, residual, and
+    are masked keys; the ego features never are), Linear(A, T), residual, FFN T -> 4 T -> T, residual, and
     transposed back. Time steps of one feature meet in the projections; features meet only through
     attention.
   Every block returns (B, T, F), so the orientation after the torso is the readout's for any number of
@@ -114,7 +114,7 @@ class ModelConfig:
     attn_dim: int = 512  # A: width of q, k and v in every block (the paper's 512)
     n_heads: int = 8  # heads of A / n_heads each
     n_blocks: int = 5
-    ff_dim: int = 512  # hidden width of each block's per-token FFN
+    ff_mult: int = 4  # each block's per-token FFN: token width W -> ff_mult * W -> W (106 -> 424, 6 -> 24)
     dropout: float = 0.1
     # readout and heads
     neck_dim: int = 256
@@ -129,7 +129,7 @@ class ModelConfig:
         _check_name("variant", self.variant, VARIANTS)
         _check_name("image encoder", self.image_encoder, IMAGE_ENCODERS)
         for name in ("n_frames", "n_ego_features", "n_vehicles", "n_vehicle_features", "image_height",
-                     "image_width", "attn_dim", "n_heads", "n_blocks", "ff_dim", "neck_dim", "head_hidden",
+                     "image_width", "attn_dim", "n_heads", "n_blocks", "ff_mult", "neck_dim", "head_hidden",
                      "mlp_hidden", "n_future", "n_classes", "n_control_points"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
@@ -176,10 +176,10 @@ class ModelConfig:
 # `small`: CPU-friendly (SmallCNN 8/16/32/32: 1.6x the training throughput of 16/32/64/64 on 2 cores; 3 blocks =
 # time/feature/time for swap; q/k/v 64 wide in 2 heads).
 PRESET_SETTINGS = {
-    "paper": dict(image_encoder="resnet18", attn_dim=512, n_heads=8, n_blocks=5, ff_dim=512, dropout=0.1,
+    "paper": dict(image_encoder="resnet18", attn_dim=512, n_heads=8, n_blocks=5, ff_mult=4, dropout=0.1,
                   neck_dim=256, head_hidden=128, mlp_hidden=512),
     "small": dict(image_encoder="small_cnn", cnn_channels=(8, 16, 32, 32), attn_dim=64, n_heads=2, n_blocks=3,
-                  ff_dim=128, dropout=0.0, neck_dim=128, head_hidden=64, mlp_hidden=256),
+                  ff_mult=4, dropout=0.0, neck_dim=128, head_hidden=64, mlp_hidden=256),
 }
 
 
@@ -210,7 +210,9 @@ class SwapBlock(nn.Module):
         self.qkv = nn.Linear(width, 3 * cfg.attn_dim)  # the block's own projection W -> 3 A
         self.proj = nn.Linear(cfg.attn_dim, width)  # A -> W, back to the token width
         self.norm2 = nn.LayerNorm(width)
-        self.ffn = nn.Sequential(nn.Linear(width, cfg.ff_dim), nn.GELU(), nn.Linear(cfg.ff_dim, width))
+        hidden = cfg.ff_mult * width  # the usual 4 x the token width (a fixed 128 made the feature blocks' FFN
+        # weight gradients, 6 x 128 matrices summed over 27 k tokens per batch, a top cost in the profile)
+        self.ffn = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, width))
         self.drop = nn.Dropout(cfg.dropout)
 
     def attention(self, seq: torch.Tensor, key_valid: torch.Tensor) -> torch.Tensor:

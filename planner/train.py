@@ -15,7 +15,8 @@ What a run does
        weights of the cross-entropy from the training split's future_label counts over all 5 steps
        (w_c = n / (C n_c), planner/losses.py); prints the parameter count and the class weights.
     3. Trains with Adam (the paper's: lr 1e-4, betas (0.5, 0.999), batch 256 per process by default): loss =
-       planner_loss (CE + MSE speed, plus Bezier in metres and car network for the aux variants). The speed
+       planner_loss (CE + MSE speed, plus Bezier in metres (times --bezier-weight, default 1: the paper's) and
+       car network for the aux variants). The speed
        head learns --speed-target: "set" (default: the expert's set speed at t ... t+2.0 s, which is what the
        policy feeds back as the set speed) or "future" (the paper's: the ego's realised speed at +0.5 ...
        +2.5 s, on average 1.9 m/s below the set speed behind leaders, so fed back it compounds; the README
@@ -79,7 +80,7 @@ VAL_ORDER_SEED = 0x7A11D  # seed of the validation order, independent of --seed
 METRICS_NAME = "metrics.jsonl"
 RERUN_NAME = "training.rrd"
 RUN_FILES = (CHECKPOINT_NAME, BEST_NAME, METRICS_NAME, RERUN_NAME)
-DEFAULTS = {"preset": "small", "batch_size": 256, "lr": 1e-4, "seed": 0, "val_fraction": 0.1,
+DEFAULTS = {"preset": "small", "batch_size": 256, "lr": 1e-4, "seed": 0, "val_fraction": 0.1, "bezier_weight": 1.0,
             "speed_target": "set"}
 # dataset columns the trainer reads (checked up front)
 NEEDED_COLUMNS = tuple(OBJECT_COLUMNS) + ("ego_x", "ego_y", "ego_heading", "future_xy", "future_speed",
@@ -100,6 +101,7 @@ class TrainOptions:
     max_steps: int | None = None
     val_fraction: float | None = None  # None: 0.1, or the checkpoint's
     speed_target: str | None = None  # None: "set", or the checkpoint's
+    bezier_weight: float | None = None  # None: 1 (the paper's), or the checkpoint's
     val_every: int | None = None  # optimiser steps between validations (and checkpoints) within an epoch
     resume: str | None = None  # a checkpoint path, or "auto" for OUT/checkpoint.pt
     device: str = "auto"
@@ -129,6 +131,8 @@ class TrainOptions:
                 raise ConfigError(f"{flag} must be at least {low}, got {value}")
         if self.lr is not None and not (math.isfinite(self.lr) and self.lr > 0):
             raise ConfigError(f"--lr must be a positive number, got {self.lr:g}")
+        if self.bezier_weight is not None and not (math.isfinite(self.bezier_weight) and self.bezier_weight >= 0):
+            raise ConfigError(f"--bezier-weight must be a non-negative number, got {self.bezier_weight:g}")
         if self.val_fraction is not None and not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"--val-fraction must be in [0, 1), got {self.val_fraction:g}")
 
@@ -283,7 +287,7 @@ def _curves_from_tensors(curves: dict) -> dict:
 # ---------------------------------------------------------------------------------------------- evaluation
 @torch.no_grad()
 def evaluate(module: Planner, data: PlannerData, sampler: EpochBatchSampler, normaliser: Normaliser, variant: str,
-             class_weights: torch.Tensor, device: torch.device, workers: int = 0) -> dict:
+             class_weights: torch.Tensor, device: torch.device, workers: int = 0, bezier_weight: float = 1.0) -> dict:
     """Validation metrics of the unwrapped model on this rank's share of `data`, all-reduced over ranks."""
     was_training = module.training
     module.eval()
@@ -291,7 +295,7 @@ def evaluate(module: Planner, data: PlannerData, sampler: EpochBatchSampler, nor
     for batch in make_loader(data, sampler, workers=workers, pin_memory=device.type == "cuda"):
         inputs, targets = _to_device(batch, device, normaliser)
         outputs = module(**inputs)
-        losses = planner_loss(outputs, targets, variant, class_weights, normaliser.points_scale)
+        losses = planner_loss(outputs, targets, variant, class_weights, normaliser.points_scale, bezier_weight)
         accumulator.update(outputs, targets, {k: float(v) for k, v in losses.items()})
     accumulator.all_reduce()
     module.train(was_training)
@@ -420,6 +424,7 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
     train_data = PlannerData(dataset, split.train_rows, normaliser, track, image_dtype, speed_target)
     val_data = PlannerData(dataset, split.val_rows, normaliser, track, image_dtype, speed_target)
     points_scale = torch.as_tensor(normaliser.points_scale, device=device)  # (2,) [m] for L_BZ in metres
+    bezier_weight = float(settings["bezier_weight"])
     sampler = EpochBatchSampler(len(train_data), batch_size, seed=seed, shuffle=True, rank=rank, world_size=world,
                                 drop_last=True, limit=opts.limit_train_batches)
     # validation in one fixed shuffled order (the same for every seed and run): the full set gives the same
@@ -472,7 +477,7 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
         for batch in loader:
             inputs, targets = _to_device(batch, device, normaliser)
             outputs = net(**inputs)
-            losses = planner_loss(outputs, targets, variant, class_weights, points_scale)
+            losses = planner_loss(outputs, targets, variant, class_weights, points_scale, bezier_weight)
             optimizer.zero_grad(set_to_none=True)
             losses["total"].backward()
             optimizer.step()
@@ -509,7 +514,8 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
                                epoch_samples * world / max(seconds, 1e-9), lr, device)
         if len(val_data) and (opts.limit_val_batches is None or opts.limit_val_batches > 0):
             val_sampler.set_epoch(0)
-            metrics = evaluate(model, val_data, val_sampler, normaliser, variant, class_weights, device, opts.workers)
+            metrics = evaluate(model, val_data, val_sampler, normaliser, variant, class_weights, device, opts.workers,
+                               bezier_weight)
             record.update({f"val_{k}": v for k, v in metrics.items()})
         score = selection_score(record)
         record["val_score"] = score

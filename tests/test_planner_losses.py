@@ -93,6 +93,11 @@ def test_bezier_loss_is_in_metres():
                "car_network_mask": torch.zeros(1, 21, 21, dtype=torch.bool)}
     pieces = planner_loss(outputs, targets, "swap_aux", points_scale=scale.float())
     assert pieces["bezier"].item() == pytest.approx(expected, rel=1e-5)
+    weighted = planner_loss(outputs, targets, "swap_aux", points_scale=scale.float(), bezier_weight=0.1)
+    assert weighted["bezier"].item() == pieces["bezier"].item()  # pieces unweighted, the total weighted
+    rest = sum(pieces[k].item() for k in ("lane_change", "speed", "car_network"))
+    assert weighted["total"].item() == pytest.approx(rest + 0.1 * expected, rel=1e-5)
+    assert pieces["total"].item() == pytest.approx(rest + expected, rel=1e-5)
 
 
 def test_car_network_loss_ignores_absent_vehicles():

@@ -240,6 +240,8 @@ CASES = {
     "resume with another speed target": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux",
                                                           "--resume", "--speed-target", "future"],
                                          "--speed-target set"),
+    "negative Bezier weight": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux", "--bezier-weight",
+                                                "-1"], "--bezier-weight must be a non-negative number"),
     "unknown speed target": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux", "--speed-target",
                                               "limit"], "invalid choice"),
 }

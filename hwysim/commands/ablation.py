@@ -26,6 +26,8 @@ def register(sub) -> None:
     p.add_argument("--samples", type=int, default=250_000, help="samples seen per run (default: 250000)")
     p.add_argument("--batch-size", type=int, default=256, help="batch size of every run (default: 256)")
     p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate of every run (default: 1e-4)")
+    p.add_argument("--bezier-weight", type=float, default=1.0,
+                   help="coefficient of the Bezier loss of every run (hwysim train --bezier-weight; default: 1)")
     p.add_argument("--val-every", type=int, default=None,
                    help="steps between validations (default: a fifth of the run)")
     p.add_argument("--val-batches", type=int, default=16, help="batches per validation (default: 16)")
@@ -74,6 +76,8 @@ def run(args) -> int:
     require_at_least(args, 0, "workers", "eval_seed")
     if not (math.isfinite(args.lr) and args.lr > 0):
         raise ConfigError(f"--lr must be a positive number, got {args.lr:g}")
+    if not (math.isfinite(args.bezier_weight) and args.bezier_weight >= 0):
+        raise ConfigError(f"--bezier-weight must be a non-negative number, got {args.bezier_weight:g}")
     from planner.ablation import AblationSettings, commands, load_or_store_settings, missing_steps, run_all
     from planner.ablation_report import write_reports
 
@@ -85,7 +89,8 @@ def run(args) -> int:
             raise ConfigError(f"--data {args.data}: not a dataset (no manifest.json)")
         given = AblationSettings(
             data=str(data.resolve()), variants=_variants(args.variants), seeds=args.seeds, preset=args.preset,
-            samples=args.samples, batch_size=args.batch_size, lr=args.lr, val_every=args.val_every,
+            samples=args.samples, batch_size=args.batch_size, lr=args.lr, bezier_weight=args.bezier_weight,
+            val_every=args.val_every,
             val_batches=args.val_batches, workers=args.workers, speed_target=args.speed_target,
             episodes=args.episodes, densities=parse_densities(args.densities), eval_seed=args.eval_seed,
             eval_envs=args.eval_envs, eval_max_steps=args.eval_max_steps, track=args.track)

@@ -31,6 +31,9 @@ def register(sub) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many optimiser steps in total")
     p.add_argument("--val-every", type=int, default=None, metavar="STEPS",
                    help="also validate and checkpoint every STEPS optimiser steps (default: once per epoch)")
+    p.add_argument("--bezier-weight", type=float, default=None,
+                   help="coefficient of the Bezier loss (in m^2) in the total of aux variants (default: 1, the "
+                        "paper's; on --resume the checkpoint's)")
     p.add_argument("--speed-target", choices=("future", "set"), default=None,
                    help="what the speed head learns: set = the expert's set speed at t..t+2.0 s (what the "
                         "policy feeds back as the set speed), future = the ego's realised speed at +0.5..2.5 s "
@@ -60,7 +63,7 @@ def run(args) -> int:
         data=args.data, out=args.out, model=args.model, preset=args.preset, epochs=args.epochs,
         batch_size=args.batch_size, lr=args.lr, seed=args.seed, workers=args.workers, max_steps=args.max_steps,
         val_fraction=args.val_fraction, resume=args.resume, device=args.device, val_every=args.val_every,
-        speed_target=args.speed_target,
+        speed_target=args.speed_target, bezier_weight=args.bezier_weight,
         limit_train_batches=args.limit_train_batches, limit_val_batches=args.limit_val_batches,
         log_every=args.log_every, progress=not args.no_progress, verify=args.verify, rerun=not args.no_rerun)
     train(options)
