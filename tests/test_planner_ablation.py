@@ -82,7 +82,7 @@ def test_print_commands_run_as_printed(planner_tiny_dataset, tmp_path, capsys):
                  "--print-commands"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 1 + 1 + 1  # the training, its evaluation, the expert reference
-    assert all(" train " in line for line in lines[:4]) and all(" eval " in line for line in lines[4:])
+    assert " train " in lines[0] and all(" eval " in line for line in lines[1:])
     assert not (out / "runs").exists()  # nothing run
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     for line in lines:  # as a scheduler would: each line on its own in a shell
