@@ -101,7 +101,7 @@ def test_two_ranks_of_batch_4_step_with_the_mean_gradient_of_both(planner_tiny_d
         process.communicate()
         pytest.fail("torchrun did not finish in 240 s")
     assert process.returncode == 0, stderr[-3000:]
-    assert sorted(p.name for p in out.iterdir()) == ["checkpoint.pt", "metrics.jsonl", "training.rrd"]
+    assert sorted(p.name for p in out.iterdir()) == ["best.pt", "checkpoint.pt", "metrics.jsonl", "training.rrd"]
     trained = load_checkpoint(out / "checkpoint.pt")
     assert trained["train_config"]["world_size"] == 2 and trained["global_step"] == EPOCHS * STEPS
     assert len((out / "metrics.jsonl").read_text().splitlines()) == EPOCHS
