@@ -1,6 +1,8 @@
 """What the README promises about the planner, written against the model's public forward only (so a torso
 rewrite keeps these tests): the presets' parameter counts, and that the lane-ID images matter."""
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -8,21 +10,24 @@ from planner.model import VARIANTS, Planner, make_config
 
 T, F, V = 6, 106, 20
 
-# THE ONE PLACE to update when the architecture changes (and the README's "Presets" sentence with it):
-# swap_aux, the SwapTransformer; the other attention variants have the same layout.
-PARAMETER_COUNTS = {"paper": 14_240_154, "small": 390_906}
-README_FIGURES = {"paper": "14.2 M", "small": "0.39 M"}
+# THE ONE PLACE to update when the architecture changes (and the README's parameter table with it).
+PARAMETER_COUNTS = {
+    "paper": {"mlp": 12_425_434, "transformer": 13_221_608, "transformer_aux": 13_221_608,
+              "transformer_swap": 12_630_808, "swap_aux": 12_630_808},
+    "small": {"mlp": 381_626, "transformer": 520_832, "transformer_aux": 520_832,
+              "transformer_swap": 404_632, "swap_aux": 404_632},
+}
+README = Path(__file__).resolve().parents[1] / "README.md"
 
 
-def test_parameter_counts_of_the_presets_are_pinned():
-    for preset, expected in PARAMETER_COUNTS.items():
-        n = Planner(make_config("swap_aux", preset)).num_parameters()
-        assert n == expected, f"{preset}: {n} parameters; update PARAMETER_COUNTS and the README"
-        digits = 1 if preset == "paper" else 2
-        assert f"{n / 1e6:.{digits}f} M" == README_FIGURES[preset]
-    for variant in VARIANTS:
-        if variant != "mlp":
-            assert Planner(make_config(variant, "small")).num_parameters() == PARAMETER_COUNTS["small"]
+def test_parameter_counts_of_every_variant_are_pinned_and_in_the_readme():
+    readme = README.read_text()
+    for preset, counts in PARAMETER_COUNTS.items():
+        assert set(counts) == set(VARIANTS)
+        for variant, expected in counts.items():
+            n = Planner(make_config(variant, preset)).num_parameters()
+            assert n == expected, f"{preset} {variant}: {n} parameters; update PARAMETER_COUNTS and the README"
+            assert f"| {preset} | {variant} | {n:,} |" in readme, (preset, variant)
 
 
 def inputs(B=3, seed=0):
