@@ -48,9 +48,9 @@ def test_missing_out_and_unknown_option():
 # --------------------------------------------------------------------------- stats
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    """3 episodes of 500 steps in 2 shards; seed 3 has left and right changes and several speed limits."""
+    """3 episodes of 500 steps in 2 shards; seed 0 has left and right changes and several speed limits."""
     out = tmp_path_factory.mktemp("cli") / "data"
-    done = hwysim("collect", "--out", out, "--episodes", "3", "--steps-per-episode", "500", "--seed", "3",
+    done = hwysim("collect", "--out", out, "--episodes", "3", "--steps-per-episode", "500", "--seed", "0",
                   "--envs", "3", "--episodes-per-shard", "2", "--no-progress", "--json")
     assert done.returncode == 0, done.stderr
     return out, json.loads(done.stdout)
