@@ -17,6 +17,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from hwysim.cpu import numba_thread_tuner
 from hwysim.observe import Observer, Observation
 from hwysim.sim import BatchSim
 
@@ -77,6 +78,7 @@ def run_episodes(sim: BatchSim, observer: Observer, policy: Policy, specs: list[
                 sink.episode_started(sim, e, spec)
 
     start(range(sim.n_envs))
+    tuner = numba_thread_tuner()  # numba's thread count, chosen by measured speed (hwysim/cpu.py)
     while any(spec is not None for spec in env_spec):
         running = np.flatnonzero(sim.episodes.done == 0)
         steps = sim.episodes.step[running].copy()
@@ -93,3 +95,5 @@ def run_episodes(sim: BatchSim, observer: Observer, policy: Policy, specs: list[
                 sink.episode_ended(sim, e, env_spec[e])
         if ended:
             start(ended)
+        tuner.tick(running.size)
+    tuner.close()

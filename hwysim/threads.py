@@ -2,7 +2,8 @@
 
 For kernels whose `parallel=True` version compiles slowly. Each call costs about 100 us of thread hand-off,
 so the simulator's step (about 1 ms per batch) uses numba's prange instead. Items must be independent, so
-results do not depend on the thread count. The count is numba's (`NUMBA_NUM_THREADS`, default: all cores).
+results do not depend on the thread count. The count is numba's for the calling thread (numba.get_num_threads():
+`NUMBA_NUM_THREADS` at most, lowered at runtime by the rollout's thread tuner, hwysim/cpu.py).
 """
 from __future__ import annotations
 
@@ -14,13 +15,14 @@ _pool: ThreadPoolExecutor | None = None
 
 
 def thread_count() -> int:
-    return max(1, int(numba.config.NUMBA_NUM_THREADS))
+    return max(1, int(numba.get_num_threads()))
 
 
 def _executor() -> ThreadPoolExecutor:
     global _pool
     if _pool is None:
-        _pool = ThreadPoolExecutor(max_workers=thread_count(), thread_name_prefix="hwysim")
+        _pool = ThreadPoolExecutor(max_workers=max(1, int(numba.config.NUMBA_NUM_THREADS)),
+                                   thread_name_prefix="hwysim")
     return _pool
 
 

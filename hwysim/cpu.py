@@ -1,0 +1,246 @@
+"""How many threads to use, on a machine that may be doing something else too.
+
+Measured on the project's 2-core machine (issue 12): numba's OpenMP parallel regions wait for a descheduled
+thread, so beside one busy single-threaded process a collection took 41.4 s instead of 6.4 s. One thread
+took 11.2 s there, but 9.6 s quiet (two threads: 6.4 s). A passive OpenMP wait policy took 11.2 s busy but
+8.6 s quiet (collection opens several small parallel regions per step and pays for waking threads each time).
+So no fixed setting is right for both; the count is chosen by measuring:
+
+- `thread_cap`: at most the CPUs this process may run on (os.sched_getaffinity), capped by NUMBA_NUM_THREADS and
+  OMP_NUM_THREADS where the user set them.
+- `ThreadTuner`: runs at k threads and now and then probes a neighbour (k-1 or k+1) over a few short windows of
+  real work, keeping the faster. A quiet machine stays at all threads; a busy one drops to one within a fraction
+  of a second. Results do not depend on the thread count (every kernel splits independent environments), so the
+  count may change at any step. `numba_thread_tuner()` is the one the rollout loop uses.
+- torch is different: its CPU kernels are NOT bit-identical across thread counts (checked: 3 Adam steps of the
+  small model at 1 vs 2 threads give other weights), so training and evaluation keep torch's thread count fixed
+  for a run. What they get instead is the passive wait policy for torch's own OpenMP runtime
+  (`preload_torch_openmp`, run by `import hwysim`): training beside a busy process went from 89.2 s to 50.6 s with it (36.6 s quiet,
+  36.0 s quiet with it). torch and numba load separate copies of libgomp, each reading OMP_WAIT_POLICY once
+  when it loads, so torch's copy gets PASSIVE and numba's keeps the default.
+
+HWYSIM_ADAPTIVE_THREADS=0 turns the tuner off (numba then keeps its own count, NUMBA_NUM_THREADS or all cores).
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from collections import deque
+from typing import Callable, Mapping
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity mask; taskset, cgroup cpusets), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no sched_getaffinity (macOS)
+        return max(1, os.cpu_count() or 1)
+
+
+def _positive_int(text: str | None) -> int | None:
+    """The first entry of an OpenMP-style count ("4" or "4,2"), or None when absent or not a positive integer."""
+    if text is None:
+        return None
+    try:
+        value = int(text.split(",")[0].strip())
+    except ValueError:
+        return None
+    return value if value >= 1 else None
+
+
+def thread_cap(cpus: int, environ: Mapping[str, str]) -> int:
+    """Most threads worth using: `cpus`, capped by NUMBA_NUM_THREADS and OMP_NUM_THREADS when set (>= 1)."""
+    cap = max(1, int(cpus))
+    for name in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS"):
+        value = _positive_int(environ.get(name))
+        if value is not None:
+            cap = min(cap, value)
+    return cap
+
+
+def adaptive_enabled(environ: Mapping[str, str]) -> bool:
+    return environ.get("HWYSIM_ADAPTIVE_THREADS", "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+class ThreadTuner:
+    """Keeps the faster thread count, measured on the caller's own work.
+
+    Call `tick(work)` once per unit of work done (the rollout loop: once per step, work = environments that
+    stepped). Time between ticks is grouped into windows of at least `window_s` seconds; each window gives a
+    rate (work per second) at the count in effect. Every `interval` windows the tuner runs `probe_windows`
+    windows at a neighbouring count and switches if the best of them beats the best of the last two windows at
+    the current count by more than `margin`. A probe that loses doubles the interval (up to `max_interval`), so
+    a settled choice costs little; a switch, or two windows in a row below `drop` x the recent best (the load
+    changed), shortens it again. `clock` and `set_threads` are injected, so the decisions are testable.
+    """
+
+    def __init__(self, cap: int, set_threads: Callable[[int], None], start: int | None = None,
+                 clock: Callable[[], float] = time.perf_counter, window_s: float = 0.05, probe_windows: int = 2,
+                 first_interval: int = 4, max_interval: int = 64, margin: float = 0.05, drop: float = 0.6):
+        self.cap = max(1, int(cap))
+        self.k = min(max(1, int(start if start is not None else self.cap)), self.cap)
+        self.set_threads, self.clock = set_threads, clock
+        self.window_s, self.probe_windows, self.margin, self.drop = window_s, probe_windows, margin, drop
+        self.first_interval, self.max_interval = first_interval, max_interval
+        self.interval = first_interval
+        self.windows_left = first_interval
+        self.recent: deque[float] = deque(maxlen=8)  # rates of the latest windows at self.k
+        self.low_windows = 0
+        self.probe_target: int | None = None
+        self.probe_rates: list[float] = []
+        self.baseline = 0.0
+        self.n_probes = 0
+        self.log: list[tuple[str, int, int]] = []  # ("switch"|"keep", from, to) per finished probe
+        self._t_window: float | None = None
+        self._work = 0.0
+        self.set_threads(self.k)
+
+    @property
+    def threads(self) -> int:
+        """The count in effect now (the probe's while probing)."""
+        return self.probe_target if self.probe_target is not None else self.k
+
+    def tick(self, work: float = 1.0) -> None:
+        now = self.clock()
+        if self._t_window is None:  # the first tick only starts the clock
+            self._t_window = now
+            return
+        self._work += work
+        elapsed = now - self._t_window
+        if elapsed < self.window_s:
+            return
+        rate = self._work / elapsed
+        self._t_window, self._work = now, 0.0
+        if self.probe_target is None:
+            self._window_at_k(rate)
+        else:
+            self._window_probing(rate)
+
+    def _candidates(self) -> list[int]:
+        return [k for k in (self.k - 1, self.k + 1) if 1 <= k <= self.cap]
+
+    def _window_at_k(self, rate: float) -> None:
+        if self.recent and rate < self.drop * max(self.recent):
+            self.low_windows += 1
+        else:
+            self.low_windows = 0
+        self.recent.append(rate)
+        if self.low_windows >= 2:  # slower than lately: the machine got busier, look again soon
+            self.low_windows = 0
+            self.interval = self.first_interval
+            self.windows_left = min(self.windows_left, 0)
+        self.windows_left -= 1
+        candidates = self._candidates()
+        if self.windows_left > 0 or not candidates or len(self.recent) < 2:
+            return
+        self.baseline = max(list(self.recent)[-2:])
+        self.probe_target = candidates[self.n_probes % len(candidates)]
+        self.n_probes += 1
+        self.probe_rates = []
+        self.set_threads(self.probe_target)
+
+    def _window_probing(self, rate: float) -> None:
+        self.probe_rates.append(rate)
+        if len(self.probe_rates) < self.probe_windows:
+            return
+        target, self.probe_target = self.probe_target, None
+        if max(self.probe_rates) > self.baseline * (1.0 + self.margin):
+            self.log.append(("switch", self.k, target))
+            self.k = target
+            self.recent = deque(self.probe_rates, maxlen=self.recent.maxlen)
+            self.interval = self.first_interval
+        else:
+            self.log.append(("keep", self.k, target))
+            self.set_threads(self.k)
+            self.interval = min(self.interval * 2, self.max_interval)
+        self.low_windows = 0
+        self.windows_left = self.interval
+
+
+class FixedThreads:
+    """The tuner's interface when there is nothing to choose (one CPU, or HWYSIM_ADAPTIVE_THREADS=0)."""
+
+    def __init__(self, threads: int):
+        self.k = threads
+        self.log: list = []
+
+    @property
+    def threads(self) -> int:
+        return self.k
+
+    def tick(self, work: float = 1.0) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+_numba_choice: int | None = None  # the count the last rollout settled on in this process: the next starts there
+
+
+class NumbaThreadTuner(ThreadTuner):
+    """ThreadTuner over numba.set_num_threads (the calling thread's count); close() restores the count it found."""
+
+    def __init__(self, cap: int, **kwargs):
+        import numba
+
+        self._restore = numba.get_num_threads()
+        start = _numba_choice if _numba_choice is not None else cap
+        super().__init__(cap, numba.set_num_threads, start=min(start, cap), **kwargs)
+
+    def close(self) -> None:
+        global _numba_choice
+        _numba_choice = self.k
+        self.set_threads(self._restore)
+
+
+def numba_thread_cap() -> int:
+    import numba
+
+    return min(thread_cap(available_cpus(), os.environ), int(numba.config.NUMBA_NUM_THREADS))
+
+
+def numba_thread_tuner() -> ThreadTuner | FixedThreads:
+    """The tuner the rollout loop ticks once per step; FixedThreads when there is nothing to choose."""
+    import numba
+
+    cap = numba_thread_cap()
+    if cap <= 1 or not adaptive_enabled(os.environ):
+        return FixedThreads(numba.get_num_threads())
+    return NumbaThreadTuner(cap)
+
+
+def preload_torch_openmp(environ=os.environ) -> str | None:
+    """Load torch's OpenMP runtime now, with OMP_WAIT_POLICY=PASSIVE, unless the user chose a policy.
+
+    libgomp reads its settings once, when it loads. torch ships its own copy (torch/lib/libgomp.so.1) and numba's
+    OpenMP layer loads the system one (libgomp.so.1.0.0); whichever loads first with the soname libgomp.so.1
+    serves torch too. So this runs at `import hwysim`, before any numba parallel region: torch's copy loads
+    passive, the variable is removed again right after, and numba's copy (loaded later under its own name)
+    and child processes keep the default. Nothing is imported from torch (a few ms, no torch start-up); does
+    nothing when torch is already imported, not installed, or ships no libgomp. Returns the library loaded.
+    """
+    if "torch" in sys.modules or "OMP_WAIT_POLICY" in environ or "GOMP_SPINCOUNT" in environ:
+        return None
+    import ctypes
+    import glob
+    import importlib.util
+
+    try:
+        spec = importlib.util.find_spec("torch")
+    except (ImportError, ValueError):
+        return None
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    libraries = sorted(glob.glob(os.path.join(list(spec.submodule_search_locations)[0], "lib", "libgomp*.so*")))
+    if not libraries:
+        return None
+    environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    try:
+        ctypes.CDLL(libraries[0])
+    except OSError:
+        return None
+    finally:
+        environ.pop("OMP_WAIT_POLICY", None)
+    return libraries[0]
