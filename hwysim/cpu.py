@@ -182,11 +182,12 @@ _numba_choice: int | None = None  # the count the last rollout settled on in thi
 class NumbaThreadTuner(ThreadTuner):
     """ThreadTuner over numba.set_num_threads (the calling thread's count); close() restores the count it found."""
 
-    def __init__(self, cap: int, **kwargs):
+    def __init__(self, cap: int, start: int | None = None, **kwargs):
         import numba
 
         self._restore = numba.get_num_threads()
-        start = _numba_choice if _numba_choice is not None else cap
+        if start is None:
+            start = _numba_choice if _numba_choice is not None else cap
         super().__init__(cap, numba.set_num_threads, start=min(start, cap), **kwargs)
 
     def close(self) -> None:

@@ -108,6 +108,53 @@ def test_same_seed_same_bytes_for_1_and_2_threads(reference, tmp_path):
     assert_same_dataset(reference, out)
 
 
+THREAD_VARIABLES = ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "HWYSIM_ADAPTIVE_THREADS", "OMP_WAIT_POLICY")
+
+# Every step of the rollout alternates numba's count between 1 and 2 (the tuner's hook, hwysim/rollout.py).
+_FLIPPING = """
+import sys, numba
+import hwysim.rollout as rollout
+
+class Flip:
+    def __init__(self):
+        self.counts = set()
+        self.threads = 2
+    def tick(self, work):
+        self.threads = 3 - self.threads
+        numba.set_num_threads(self.threads)
+        self.counts.add(self.threads)
+    def close(self):
+        print("thread counts used:", sorted(self.counts), file=sys.stderr)
+
+rollout.numba_thread_tuner = Flip
+from hwysim.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_same_bytes_under_the_default_thread_choice(reference, tmp_path):
+    """No thread variable set: the tuner picks numba's count by measured speed (hwysim/cpu.py)."""
+    env = {k: v for k, v in os.environ.items() if k not in THREAD_VARIABLES}
+    out = tmp_path / "default"
+    done = subprocess.run([sys.executable, "-m", "hwysim.cli", "collect", "--out", str(out), *DATASET, "--envs", "2",
+                           "--no-progress", "--json"], env=env, cwd=REPO, capture_output=True, text=True,
+                          timeout=180)
+    assert done.returncode == 0, done.stderr
+    assert_same_dataset(reference, out)
+
+
+def test_same_bytes_when_the_thread_count_changes_every_step(reference, tmp_path):
+    env = {k: v for k, v in os.environ.items() if k not in THREAD_VARIABLES}
+    env["NUMBA_NUM_THREADS"] = "2"
+    out = tmp_path / "flipping"
+    done = subprocess.run([sys.executable, "-c", _FLIPPING, "collect", "--out", str(out), *DATASET, "--envs", "3",
+                           "--no-progress", "--json"], env=env, cwd=REPO, capture_output=True, text=True,
+                          timeout=180)
+    assert done.returncode == 0, done.stderr
+    assert "thread counts used: [1, 2]" in done.stderr
+    assert_same_dataset(reference, out)
+
+
 def test_another_seed_gives_other_data(reference, tmp_path):
     other = [*DATASET]
     other[other.index("--seed") + 1] = "22"
