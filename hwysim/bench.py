@@ -20,6 +20,7 @@ Figures (medians over repeats after warm-up; this machine is shared and noisy):
   rrd_logging_overhead_fraction      share of rollout time spent recording .rrd files (viz.bench), small planner
                                      deciding every 0.1 s (`hwysim eval --rrd`, `hwysim record --checkpoint`)
   rrd_logging_overhead_fraction_expert   the same with the expert, the cheapest policy: the worst case
+  *_contended, *_contended_fraction, collect_two_shards_*   beside a busy process / two shards (bench_contended.py)
 """
 from __future__ import annotations
 
@@ -243,6 +244,9 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results.update(measure_expert_episodes_per_min(n_episodes=50))
         results.update(measure_planner(quick=False))
         results["rrd_logging_overhead_fraction_expert"] = _rrd_overhead(repeats=7)
+    from hwysim.bench_contended import measure_contended  # last: it starts a busy process beside this one
+
+    results.update(measure_contended(results, quick))
     return results
 
 

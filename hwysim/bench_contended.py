@@ -171,8 +171,8 @@ def measure_contended(results: dict, quick: bool) -> dict:
         out[f"{key}_contended"] = busy[name]
         out[f"{key}_contended_fraction"] = busy[name] / quiet[name]
 
-    shards = dict(episodes=16, steps_per_episode=1000, n_envs=16) if quick else \
-        dict(episodes=64, steps_per_episode=2000, n_envs=32)
+    shards = dict(episodes=32, steps_per_episode=1000, n_envs=32) if quick else \
+        dict(episodes=64, steps_per_episode=4000, n_envs=32)  # one process: ~32 k / ~256 k samples
     out["collect_one_process_samples_per_s"] = measure_side_by_side(1, **shards)
     out["collect_two_shards_samples_per_s"] = measure_side_by_side(2, **shards)
     out["collect_two_shards_fraction"] = (out["collect_two_shards_samples_per_s"]

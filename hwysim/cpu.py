@@ -15,9 +15,9 @@ So no fixed setting is right for both; the count is chosen by measuring:
 - torch is different: its CPU kernels are NOT bit-identical across thread counts (checked: 3 Adam steps of the
   small model at 1 vs 2 threads give other weights), so training and evaluation keep torch's thread count fixed
   for a run. What they get instead is the passive wait policy for torch's own OpenMP runtime
-  (`preload_torch_openmp`, run by `import hwysim`): training beside a busy process went from 89.2 s to 50.6 s with it (36.6 s quiet,
-  36.0 s quiet with it). torch and numba load separate copies of libgomp, each reading OMP_WAIT_POLICY once
-  when it loads, so torch's copy gets PASSIVE and numba's keeps the default.
+  (`preload_torch_openmp`, run by `import hwysim`): training beside a busy process went from 89.2 s to 50.6 s
+  with it (36.6 s quiet, 36.0 s quiet with it). torch and numba load separate copies of libgomp, each reading
+  OMP_WAIT_POLICY once when it loads, so torch's copy gets PASSIVE and numba's keeps the default.
 
 HWYSIM_ADAPTIVE_THREADS=0 turns the tuner off (numba then keeps its own count, NUMBA_NUM_THREADS or all cores).
 """
@@ -70,9 +70,10 @@ class ThreadTuner:
     stepped). Time between ticks is grouped into windows of at least `window_s` seconds; each window gives a
     rate (work per second) at the count in effect. After the first two windows, then every `interval` windows,
     the tuner runs `probe_windows` windows at a neighbouring count and switches if the best of them beats the
-    best of the last two windows at the current count by more than `margin`. A probe that loses doubles the interval (up to `max_interval`), so
-    a settled choice costs little; a switch, or two windows in a row below `drop` x the recent best (the load
-    changed), shortens it again. `clock` and `set_threads` are injected, so the decisions are testable.
+    best of the last two windows at the current count by more than `margin`. A probe that loses doubles the
+    interval (up to `max_interval`), so a settled choice costs little; a switch, or two windows in a row below
+    `drop` x the recent best (the load changed), shortens it again. `clock` and `set_threads` are injected,
+    so the decisions are testable.
     """
 
     def __init__(self, cap: int, set_threads: Callable[[int], None], start: int | None = None,

@@ -194,3 +194,40 @@ def test_numba_tuner_sets_and_restores_numba_threads():
     assert numba.get_num_threads() == 1 and thread_count() == 1  # the raster's ranges follow
     tuner.close()
     assert numba.get_num_threads() == before
+
+
+# --------------------------------------------------------------------------- OpenMP wait policies
+_WAIT_PROBE = """
+import os
+import numpy as np
+import hwysim.sim  # import hwysim: torch's libgomp is loaded passive here
+assert "OMP_WAIT_POLICY" not in os.environ
+sim = hwysim.sim.BatchSim(hwysim.track.load_track("train"), 2)  # numba's OpenMP layer loads at the first kernels
+sim.reset(np.arange(2), np.full(2, 20.0), seed=0)
+sim.step()
+import torch
+torch.ones(100_000).sum()
+print(sorted(line.split()[-1] for line in open("/proc/self/maps") if "libgomp" in line and "r-xp" in line))
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="reads /proc/self/maps")
+def test_torch_openmp_waits_passively_and_numba_keeps_the_default():
+    pytest.importorskip("torch")
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    env.update(PYTHONPATH=str(REPO), OMP_DISPLAY_ENV="VERBOSE", NUMBA_NUM_THREADS="2", OMP_NUM_THREADS="2")
+    out = subprocess.run([sys.executable, "-c", _WAIT_PROBE], env=env, cwd=REPO, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    spins = [line.split("=")[1].strip() for line in (out.stdout + out.stderr).splitlines()
+             if "GOMP_SPINCOUNT" in line]
+    assert spins == ["'0'", "'300000'"], spins  # torch's copy first (passive), then numba's (default spin)
+    libraries = out.stdout.strip().splitlines()[-1]
+    assert "torch/lib/libgomp" in libraries and "libgomp.so.1.0.0" in libraries  # two copies
+
+
+def test_a_users_wait_policy_is_left_alone():
+    from hwysim.cpu import preload_torch_openmp
+
+    assert preload_torch_openmp({"OMP_WAIT_POLICY": "ACTIVE"}) is None
+    assert preload_torch_openmp({"GOMP_SPINCOUNT": "1000"}) is None
