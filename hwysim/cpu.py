@@ -160,11 +160,16 @@ class ThreadTuner:
 
 
 class FixedThreads:
-    """The tuner's interface when there is nothing to choose (one CPU, or HWYSIM_ADAPTIVE_THREADS=0)."""
+    """The tuner's interface when there is nothing to choose (one CPU, or HWYSIM_ADAPTIVE_THREADS=0).
 
-    def __init__(self, threads: int):
+    With `set_threads`, the count is set on creation and `restore` set again by close()."""
+
+    def __init__(self, threads: int, set_threads: Callable[[int], None] | None = None, restore: int | None = None):
         self.k = threads
         self.log: list = []
+        self._set, self._restore = set_threads, restore
+        if set_threads is not None:
+            set_threads(threads)
 
     @property
     def threads(self) -> int:
@@ -174,7 +179,8 @@ class FixedThreads:
         pass
 
     def close(self) -> None:
-        pass
+        if self._set is not None and self._restore is not None:
+            self._set(self._restore)
 
 
 _numba_choice: int | None = None  # the count the last rollout settled on in this process: the next starts there
@@ -207,9 +213,12 @@ def numba_thread_tuner() -> ThreadTuner | FixedThreads:
     """The tuner the rollout loop ticks once per step; FixedThreads when there is nothing to choose."""
     import numba
 
+    current = numba.get_num_threads()
+    if not adaptive_enabled(os.environ):
+        return FixedThreads(current)  # numba's own count, untouched
     cap = numba_thread_cap()
-    if cap <= 1 or not adaptive_enabled(os.environ):
-        return FixedThreads(numba.get_num_threads())
+    if cap <= 1:  # e.g. an affinity mask of one CPU: numba's default count would still be all cores
+        return FixedThreads(1, numba.set_num_threads, restore=current)
     return NumbaThreadTuner(cap)
 
 

@@ -50,19 +50,26 @@ def test_opt_out():
 _AFFINITY_PROBE = """
 import os, sys
 os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+import numba
 from hwysim.cpu import available_cpus, numba_thread_cap, numba_thread_tuner, FixedThreads
-print(available_cpus(), numba_thread_cap(), isinstance(numba_thread_tuner(), FixedThreads))
+before = numba.get_num_threads()
+tuner = numba_thread_tuner()
+during = numba.get_num_threads()
+tuner.close()
+print(available_cpus(), numba_thread_cap(), isinstance(tuner, FixedThreads), before, during,
+      numba.get_num_threads())
 """
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no affinity masks on this OS")
 def test_affinity_mask_of_one_cpu_means_one_thread_and_no_tuning():
     env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS")}
-    env["PYTHONPATH"] = str(REPO)
+    env.update(PYTHONPATH=str(REPO), NUMBA_NUM_THREADS="2")  # numba's own count ignores the mask
     out = subprocess.run([sys.executable, "-c", _AFFINITY_PROBE], env=env, cwd=REPO, capture_output=True,
                          text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["1", "1", "True"]
+    # one CPU, cap one, nothing to tune; numba at 2 threads before, 1 during the rollout, 2 again after
+    assert out.stdout.split() == ["1", "1", "True", "2", "1", "2"]
 
 
 # --------------------------------------------------------------------------- the tuner on a model machine
@@ -231,3 +238,19 @@ def test_a_users_wait_policy_is_left_alone():
 
     assert preload_torch_openmp({"OMP_WAIT_POLICY": "ACTIVE"}) is None
     assert preload_torch_openmp({"GOMP_SPINCOUNT": "1000"}) is None
+
+
+def test_numba_cap_follows_the_environment(monkeypatch):
+    from hwysim.cpu import numba_thread_cap, numba_thread_tuner
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+    assert numba_thread_cap() == 1
+    before = numba.get_num_threads()
+    tuner = numba_thread_tuner()
+    assert isinstance(tuner, FixedThreads) and tuner.threads == 1
+    tuner.close()
+    assert numba.get_num_threads() == before
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    monkeypatch.setenv("HWYSIM_ADAPTIVE_THREADS", "0")
+    tuner = numba_thread_tuner()
+    assert isinstance(tuner, FixedThreads) and tuner.threads == before == numba.get_num_threads()
