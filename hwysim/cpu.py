@@ -70,19 +70,22 @@ class ThreadTuner:
     stepped). Time between ticks is grouped into windows of at least `window_s` seconds; each window gives a
     rate (work per second) at the count in effect. After the first two windows, then every `interval` windows,
     the tuner runs `probe_windows` windows at a neighbouring count and switches if the best of them beats the
-    best of the last two windows at the current count by more than `margin`. A probe that loses doubles the
-    interval (up to `max_interval`), so a settled choice costs little; a switch, or two windows in a row below
-    `drop` x the recent best (the load changed), shortens it again. `clock` and `set_threads` are injected,
+    best of the last two windows at the current count by more than `margin` (a first probe window below
+    `abort_below` x that ends the probe at once). A probe that loses doubles the interval (up to
+    `max_interval`), so a settled choice costs little; a switch, or two windows in a row below `drop` x the
+    recent best (the load changed), shortens it again. `clock` and `set_threads` are injected,
     so the decisions are testable.
     """
 
     def __init__(self, cap: int, set_threads: Callable[[int], None], start: int | None = None,
                  clock: Callable[[], float] = time.perf_counter, window_s: float = 0.025, probe_windows: int = 2,
-                 first_interval: int = 4, max_interval: int = 64, margin: float = 0.05, drop: float = 0.6):
+                 first_interval: int = 8, max_interval: int = 64, margin: float = 0.05, drop: float = 0.6,
+                 abort_below: float = 0.7):
         self.cap = max(1, int(cap))
         self.k = min(max(1, int(start if start is not None else self.cap)), self.cap)
         self.set_threads, self.clock = set_threads, clock
         self.window_s, self.probe_windows, self.margin, self.drop = window_s, probe_windows, margin, drop
+        self.abort_below = abort_below
         self.first_interval, self.max_interval = first_interval, max_interval
         self.interval = first_interval
         self.windows_left = 2  # the first probe as soon as two windows give a baseline: a bad start costs little
@@ -143,7 +146,8 @@ class ThreadTuner:
 
     def _window_probing(self, rate: float) -> None:
         self.probe_rates.append(rate)
-        if len(self.probe_rates) < self.probe_windows:
+        clearly_slower = rate < self.abort_below * self.baseline  # a losing probe ends after one window
+        if len(self.probe_rates) < self.probe_windows and not clearly_slower:
             return
         target, self.probe_target = self.probe_target, None
         if max(self.probe_rates) > self.baseline * (1.0 + self.margin):

@@ -117,9 +117,9 @@ def test_quiet_machine_keeps_all_threads_and_probes_rarely():
     m.run(tuner, 10.0)
     assert tuner.k == 2
     assert all(decision == "keep" for decision, _, _ in tuner.log)
-    assert m.share(1) < 0.08  # time in the probes
+    assert m.share(1) < 0.04  # time in the probes
     work_done = sum(m.time_at[k] * QUIET[k] for k in m.time_at)
-    assert work_done / (10.0 * QUIET[2]) > 0.97  # what they cost: under 3 % of the quiet throughput
+    assert work_done / (10.0 * QUIET[2]) > 0.98  # what they cost: under 2 % of the quiet throughput
     assert all(1 <= k <= 2 for k in m.set_calls)
 
 
@@ -129,9 +129,9 @@ def test_busy_machine_drops_to_one_thread_quickly():
     m.run(tuner, 10.0)
     assert tuner.k == 1
     assert tuner.log[0] == ("switch", 2, 1)
-    assert m.time_at[2] < 1.0  # seconds at the slow count: the start and the probes back up (2 windows each)
+    assert m.time_at[2] < 0.4  # seconds at the slow count: the start and the probes back up (1 window each)
     work_done = sum(m.time_at[k] * BUSY[k] for k in m.time_at)
-    assert work_done / (10.0 * BUSY[1]) > 0.9  # throughput close to always running the right count
+    assert work_done / (10.0 * BUSY[1]) > 0.97  # throughput close to always running the right count
 
 
 def test_follows_the_load_as_it_comes_and_goes():
