@@ -24,6 +24,7 @@ HWYSIM_ADAPTIVE_THREADS=0 turns the tuner off (numba then keeps its own count, N
 from __future__ import annotations
 
 import os
+import statistics
 import sys
 import time
 from collections import deque
@@ -73,13 +74,13 @@ class ThreadTuner:
     best of the last two windows at the current count by more than `margin` (a first probe window below
     `abort_below` x that ends the probe at once). A probe that loses doubles the interval (up to
     `max_interval`), so a settled choice costs little; a switch, or two windows in a row below `drop` x the
-    recent best (the load changed), shortens it again. `clock` and `set_threads` are injected,
-    so the decisions are testable.
+    recent median at more than one thread (the load changed), shortens it again. `clock` and `set_threads`
+    are injected, so the decisions are testable.
     """
 
     def __init__(self, cap: int, set_threads: Callable[[int], None], start: int | None = None,
                  clock: Callable[[], float] = time.perf_counter, window_s: float = 0.025, probe_windows: int = 2,
-                 first_interval: int = 8, max_interval: int = 64, margin: float = 0.05, drop: float = 0.6,
+                 first_interval: int = 8, max_interval: int = 64, margin: float = 0.05, drop: float = 0.5,
                  abort_below: float = 0.7):
         self.cap = max(1, int(cap))
         self.k = min(max(1, int(start if start is not None else self.cap)), self.cap)
@@ -125,12 +126,13 @@ class ThreadTuner:
         return [k for k in (self.k - 1, self.k + 1) if 1 <= k <= self.cap]
 
     def _window_at_k(self, rate: float) -> None:
-        if self.recent and rate < self.drop * max(self.recent):
+        # slower than lately: the machine got busier; fewer threads may help (at one thread nothing would)
+        if self.k > 1 and len(self.recent) >= 3 and rate < self.drop * statistics.median(self.recent):
             self.low_windows += 1
         else:
             self.low_windows = 0
         self.recent.append(rate)
-        if self.low_windows >= 2:  # slower than lately: the machine got busier, look again soon
+        if self.low_windows >= 2:  # look again soon
             self.low_windows = 0
             self.interval = self.first_interval
             self.windows_left = min(self.windows_left, 0)

@@ -254,3 +254,13 @@ def test_numba_cap_follows_the_environment(monkeypatch):
     monkeypatch.setenv("HWYSIM_ADAPTIVE_THREADS", "0")
     tuner = numba_thread_tuner()
     assert isinstance(tuner, FixedThreads) and tuner.threads == before == numba.get_num_threads()
+
+
+def test_noisy_machine_at_one_thread_backs_off_its_probes():
+    # rates jumping by +-40 % from window to window (other processes come and go): no probe storm
+    m = Machine(lambda k, t: BUSY[k], noise=0.4)
+    tuner = tuner_on(m)
+    m.run(tuner, 20.0)
+    assert tuner.k == 1
+    assert tuner.n_probes <= 20  # 25 ms windows, intervals doubling to 64 windows: ~13 probes in 20 s
+    assert m.share(2) < 0.03
