@@ -16,4 +16,4 @@ def hot_kernel(function):
 # Threading layer of the prange kernels: numba's default (OpenMP here). Measured on this 2-core machine:
 # collection 89k samples/s with OpenMP vs 33k with the workqueue layer on a quiet machine; but when another
 # process holds one of the cores, every OpenMP parallel region waits for the descheduled thread (3.6-4.9 ms
-# each in one measurement). On a busy shared machine set NUMBA_THREADING_LAYER=workqueue or NUMBA_NUM_THREADS=1.
+# each in one measurement). So the rollout loop chooses the thread count by measured speed (hwysim/cpu.py).
