@@ -37,6 +37,7 @@ Figures (medians over repeats after warm-up; this machine is shared and noisy):
   rrd_logging_overhead_fraction_expert   the same with the expert, the cheapest policy: the worst case
   gym_vector_env_steps_per_s / gym_vector_vehicle_updates_per_s / gym_single_env_steps_per_s
                               the Gymnasium environments (hwysim.gym.bench; only with the `gym` extra)
+  *_contended, *_contended_fraction, collect_two_shards_*   beside a busy process / two shards (bench_contended.py)
 """
 from __future__ import annotations
 
@@ -324,8 +325,12 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
     try:  # the Gymnasium environments, only with the `gym` extra installed
         from hwysim.gym.bench import measure_gym
     except ImportError:
-        return results
-    results.update(measure_gym(quick=quick, track_name=track_name))
+        measure_gym = None
+    if measure_gym is not None:
+        results.update(measure_gym(quick=quick, track_name=track_name))
+    from hwysim.bench_contended import measure_contended  # last: it starts a busy process beside this one
+
+    results.update(measure_contended(results, quick))
     return results
 
 
