@@ -19,69 +19,86 @@ import numpy as np
 import pytest
 import torch
 
-from hwysim.dataset.reader import Dataset
 from helpers import track as load_track  # built once per session
 from planner.checkpoint import load_checkpoint
-from planner.data import INPUT_KEYS, TARGET_KEYS, EpochBatchSampler, PlannerData, class_counts, split_episodes
+from planner.data import EpochBatchSampler, PlannerData, class_counts, make_loader, split_episodes
 from planner.losses import inverse_frequency_weights, planner_loss
 from planner.model import Planner, make_config
 from planner.normalise import Normaliser
+from planner.train import ADAM_BETAS, DEFAULTS, _to_device, open_dataset
 
 # a non-aux variant: its aux heads get no gradient, so DDP runs with find_unused_parameters=True
 VARIANT, SEED, BATCH, EPOCHS, STEPS, VAL_FRACTION, LR = "transformer", 5, 4, 2, 2, 0.25, 1e-4  # STEPS per epoch
 ARGS = ["--model", VARIANT, "--epochs", str(EPOCHS), "--batch-size", str(BATCH), "--limit-train-batches", str(STEPS),
         "--limit-val-batches", "2", "--val-fraction", str(VAL_FRACTION), "--seed", str(SEED), "--log-every", "1",
         "--no-progress"]
+# the settings the reference trains with; the run's checkpoint must record the same (train_config), so a
+# change of the trainer's defaults (betas, speed target, Bezier weight) fails loudly here, not as a weight gap
+REFERENCE = {"variant": VARIANT, "preset": DEFAULTS["preset"], "seed": SEED, "batch_size": BATCH, "lr": LR,
+             "val_fraction": VAL_FRACTION, "epochs": EPOCHS, "limit_train_batches": STEPS,
+             "speed_target": DEFAULTS["speed_target"], "bezier_weight": DEFAULTS["bezier_weight"],
+             "adam_betas": list(ADAM_BETAS)}
 
 
 def reference_weights(root, world):
-    """The trainer's setup (split, normalisation, class weights, seeded init, Adam), then EPOCHS x STEPS steps
-    with the mean of the `world` ranks' gradients (each rank's batch computed on its own)."""
-    ds = Dataset(root)
-    split = split_episodes(ds, VAL_FRACTION)
+    """The trainer's setup (planner/train.py: split, normalisation, class weights, seeded init, Adam with its
+    betas, the same data path and loss arguments), then EPOCHS x STEPS steps with the mean of the `world`
+    ranks' gradients (each rank's batch computed on its own, in the trainer's per-rank sampler order)."""
+    cfg = REFERENCE
+    ds = open_dataset(root)
+    split = split_episodes(ds, cfg["val_fraction"])
     normaliser = Normaliser.fit(ds, split.train_rows)
     weights = inverse_frequency_weights(class_counts(ds, split.train_rows))
-    random.seed(SEED)
-    np.random.seed(SEED)
-    torch.manual_seed(SEED)
-    model = Planner(make_config(VARIANT, "small"))
-    optimizer = torch.optim.Adam(model.parameters(), lr=LR)
-    data = PlannerData(ds, split.train_rows, normaliser, load_track(ds.config["track"]))
-    # each epoch's batches of 4 in one process's order; step k of rank r takes batch world * k + r, so the
-    # ranks' batches of step k together are one process's batch of world x 4
-    sampler = EpochBatchSampler(len(data), BATCH, seed=SEED, shuffle=True, drop_last=True)
-    batches = [[] for _ in range(world)]  # per rank, every step of the run
-    for epoch in range(EPOCHS):
-        sampler.set_epoch(epoch)
-        order = sampler.all_batches()
-        for rank in range(world):
-            batches[rank] += [order[world * k + rank] for k in range(STEPS)]
+    seed = cfg["seed"]
+    random.seed(seed)
+    np.random.seed(seed % (1 << 32))
+    torch.manual_seed(seed)
+    model = Planner(make_config(cfg["variant"], cfg["preset"]))
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg["lr"], betas=tuple(cfg["adam_betas"]))
+    data = PlannerData(ds, split.train_rows, normaliser, load_track(ds.config.get("track", "train")), "float32",
+                       cfg["speed_target"])  # CPU training: float32 images
+    points_scale = torch.as_tensor(normaliser.points_scale)  # (2,) [m]
+    # rank r's batches of an epoch, as the trainer's sampler of rank r hands them out (r, r + W, ... of one
+    # process's order, so the ranks' batches of step k together are one process's batch of W x 4)
+    samplers = [EpochBatchSampler(len(data), cfg["batch_size"], seed=seed, shuffle=True, rank=rank,
+                                  world_size=world, drop_last=True, limit=cfg["limit_train_batches"])
+                for rank in range(world)]
     params = list(model.parameters())
     model.train()
     smallest = [torch.full_like(p, np.inf) for p in params]  # |mean gradient|, smallest and largest over steps
     largest = [torch.zeros_like(p) for p in params]
-    for step in range(EPOCHS * STEPS):
-        mean = [torch.zeros_like(p) for p in params]
-        for rank in range(world):
-            if rank == 1:
-                rank0_buffers = {k: v.clone() for k, v in model.named_buffers()}
-            batch = data[batches[rank][step]]
-            out = model(**{k: batch[k] for k in INPUT_KEYS})
-            loss = planner_loss(out, {k: batch[k] for k in TARGET_KEYS}, VARIANT, weights)["total"]
-            for m, g in zip(mean, torch.autograd.grad(loss, params, allow_unused=True)):
-                if g is not None:  # None: the aux heads of a non-aux variant
-                    m += g / world
-        if world > 1:  # running BatchNorm statistics: rank 0's
-            for name, buffer in model.named_buffers():
-                buffer.copy_(rank0_buffers[name])
-        for p, g, low, high in zip(params, mean, smallest, largest):
-            p.grad = g
-            torch.minimum(low, g.abs(), out=low)
-            torch.maximum(high, g.abs(), out=high)
-        optimizer.step()
+    steps = 0
+    for epoch in range(cfg["epochs"]):
+        loaders = []
+        for sampler in samplers:
+            sampler.set_epoch(epoch)
+            loaders.append(make_loader(data, sampler, seed=seed * 1_000_003 + epoch))
+        for rank_batches in zip(*loaders, strict=True):  # one optimiser step
+            mean = [None] * len(params)  # None where no rank's loss reaches the parameter (aux heads)
+            for rank, batch in enumerate(rank_batches):
+                if rank == 1:
+                    rank0_buffers = {k: v.clone() for k, v in model.named_buffers()}
+                inputs, targets = _to_device(batch, torch.device("cpu"), normaliser)
+                losses = planner_loss(model(**inputs), targets, cfg["variant"], weights, points_scale,
+                                      float(cfg["bezier_weight"]))
+                for i, g in enumerate(torch.autograd.grad(losses["total"], params, allow_unused=True)):
+                    if g is not None:
+                        mean[i] = g / world if mean[i] is None else mean[i] + g / world
+            if world > 1:  # running BatchNorm statistics: rank 0's (DDP broadcasts them)
+                for name, buffer in model.named_buffers():
+                    buffer.copy_(rank0_buffers[name])
+            for p, g, low, high in zip(params, mean, smallest, largest):
+                p.grad = g  # None: Adam skips the parameter, as after the trainer's zero_grad(set_to_none=True)
+                if g is not None:
+                    torch.minimum(low, g.abs(), out=low)
+                    torch.maximum(high, g.abs(), out=high)
+            optimizer.step()
+            steps += 1
+    assert steps == cfg["epochs"] * cfg["limit_train_batches"]
     # Adam divides by |gradient|: where the exact gradient is 0 but rounding leaves ~1e-10 (attention key biases,
     # for one), that noise moves a weight by a sizeable part of lr, so only these entries are comparable:
-    # a gradient clearly away from 0 at every step, or exactly 0 at every step (absent vehicles' cells)
+    # a gradient clearly away from 0 at every step, or exactly 0 (or absent) at every step (absent vehicles'
+    # cells, the unused aux heads)
     comparable = [(low > 1e-7) | (high == 0) for low, high in zip(smallest, largest)]
     return model, comparable
 
@@ -107,6 +124,7 @@ def test_two_ranks_of_batch_4_step_with_the_mean_gradient_of_both(planner_tiny_d
     assert len((out / "metrics.jsonl").read_text().splitlines()) == EPOCHS
     assert trained["history"][-1]["val_loss_total"] is not None  # validation ran, its sums all-reduced
     assert stdout.count("class weights") == 1  # only rank 0 prints
+    assert {key: trained["train_config"][key] for key in REFERENCE} == REFERENCE  # what the reference mirrors
 
     synced, comparable = reference_weights(planner_tiny_dataset, world=2)
     alone, _ = reference_weights(planner_tiny_dataset, world=1)  # one process of batch 4: no second rank
