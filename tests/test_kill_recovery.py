@@ -97,18 +97,19 @@ def test_train_killed_in_its_first_checkpoint_save_recovers(planner_tiny_dataset
     argv = [*TRAIN, "--data", planner_tiny_dataset, "--out", run]
     killed_run("checkpoint", 1, argv)
     assert [p.name for p in run.iterdir()] == [temporaries(run)[0]]  # only the dead temporary, with bytes
-    assert temporaries(run)[0].startswith(".checkpoint.pt.tmp-") and next(run.iterdir()).stat().st_size > 0
+    # the first save of a run is RUN/best.pt (written before checkpoint.pt whenever validation improved)
+    assert temporaries(run)[0].startswith(".best.pt.tmp-") and next(run.iterdir()).stat().st_size > 0
     assert main([str(a) for a in argv]) == 0, capsys.readouterr().err  # the same command again, no --resume
     assert temporaries(run) == []
-    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "metrics.jsonl"]
+    assert sorted(p.name for p in run.iterdir()) == ["best.pt", "checkpoint.pt", "metrics.jsonl"]
 
 
-def test_train_killed_in_its_second_checkpoint_save_resumes(planner_tiny_dataset, tmp_path, capsys):
+def test_train_killed_in_its_second_epochs_checkpoint_save_resumes(planner_tiny_dataset, tmp_path, capsys):
     argv = [*TRAIN, "--data", planner_tiny_dataset]
     full = tmp_path / "full"
     assert main([str(a) for a in [*argv, "--out", full]]) == 0
     run = tmp_path / "run"
-    killed_run("checkpoint", 2, [*argv, "--out", run])
+    killed_run("checkpoint", 3, [*argv, "--out", run])  # saves 1 and 2: epoch 1's best.pt and checkpoint.pt
     assert len(temporaries(run)) == 1 and (run / "checkpoint.pt").is_file()  # epoch 1's checkpoint survived
     capsys.readouterr()
     assert main([str(a) for a in [*argv, "--out", run, "--resume"]]) == 0, capsys.readouterr().err
