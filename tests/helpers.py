@@ -5,7 +5,7 @@
     in_process(code, capsys)             hwysim.cli.main's result in the shape assert_one_line_error takes
     wrap_angle(a)                        angles (scalar or array) wrapped to [-pi, pi)
     track(name)                          a built-in track or the clockwise test loop, loaded once per session
-    run_scripted(sim, policy, sinks, vehicles)  one hand-placed scene through the rollout loop
+    run_scripted(sim, policy, sinks, vehicles, prepare=None)  one hand-placed scene through the rollout loop
 """
 from __future__ import annotations
 
@@ -75,25 +75,28 @@ def track(name: str):
 class _PlaceScene:
     """Wraps a policy: every episode start in environment 0 is replaced by the hand-placed scene."""
 
-    def __init__(self, sim, policy, vehicles: dict):
-        self.sim, self.policy, self.vehicles = sim, policy, vehicles
+    def __init__(self, sim, policy, vehicles: dict, prepare=None):
+        self.sim, self.policy, self.vehicles, self.prepare = sim, policy, vehicles, prepare
 
     def reset(self, env_ids) -> None:
         for e in env_ids:
             self.sim.set_vehicles(int(e), **self.vehicles)
+            if self.prepare is not None:
+                self.prepare(self.sim, int(e))
         self.policy.reset(env_ids)
 
     def act(self, obs):
         return self.policy.act(obs)
 
 
-def run_scripted(sim, policy, sinks, vehicles: dict, spec=None) -> None:
+def run_scripted(sim, policy, sinks, vehicles: dict, spec=None, prepare=None) -> None:
     """One episode in environment 0 of `sim` (n_envs = 1) through hwysim.rollout.run_episodes, its vehicles
     placed by hand (`vehicles`: the keyword arguments of BatchSim.set_vehicles). It ends as any episode does
-    (collision, lap, or sim.params.max_steps)."""
+    (collision, lap, or sim.params.max_steps). prepare(sim, env), if given, runs right after the placement
+    (e.g. to set a vehicle's lane-change cooldown)."""
     from hwysim.observe import Observer
     from hwysim.rollout import EpisodeSpec, run_episodes
 
     assert sim.n_envs == 1
     spec = spec or EpisodeSpec(episode=0, density=0.0, behaviour_mix=(0.3, 0.5, 0.2))
-    run_episodes(sim, Observer(sim), _PlaceScene(sim, policy, vehicles), [spec], 0, sinks)
+    run_episodes(sim, Observer(sim), _PlaceScene(sim, policy, vehicles, prepare), [spec], 0, sinks)
