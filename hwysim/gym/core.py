@@ -24,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from hwysim.cpu import numba_thread_tuner
 from hwysim.errors import ConfigError
 from hwysim.gym.config import EnvConfig
 from hwysim.gym.observation import ObservationBuilder
@@ -98,6 +99,9 @@ class HighwayCore:
             self.recorder = RerunSink(config.rerun_dir, log_every=RRD_LOG_EVERY,
                                       max_episodes=config.rerun_max_episodes, meta={"policy": "gym"})
         self.recording = np.zeros(e, bool)  # an episode the recorder has seen start and not end
+        # numba's thread count chosen by measured speed, as in the rollout loop (hwysim/cpu.py): ticked once
+        # per decision with the environment-steps it took, so the caller's own time between decisions counts too
+        self.tuner = numba_thread_tuner()
 
     # ------------------------------------------------------------------ episodes
     def reset_envs(self, envs, episodes, seed: int, densities=None) -> None:
@@ -139,6 +143,7 @@ class HighwayCore:
                 self.recording[e] = False
 
     def close(self) -> None:
+        self.tuner.close()
         if self.recorder is not None:
             self._end_recordings(np.flatnonzero(self.recording))
             self.recorder.close()
@@ -177,6 +182,7 @@ class HighwayCore:
         stepped = np.flatnonzero(ep.done == 0)
         self.travelled0 = sim.vehicles.travelled[:, 0].copy()
         running = stepped
+        env_steps = 0
         for k in range(self.config.decision_steps):
             if k:
                 running = np.flatnonzero(ep.done == 0)
@@ -184,10 +190,12 @@ class HighwayCore:
                     break
             steps = ep.step[running].copy() if self.recorder is not None else None
             sim.step(self.cmd_lane if k == 0 else self.keep, self.cmd_speed)
+            env_steps += running.size
             self.rules.after_step(running)
             self.events[running] |= ep.events[running]
             if self.recorder is not None:
                 self.recorder.after_step(sim, running, steps)
+        self.tuner.tick(env_steps)
         return stepped, self.rules.terms()
 
     def observe(self):
