@@ -37,17 +37,10 @@ ALL_VARIANTS = ("mlp", "transformer", "transformer_aux", "transformer_swap", "sw
 
 
 def reference_policies() -> list[str]:
-    """The built-in policies `hwysim eval --policy` offers (expert today; keep-lane, mobil, ... as they join)."""
-    from hwysim.cli import build_parser
+    """The built-in policies of `hwysim eval --policy` (hwysim.evaluate.BUILTIN_POLICIES), each a reference row."""
+    from hwysim.evaluate import BUILTIN_POLICIES
 
-    parser = build_parser()
-    for action in parser._subparsers._group_actions:  # argparse keeps sub-commands here
-        sub = action.choices.get("eval") if hasattr(action, "choices") and action.choices else None
-        if sub is not None:
-            for option in sub._actions:
-                if option.dest == "policy" and option.choices:
-                    return list(option.choices)
-    return ["expert"]
+    return list(BUILTIN_POLICIES)
 
 
 @dataclass

@@ -25,8 +25,9 @@ from planner.ablation import TIMING_NAME, reference_policies, run_name, runs_of
 
 MAIN_METRICS = (("speed_diff_mps", "Speed diff (m/s)", 2), ("time_to_finish_s", "Time to finish (s)", 1),
                 ("left_overtake_ratio", "Left overtake ratio", 3))
-RULE_METRICS = (("completed", "Completed", None), ("right_passes", "Right passes", 2),
-                ("keep_right_violations", "Keep-right violations", 2), ("collision", "Collisions", None),
+RULE_METRICS = (("completed", "Completed", None), ("mean_speed_mps", "Mean speed (m/s)", 2),
+                ("right_passes", "Right passes", 2),
+                ("keep_right_violation_share", "Keep-right violation share", 3), ("collision", "Collisions", None),
                 ("ego_fault", "Ego fault", None))
 OFFLINE_METRICS = (("val_lc0_macro_f1", "macro-F1 (step 0)", 3), ("val_lc_macro_f1", "macro-F1 (5 steps)", 3),
                    ("val_lc0_recall_keep", "recall keep", 3), ("val_lc0_recall_left", "recall left", 3),

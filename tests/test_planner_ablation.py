@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from hwysim.cli import main
+from hwysim.evaluate import BUILTIN_POLICIES
 from planner.ablation_report import bootstrap_interval
 
 TINY = ["--variants", "mlp,transformer", "--seeds", "2", "--samples", "8", "--batch-size", "4", "--val-batches", "1",
@@ -25,17 +26,18 @@ def digest(path: Path) -> str:
 
 def check_reports(out: Path) -> None:
     table = (out / "table.md").read_text()
-    for name in ("mlp", "transformer", "expert"):
+    for name in ("mlp", "transformer", *BUILTIN_POLICIES):  # every built-in policy is a reference row
         assert f"| {name} |" in table, name
     assert "Speed diff (m/s) @ 25" in table and "Right passes @ 5" in table
+    assert "Keep-right violation share @ 5" in table and "Mean speed (m/s) @ 15" in table
     offline = (out / "offline.md").read_text()
     assert "| mlp |" in offline and "| transformer |" in offline and "macro-F1 (step 0)" in offline
     results = json.loads((out / "results.json").read_text())
     assert sorted(f"{r['variant']}-seed{r['seed']}" for r in results["runs"]) == sorted(RUNS)
     assert all(r["steps"] == 2 for r in results["runs"])
     keys = {(e["policy"], e["density"]) for e in results["summary"]}
-    assert keys == {(p, d) for p in ("mlp", "transformer", "expert") for d in (5.0, 15.0, 25.0)}
-    assert all(e["episodes"] == (2 if e["policy"] != "expert" else 1) for e in results["summary"])
+    assert keys == {(p, d) for p in ("mlp", "transformer", *BUILTIN_POLICIES) for d in (5.0, 15.0, 25.0)}
+    assert all(e["episodes"] == (1 if e["policy"] in BUILTIN_POLICIES else 2) for e in results["summary"])
     assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (out / "curves.rrd").read_bytes()[:4] == b"RRF2"
 
@@ -81,7 +83,7 @@ def test_print_commands_run_as_printed(planner_tiny_dataset, tmp_path, capsys):
     assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *one_run,
                  "--print-commands"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    assert len(lines) == 1 + 1 + 1  # the training, its evaluation, the expert reference
+    assert len(lines) == 1 + 1 + len(BUILTIN_POLICIES)  # train, eval, one eval per reference policy
     assert " train " in lines[0] and all(" eval " in line for line in lines[1:])
     assert not (out / "runs").exists()  # nothing run
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
@@ -91,7 +93,7 @@ def test_print_commands_run_as_printed(planner_tiny_dataset, tmp_path, capsys):
     assert main(["ablation", "--out", str(out)]) == 0
     results = json.loads((out / "results.json").read_text())
     assert [(r["variant"], r["seed"], r["steps"]) for r in results["runs"]] == [("transformer", 0, 2)]
-    assert {e["policy"] for e in results["summary"]} == {"transformer", "expert"}
+    assert {e["policy"] for e in results["summary"]} == {"transformer", *BUILTIN_POLICIES}
     assert "| transformer |" in (out / "table.md").read_text()
 
 
