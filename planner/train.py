@@ -456,11 +456,9 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
     loss_keys = _loss_keys(variant)
     rerun_written = None
     stop = False
-    pause = False  # --val-every: leave the batch loop to validate and checkpoint, then continue the epoch
     t_start = time.perf_counter()
     samples_seen = 0
     while epoch < opts.epochs and not stop:
-        pause = False
         sampler.set_epoch(epoch, batch_in_epoch)
         n_batches = len(sampler.all_batches())
         loader = make_loader(train_data, sampler, workers=opts.workers, pin_memory=device.type == "cuda",
@@ -504,8 +502,7 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
                 stop = True
                 break
             if opts.val_every is not None and global_step % opts.val_every == 0 and batch_in_epoch < n_batches:
-                pause = True
-                break
+                break  # validate mid-epoch, then go on with the rest of this epoch
         if bar is not None:
             bar.close()
         epoch_sums[:-1] += running.cpu()

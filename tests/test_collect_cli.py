@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from helpers import assert_one_line_error, hwysim
-from hwysim.dataset.schema import LABEL_LEFT, LABEL_RIGHT, LABEL_TRANSITION
+from hwysim.dataset.schema import LABEL_LEFT, LABEL_RIGHT
 
 
 BAD_FLAGS = [
