@@ -206,6 +206,12 @@ def measure_compile_times() -> dict:
     return {"compile_cold_s": cold, "compile_cached_s": cached}
 
 
+def collect_config(quick: bool) -> dict:
+    """The bench's collection job, quick or full: the quiet and the contended figure (bench_contended) use it."""
+    return dict(episodes=32, steps_per_episode=1000, n_envs=32) if quick else \
+        dict(episodes=128, steps_per_episode=2000, n_envs=64)
+
+
 def measure_collect(track_name: str = "train", episodes: int = 128, steps_per_episode: int = 2000,
                     n_envs: int = 64) -> dict:
     """collect_samples_per_s and dataset_bytes_per_sample of a collection into a temporary directory."""
@@ -224,49 +230,61 @@ def measure_collect(track_name: str = "train", episodes: int = 128, steps_per_ep
             "collect_samples": summary["samples"]}
 
 
-def measure_planner(quick: bool) -> dict:
-    """Loader, training and decision throughput of the planner on a small temporary dataset (needs torch)."""
-    import torch
-
-    from hwysim.dataset.collect import CollectConfig, collect
-    from hwysim.dataset.reader import Dataset
-    from planner.model import Planner, make_config
-    from planner.normalise import Normaliser
+def measure_eval_decisions_per_s(model, normaliser, steps: int, n_envs: int = 50) -> float:
+    """Decisions per second of `model` deciding every step for `n_envs` environments at 15 veh/km on the eval
+    track (median over the steps after two warm-up ones)."""
+    from hwysim.observe import Observer
     from planner.policy import ModelPolicy
-    from planner.train import measure_loader_samples_per_s_per_worker, measure_train_samples_per_s
 
-    results = {}
-    with tempfile.TemporaryDirectory(prefix="hwysim-bench-planner-") as tmp:
-        data = Path(tmp) / "data"
-        collect(data, CollectConfig(episodes=4, steps_per_episode=1500, episodes_per_shard=2), n_envs=4,
-                progress=False)
-        results["loader_samples_per_s_per_worker"] = measure_loader_samples_per_s_per_worker(
-            data, batch_size=256, batches=3 if quick else 10)
-        results["train_samples_per_s_small_cpu"] = measure_train_samples_per_s(
-            data, "small", batch_size=256, steps=3 if quick else 5)
-        results["train_samples_per_s_paper_cpu"] = measure_train_samples_per_s(
-            data, "paper", batch_size=64, steps=1 if quick else 3, warmup=1)
-        ds = Dataset(data)
-        normaliser = Normaliser.fit(ds, np.arange(len(ds)))
-    torch.manual_seed(0)
-    model = Planner(make_config("swap_aux", "small"))
-    n_envs = 50
     sim = BatchSim(load_track("eval"), n_envs, max_density_per_km=15.0)
     sim.reset(np.arange(n_envs), 15.0)
-    from hwysim.observe import Observer
-
     observer = Observer(sim)
     policy = ModelPolicy(model, normaliser, sim, decision_period=sim.params.dt)  # decide every step
     policy.reset(np.arange(n_envs))
     timings = []
-    for step in range(12 if quick else 40):
+    for step in range(steps):
         obs = observer.observe()
         t0 = time.perf_counter()
         cmd_lane, cmd_speed = policy.act(obs)
         if step >= 2:
             timings.append(time.perf_counter() - t0)
         sim.step(cmd_lane, cmd_speed)
-    results["eval_policy_decisions_per_s_small"] = n_envs / statistics.median(timings)
+    return n_envs / statistics.median(timings)
+
+
+def planner_fixture(data: Path):
+    """Collect a small dataset into `data`; its normaliser and a fresh small swap_aux model (seeded)."""
+    import torch
+
+    from hwysim.dataset.collect import CollectConfig, collect
+    from hwysim.dataset.reader import Dataset
+    from planner.model import Planner, make_config
+    from planner.normalise import Normaliser
+
+    collect(data, CollectConfig(episodes=4, steps_per_episode=1500, episodes_per_shard=2), n_envs=4, progress=False)
+    ds = Dataset(data)
+    normaliser = Normaliser.fit(ds, np.arange(len(ds)))
+    torch.manual_seed(0)
+    return normaliser, Planner(make_config("swap_aux", "small"))
+
+
+def measure_planner(quick: bool) -> dict:
+    """Loader, training and decision throughput of the planner on a small temporary dataset (needs torch)."""
+    from planner.policy import ModelPolicy
+    from planner.train import measure_loader_samples_per_s_per_worker, measure_train_samples_per_s
+
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="hwysim-bench-planner-") as tmp:
+        data = Path(tmp) / "data"
+        normaliser, model = planner_fixture(data)
+        results["loader_samples_per_s_per_worker"] = measure_loader_samples_per_s_per_worker(
+            data, batch_size=256, batches=3 if quick else 10)
+        results["train_samples_per_s_small_cpu"] = measure_train_samples_per_s(
+            data, "small", batch_size=256, steps=3 if quick else 5)
+        results["train_samples_per_s_paper_cpu"] = measure_train_samples_per_s(
+            data, "paper", batch_size=64, steps=1 if quick else 3, warmup=1)
+    results["eval_policy_decisions_per_s_small"] = measure_eval_decisions_per_s(model, normaliser,
+                                                                                 steps=12 if quick else 40)
     results["rrd_logging_overhead_fraction"] = _rrd_overhead(
         repeats=2 if quick else 5, steps=500 if quick else 3000,
         make_policy=lambda s: ModelPolicy(model, normaliser, s, decision_period=0.1))
@@ -306,7 +324,7 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results.update(measure_traffic_collisions(track_name, n_envs=16, steps=1000))
         results.update(measure_right_pass_share(track_name, n_envs=16, steps=1500))
         results.update(measure_risk_and_congestion(track_name, n_episodes=32, n_envs=32))
-        results.update(measure_collect(track_name, episodes=32, steps_per_episode=1000, n_envs=32))
+        results.update(measure_collect(track_name, **collect_config(quick)))
         results["raster_images_per_s_per_core"] = measure_raster_images_per_s(n_images=1024, repeats=3)
         results.update(expert_quality(load_track(track_name), episodes=4, n_envs=12, max_steps=3000))
         results.update(measure_expert_episodes_per_min(n_episodes=10))
@@ -316,7 +334,7 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results.update(measure_traffic_collisions(track_name, n_envs=64, steps=5000))
         results.update(measure_right_pass_share(track_name))
         results.update(measure_risk_and_congestion(track_name))
-        results.update(measure_collect(track_name))
+        results.update(measure_collect(track_name, **collect_config(quick)))
         results["raster_images_per_s_per_core"] = measure_raster_images_per_s(n_images=4096, repeats=7)
         results.update(expert_quality(load_track(track_name), episodes=30, n_envs=45, max_steps=20_000))
         results.update(measure_expert_episodes_per_min(n_episodes=50))
@@ -330,7 +348,7 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results.update(measure_gym(quick=quick, track_name=track_name))
     from hwysim.bench_contended import measure_contended  # last: it starts a busy process beside this one
 
-    results.update(measure_contended(results, quick))
+    results.update(measure_contended(results, quick, track_name))
     return results
 
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -27,7 +26,6 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
-import numpy as np
 
 BUSY_LOOP = "while True: pass"
 
@@ -47,51 +45,6 @@ def busy_competitor(settle_s: float = 0.5):
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-
-
-def collect_config(quick: bool) -> dict:
-    """The bench's collection job (hwysim/bench.py run_benchmarks): the same in quick and full runs."""
-    return dict(episodes=32, steps_per_episode=1000, n_envs=32) if quick else \
-        dict(episodes=128, steps_per_episode=2000, n_envs=64)
-
-
-def _planner_fixture(data: Path):
-    """A small dataset, its normaliser and a fresh small swap_aux model (seeded)."""
-    import torch
-
-    from hwysim.dataset.collect import CollectConfig, collect
-    from hwysim.dataset.reader import Dataset
-    from planner.model import Planner, make_config
-    from planner.normalise import Normaliser
-
-    collect(data, CollectConfig(episodes=4, steps_per_episode=1500, episodes_per_shard=2), n_envs=4, progress=False)
-    ds = Dataset(data)
-    normaliser = Normaliser.fit(ds, np.arange(len(ds)))
-    torch.manual_seed(0)
-    return normaliser, Planner(make_config("swap_aux", "small"))
-
-
-def measure_eval_decisions_per_s(model, normaliser, steps: int, n_envs: int = 50) -> float:
-    """Small-model decisions per second, batched over `n_envs` environments (as bench.measure_planner)."""
-    from hwysim.observe import Observer
-    from hwysim.sim import BatchSim
-    from hwysim.track import load_track
-    from planner.policy import ModelPolicy
-
-    sim = BatchSim(load_track("eval"), n_envs, max_density_per_km=15.0)
-    sim.reset(np.arange(n_envs), 15.0)
-    observer = Observer(sim)
-    policy = ModelPolicy(model, normaliser, sim, decision_period=sim.params.dt)  # decide every step
-    policy.reset(np.arange(n_envs))
-    timings = []
-    for step in range(steps):
-        obs = observer.observe()
-        t0 = time.perf_counter()
-        cmd_lane, cmd_speed = policy.act(obs)
-        if step >= 2:
-            timings.append(time.perf_counter() - t0)
-        sim.step(cmd_lane, cmd_speed)
-    return n_envs / statistics.median(timings)
 
 
 _SHARD_PROCESS = """
@@ -146,22 +99,22 @@ def measure_side_by_side(n_processes: int, episodes: int, steps_per_episode: int
     return sum(r["samples"] for r in runs) / span
 
 
-def measure_contended(results: dict, quick: bool) -> dict:
+def measure_contended(results: dict, quick: bool, track_name: str = "train") -> dict:
     """The contended keys and their fractions; `results` may hold the bench's quiet collect_samples_per_s."""
-    from hwysim.bench import measure_collect
+    from hwysim.bench import collect_config, measure_collect, measure_eval_decisions_per_s, planner_fixture
     from planner.train import measure_train_samples_per_s
 
     config = collect_config(quick)
     out = {}
-    quiet_collect = results.get("collect_samples_per_s") or measure_collect(**config)["collect_samples_per_s"]
+    quiet_collect = results.get("collect_samples_per_s") or measure_collect(track_name, **config)["collect_samples_per_s"]
     with busy_competitor():
-        out["collect_samples_per_s_contended"] = measure_collect(**config)["collect_samples_per_s"]
+        out["collect_samples_per_s_contended"] = measure_collect(track_name, **config)["collect_samples_per_s"]
     out["collect_samples_per_s_contended_fraction"] = out["collect_samples_per_s_contended"] / quiet_collect
 
     train_steps, eval_steps = (4, 12) if quick else (8, 40)
     with tempfile.TemporaryDirectory(prefix="hwysim-bench-contended-") as tmp:
         data = Path(tmp) / "data"
-        normaliser, model = _planner_fixture(data)
+        normaliser, model = planner_fixture(data)
         quiet = {"train": measure_train_samples_per_s(data, "small", batch_size=64, steps=train_steps),
                  "eval": measure_eval_decisions_per_s(model, normaliser, eval_steps)}
         with busy_competitor():

@@ -79,21 +79,23 @@ def run_episodes(sim: BatchSim, observer: Observer, policy: Policy, specs: list[
 
     start(range(sim.n_envs))
     tuner = numba_thread_tuner()  # numba's thread count, chosen by measured speed (hwysim/cpu.py)
-    while any(spec is not None for spec in env_spec):
-        running = np.flatnonzero(sim.episodes.done == 0)
-        steps = sim.episodes.step[running].copy()
-        obs = observer.observe()
-        cmd_lane, cmd_speed = policy.act(obs)
-        for sink in sinks:
-            sink.before_step(sim, obs, cmd_lane, cmd_speed, running, steps)
-        sim.step(cmd_lane, cmd_speed)
-        for sink in sinks:
-            sink.after_step(sim, running, steps)
-        ended = [int(e) for e in running[sim.episodes.done[running] != 0]]
-        for e in ended:
+    try:
+        while any(spec is not None for spec in env_spec):
+            running = np.flatnonzero(sim.episodes.done == 0)
+            steps = sim.episodes.step[running].copy()
+            obs = observer.observe()
+            cmd_lane, cmd_speed = policy.act(obs)
             for sink in sinks:
-                sink.episode_ended(sim, e, env_spec[e])
-        if ended:
-            start(ended)
-        tuner.tick(running.size)
-    tuner.close()
+                sink.before_step(sim, obs, cmd_lane, cmd_speed, running, steps)
+            sim.step(cmd_lane, cmd_speed)
+            for sink in sinks:
+                sink.after_step(sim, running, steps)
+            ended = [int(e) for e in running[sim.episodes.done[running] != 0]]
+            for e in ended:
+                for sink in sinks:
+                    sink.episode_ended(sim, e, env_spec[e])
+            if ended:
+                start(ended)
+            tuner.tick(running.size)
+    finally:  # numba's thread count back as found, even if a policy or sink raised
+        tuner.close()

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shlex
 import shutil
 import sys
@@ -29,6 +28,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from hwysim.atomic import remove_stale_temporaries, write_text_atomic
 from hwysim.errors import ConfigError
 
 SETTINGS_NAME = "ablation.json"
@@ -142,14 +142,13 @@ def commands(settings: AblationSettings, out: Path) -> list[str]:
 
 # ---------------------------------------------------------------------------------------------- settings on disk
 def _write_json(path: Path, data) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(data, indent=1, sort_keys=True) + "\n")
 
 
 def load_or_store_settings(out: Path, given: AblationSettings | None) -> AblationSettings:
     """The folder's settings: stored on the first call; a later call must give the same ones (or none)."""
     path = out / SETTINGS_NAME
+    remove_stale_temporaries(out)  # what a killed ablation of this host left half-written
     stored = None
     if path.is_file():
         try:

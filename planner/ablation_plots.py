@@ -12,6 +12,8 @@ import math
 import os
 from pathlib import Path
 
+from hwysim.atomic import temp_name
+
 COLOURS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
            (227, 119, 194), (127, 127, 127)]
 VAL_KEYS = ("val_score", "val_lc0_macro_f1", "val_speed0_mae", "val_loss_total")
@@ -82,7 +84,7 @@ def write_curves_png(path: Path, runs: list[dict]) -> bool:
         draw.line([MARGIN, y + 6, MARGIN + 30, y + 6], fill=colour[variant], width=3)
         seeds = sum(1 for r in runs if r["variant"] == variant)
         draw.text((MARGIN + 38, y), f"{variant} ({seeds} seed(s))", fill=(0, 0, 0), font=font)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}.png")
+    tmp = path.with_name(temp_name(path.name))
     image.save(tmp, format="PNG")
     os.replace(tmp, path)
     return True
@@ -93,7 +95,7 @@ def write_curves_rrd(path: Path, runs: list[dict]) -> bool:
         import rerun as rr
     except ImportError:
         return False
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = path.with_name(temp_name(path.name))
     rec = rr.RecordingStream("hwysim-ablation")
     rec.save(str(tmp))
     for run in runs:

@@ -16,11 +16,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
+from hwysim.atomic import write_text_atomic
 from planner.ablation import TIMING_NAME, reference_policies, run_name, runs_of
 
 MAIN_METRICS = (("speed_diff_mps", "Speed diff (m/s)", 2), ("time_to_finish_s", "Time to finish (s)", 1),
@@ -165,9 +165,7 @@ def offline_md(data: dict) -> str:
 
 
 def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    write_text_atomic(path, text)
 
 
 def write_reports(settings, out: Path) -> dict:

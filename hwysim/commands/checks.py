@@ -181,7 +181,11 @@ def _estimate_record(args) -> None:
     track = getattr(args, "track", None) or "eval"  # record's defaults (commands/record.py)
     density = getattr(args, "density", None)
     density = 15.0 if density is None else density
-    steps = getattr(args, "steps", None) or 3000
+    steps = getattr(args, "steps", None)
+    if not steps:  # record's defaults: eval's step budget for one evaluation episode (--episode ID), else 3000
+        from hwysim.commands.record import EVAL_STEPS
+
+        steps = EVAL_STEPS if getattr(args, "episode", None) is not None else 3000
     episodes = getattr(args, "episodes", None) or 1
     envs = getattr(args, "envs", None) or min(episodes, 8)
     log_every = getattr(args, "log_every", None) or 5
