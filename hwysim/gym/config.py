@@ -40,7 +40,7 @@ OBJECT_FIELDS = ("speed_mps", "x_m", "y_m", "lane_id", "length_m")  # x forward,
 META_ACTIONS = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
 HISTORY_FRAMES = 6
 HISTORY_SPACING_S = 1.0
-SIM_DT_S = 0.02  # the simulator's step (SimParams.dt): 50 Hz, whatever the decision period
+SIM_DT_S = SimParams._field_defaults["dt"]  # [s] the simulator's step: 50 Hz, whatever the decision period
 
 
 @dataclass(frozen=True)
