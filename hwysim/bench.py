@@ -30,7 +30,8 @@ Figures (medians over repeats after warm-up; this machine is shared and noisy):
                               training default), on this CPU, batches prepared beforehand (target >= 3,000)
   train_samples_per_s_paper_cpu   the same for the paper preset (ResNet-18), batch 64 (target >= 150)
   eval_policy_decisions_per_s_small  small swap_aux decisions (history, 6 images, forward) per second, batched
-                              over 50 environments deciding every step (target >= 5,000)
+                              over 150 environments deciding every step, as `hwysim eval` batches its default
+                              protocol (target >= 5,000); `_50_envs`: the same over 50 (eval's batch before)
   eval_episodes_per_min_expert       full expert episodes on the eval track at 15 veh/km per minute
   rrd_logging_overhead_fraction      share of rollout time spent recording .rrd files (viz.bench), small planner
                                      deciding every 0.1 s (`hwysim eval --rrd`, `hwysim record --checkpoint`)
@@ -230,7 +231,10 @@ def measure_collect(track_name: str = "train", episodes: int = 128, steps_per_ep
             "collect_samples": summary["samples"]}
 
 
-def measure_eval_decisions_per_s(model, normaliser, steps: int, n_envs: int = 50) -> float:
+EVAL_BENCH_ENVS = 150  # `hwysim eval --envs` default: the 3 x 50 episodes of the default protocol in one batch
+
+
+def measure_eval_decisions_per_s(model, normaliser, steps: int, n_envs: int = EVAL_BENCH_ENVS) -> float:
     """Decisions per second of `model` deciding every step for `n_envs` environments at 15 veh/km on the eval
     track (median over the steps after two warm-up ones)."""
     from hwysim.observe import Observer
@@ -285,6 +289,8 @@ def measure_planner(quick: bool) -> dict:
             data, "paper", batch_size=64, steps=1 if quick else 3, warmup=1)
     results["eval_policy_decisions_per_s_small"] = measure_eval_decisions_per_s(model, normaliser,
                                                                                  steps=12 if quick else 40)
+    results["eval_policy_decisions_per_s_small_50_envs"] = measure_eval_decisions_per_s(
+        model, normaliser, steps=12 if quick else 40, n_envs=50)
     results["rrd_logging_overhead_fraction"] = _rrd_overhead(
         repeats=2 if quick else 5, steps=500 if quick else 3000,
         make_policy=lambda s: ModelPolicy(model, normaliser, s, decision_period=0.1))

@@ -60,7 +60,7 @@ class AblationSettings:
     episodes: int = 50  # per density
     densities: list = None
     eval_seed: int = 0
-    eval_envs: int = 50
+    eval_envs: int = 150
     eval_max_steps: int = 20_000
     track: str = "eval"
 

@@ -230,6 +230,29 @@ def _apply_lut(src, lut, dst):  # (n,) uint8, (256,) float32, (n,) float32
         dst[i] = lut[src[i]]
 
 
+@numba.njit(cache=True, nogil=True)
+def gather_images(ring, rows, slots, valid, lut, dst):
+    """dst[b, k] = lut[ring[rows[b], slots[b, k]]] where valid[b, k], else lut[0] (the value of an all-zero
+    image, as the training loader gives a frame before the episode start): one pass, gather and LUT fused.
+
+    ring (E, S, H, W) uint8 images; rows (B,) int64; slots (B, K) int64; valid (B, K) bool;
+    lut (256,) float32; dst (B, K, H, W) float32 (what the learned policy's decision gathers: 6 history
+    images per deciding environment, each stored once in the ring). Serial: called between torch's parallel
+    regions, a numba prange region here waited on torch's spinning threads (measured 20x slower).
+    """
+    n_images = slots.shape[0] * slots.shape[1]
+    for i in range(n_images):
+        b, k = i // slots.shape[1], i % slots.shape[1]
+        out = dst[b, k]
+        if not valid[b, k]:
+            out[:] = lut[0]
+            continue
+        src = ring[rows[b], slots[b, k]]
+        for r in range(src.shape[0]):
+            for c in range(src.shape[1]):
+                out[r, c] = lut[src[r, c]]
+
+
 def _mean_std(values: np.ndarray) -> tuple[float, float]:
     values = np.asarray(values, np.float64)
     if values.size == 0:

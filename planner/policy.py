@@ -21,8 +21,9 @@ import torch
 from hwysim.raster import IMAGE_COLS, IMAGE_ROWS, render_lane_images
 from hwysim.state import CMD_KEEP
 from planner.checkpoint import load_planner
+from planner.inference import inference_network
 from planner.losses import bezier_points, bezier_times
-from planner.normalise import OBJECT_COLUMNS, cell_validity, object_features
+from planner.normalise import OBJECT_COLUMNS, cell_validity, gather_images, object_features
 
 N_FRAMES = 6
 FRAME_STEPS = 50  # 1 s at 50 Hz
@@ -35,7 +36,7 @@ class ModelPolicy:
     def __init__(self, model, normaliser, sim, decision_period: float = 0.1, device: str = "cpu",
                  label: str = "model"):
         self.model = model.to(device)
-        self.model.eval()
+        self.network = inference_network(self.model)  # BatchNorms folded into their convolutions
         self.normaliser = normaliser
         self.sim = sim
         self.device = torch.device(device)
@@ -96,22 +97,25 @@ class ModelPolicy:
         return images.reshape(columns["ego_x"].shape[0], len(frames), IMAGE_ROWS, IMAGE_COLS)
 
     def _frame_images(self, envs: np.ndarray, t: np.ndarray, frame_valid: np.ndarray, columns: dict) -> np.ndarray:
-        """The 6 lane-ID images of each deciding environment, (B, 6, 100, 50) uint8, 0 before the start.
+        """The 6 normalised lane-ID images of each deciding environment, (B, 6, 100, 50) float32 (a frame before
+        the episode start is an all-zero image, as in training).
 
         When a frame interval is a whole number of decision periods (50 steps = 10 x 5 by default), frame k
         (t - k s) was the newest frame of an earlier decision: only frame 0 is rendered, the others come
-        from a ring of those renders (the same pixels, 1/6 of the work).
+        from a ring of those renders (the same pixels, 1/6 of the work), gathered and normalised in one pass.
         """
         if FRAME_STEPS % self.decision_steps != 0:
-            images = self._render(columns, list(range(N_FRAMES)))
-        else:
-            if self.image_ring is None:
-                self.image_ring = np.zeros((self.sim.n_envs, self.image_slots, IMAGE_ROWS, IMAGE_COLS), np.uint8)
-            self.image_ring[envs, (t // self.decision_steps) % self.image_slots] = self._render(columns, [0])[:, 0]
-            back = FRAME_STEPS * np.arange(N_FRAMES)  # (6,)
-            slots = ((t[:, None] - back[None, :]) // self.decision_steps) % self.image_slots  # (B, 6)
-            images = self.image_ring[envs[:, None], slots]  # (B, 6, 100, 50)
-        images[~frame_valid] = 0
+            images = self._render(columns, list(range(N_FRAMES)))  # (B, 6, 100, 50) uint8
+            images[~frame_valid] = 0
+            return self.normaliser.images(images)
+        if self.image_ring is None:
+            self.image_ring = np.zeros((self.sim.n_envs, self.image_slots, IMAGE_ROWS, IMAGE_COLS), np.uint8)
+        self.image_ring[envs, (t // self.decision_steps) % self.image_slots] = self._render(columns, [0])[:, 0]
+        back = FRAME_STEPS * np.arange(N_FRAMES)  # (6,)
+        slots = ((t[:, None] - back[None, :]) // self.decision_steps) % self.image_slots  # (B, 6)
+        images = np.empty((envs.size, N_FRAMES, IMAGE_ROWS, IMAGE_COLS), np.float32)  # (B, 6, 100, 50)
+        gather_images(self.image_ring, envs.astype(np.int64), slots.astype(np.int64), frame_valid,
+                      self.normaliser.lut, images)
         return images
 
     def _decide(self, envs: np.ndarray) -> None:
@@ -122,14 +126,14 @@ class ModelPolicy:
         columns = {name: self.ring[name][envs[:, None], slots] for name in self.ring}  # (B, 6[, 20])
         features, present = object_features(columns)  # (B, 6, 106), (B, 6, 20)
         objects = self.normaliser.objects(features, cell_validity(frame_valid, present))
-        images = self._frame_images(envs, t, frame_valid, columns)  # (B, 6, 100, 50) uint8
+        images = self._frame_images(envs, t, frame_valid, columns)  # (B, 6, 100, 50) float32, normalised
         batch = {
             "objects": torch.from_numpy(objects).to(self.device),
             "frame_mask": torch.from_numpy(frame_valid).to(self.device),
             "object_mask": torch.from_numpy(present & frame_valid[:, :, None]).to(self.device),
-            "images": torch.from_numpy(self.normaliser.images(images)).to(self.device),
+            "images": torch.from_numpy(images).to(self.device),
         }
-        out = self.model(**batch)
+        out = self.network(**batch)
         label = out["lane_change"][:, 0, :].argmax(dim=-1).cpu().numpy()  # (B,)
         self.cmd_lane[envs] = LABEL_TO_COMMAND[label]
         speed = self.normaliser.speed_to_ms(out["speed"][:, 0]).cpu().numpy()

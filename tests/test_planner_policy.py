@@ -13,7 +13,7 @@ from planner.policy import FRAME_STEPS, N_FRAMES, ModelPolicy
 
 
 class CheckedPolicy(ModelPolicy):
-    """Compares every decision's 6 images with rendering all 6 frames afresh."""
+    """Compares every decision's 6 normalised images with rendering all 6 frames afresh and normalising them."""
 
     checked = 0
     reused = 0
@@ -22,7 +22,8 @@ class CheckedPolicy(ModelPolicy):
         images = super()._frame_images(envs, t, frame_valid, columns)
         fresh = self._render(columns, list(range(N_FRAMES)))
         fresh[~frame_valid] = 0
-        assert np.array_equal(images, fresh)
+        assert images.dtype == np.float32
+        assert np.array_equal(images, self.normaliser.images(fresh))
         self.checked += 1
         self.reused += int(frame_valid[:, 1:].sum())
         return images

@@ -37,7 +37,8 @@ def register(sub) -> None:
     p.add_argument("--episodes", type=int, default=50, help="evaluation episodes per density (default: 50)")
     p.add_argument("--densities", default="5,15,25", help="comma-separated vehicles/km (default: 5,15,25)")
     p.add_argument("--eval-seed", type=int, default=0, help="seed of the evaluation episodes (default: 0)")
-    p.add_argument("--eval-envs", type=int, default=50, help="parallel evaluation environments (default: 50)")
+    p.add_argument("--eval-envs", type=int, default=150,
+                   help="parallel evaluation environments (default: 150)")
     p.add_argument("--eval-max-steps", type=int, default=20_000, help="step budget per episode (default: 20000)")
     p.add_argument("--track", default="eval", help="evaluation track (default: eval)")
     p.add_argument("--print-commands", action="store_true",

@@ -19,7 +19,8 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed; every policy drives the same episodes (default: 0)")
     p.add_argument("--track", default="eval", help="built-in track name or TOML file (default: eval)")
     p.add_argument("--max-steps", type=int, default=20_000, help="step budget per episode (default: 20000)")
-    p.add_argument("--envs", type=int, default=50, help="parallel environments (default: 50)")
+    p.add_argument("--envs", type=int, default=150,
+                   help="parallel environments (default: 150, the default protocol's 3 x 50 episodes in one batch)")
     p.add_argument("--decision-period", type=float, default=0.1, help="model decision period, s (default: 0.1)")
     p.add_argument("--device", default="cpu", help="torch device for models (default: cpu)")
     p.add_argument("--out", default="eval-results", help="directory for table.md and results.json")
