@@ -67,7 +67,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from planner.resnet import IMAGE_ENCODERS, make_image_encoder
+from planner.resnet import IMAGE_ENCODERS, SMALL_CNN_STEMS, make_image_encoder
 
 VARIANTS = ("mlp", "transformer", "transformer_aux", "transformer_swap", "swap_aux")
 PRESETS = ("paper", "small")
@@ -110,6 +110,7 @@ class ModelConfig:
     # image encoder
     image_encoder: str = "resnet18"  # one of IMAGE_ENCODERS
     cnn_channels: tuple[int, ...] = (16, 32, 64, 64)  # SmallCNN only
+    cnn_stem: str = "conv3x3"  # SmallCNN only: "conv3x3" (checkpoints before it existed) or "patch4"
     # attention torso
     attn_dim: int = 512  # A: width of q, k and v in every block (the paper's 512)
     n_heads: int = 8  # heads of A / n_heads each
@@ -128,6 +129,7 @@ class ModelConfig:
     def __post_init__(self):
         _check_name("variant", self.variant, VARIANTS)
         _check_name("image encoder", self.image_encoder, IMAGE_ENCODERS)
+        _check_name("SmallCNN stem", self.cnn_stem, SMALL_CNN_STEMS)
         for name in ("n_frames", "n_ego_features", "n_vehicles", "n_vehicle_features", "image_height",
                      "image_width", "attn_dim", "n_heads", "n_blocks", "ff_mult", "neck_dim", "head_hidden",
                      "mlp_hidden", "n_future", "n_classes", "n_control_points"):
@@ -173,13 +175,14 @@ class ModelConfig:
 
 
 # Preset numbers. `paper`: the paper's (ResNet-18 image encoder, 5 encoder blocks, q/k/v 512 wide, 8 heads).
-# `small`: CPU-friendly (SmallCNN 8/16/32/32: 1.6x the training throughput of 16/32/64/64 on 2 cores; 3 blocks =
-# time/feature/time for swap; q/k/v 64 wide in 2 heads).
+# `small`: CPU-friendly (SmallCNN with a 4x4 patchify stem and 16/32/32 channels: 1.7x the encoder's training
+# throughput of the 3x3-stem 8/16/32/32 before it, itself 1.6x that of 16/32/64/64; 3 blocks = time/feature/time
+# for swap; q/k/v 64 wide in 2 heads).
 PRESET_SETTINGS = {
     "paper": dict(image_encoder="resnet18", attn_dim=512, n_heads=8, n_blocks=5, ff_mult=4, dropout=0.1,
                   neck_dim=256, head_hidden=128, mlp_hidden=512),
-    "small": dict(image_encoder="small_cnn", cnn_channels=(8, 16, 32, 32), attn_dim=64, n_heads=2, n_blocks=3,
-                  ff_mult=4, dropout=0.0, neck_dim=128, head_hidden=64, mlp_hidden=256),
+    "small": dict(image_encoder="small_cnn", cnn_channels=(16, 32, 32), cnn_stem="patch4", attn_dim=64, n_heads=2,
+                  n_blocks=3, ff_mult=4, dropout=0.0, neck_dim=128, head_hidden=64, mlp_hidden=256),
 }
 
 
@@ -254,7 +257,7 @@ class Planner(nn.Module):
         super().__init__()
         self.cfg = cfg
         T, Fo = cfg.n_frames, cfg.n_features
-        self.image_encoder = make_image_encoder(cfg.image_encoder, cfg.n_frames, cfg.cnn_channels)
+        self.image_encoder = make_image_encoder(cfg.image_encoder, cfg.n_frames, cfg.cnn_channels, cfg.cnn_stem)
         image_dim = self.image_encoder.out_dim
         if cfg.variant == "mlp":
             trunk_in = T * Fo + T + T * cfg.n_vehicles + image_dim  # masked objects, frame mask, object mask, image

@@ -6,8 +6,12 @@ Both encoders map a (B, C, H, W) image stack to one feature vector per sample, (
   (7x7/2 stem conv, 3x3/2 max-pool, four stages of two BasicBlocks with 64/128/256/512 channels,
   global average pool) but with a configurable number of input channels (6 here: one channel per
   history frame) and no classification layer. out_dim = 512. 11.19 M parameters with 6 channels.
-- `SmallCNN`: the CPU preset. A stack of 3x3 stride-2 conv + BatchNorm + ReLU layers followed by a
-  global average pool. out_dim = channels[-1]. With channels (16, 32, 64, 64) it has 61 k parameters.
+- `SmallCNN`: the CPU preset. A stem, then 3x3 stride-2 conv + BatchNorm + ReLU layers, then a global
+  average pool. out_dim = channels[-1]. The stem is the first layer: stem "conv3x3" is one more 3x3
+  stride-2 layer; stem "patch4" is a 4x4 stride-4 patchify conv (as in ViT / ConvNeXt; the 50 columns are
+  padded to 52), which sees every pixel once and leaves a 4x smaller first feature map. With channels
+  (16, 32, 32) the patch4 encoder trains 1.7x as fast as the conv3x3 one with (8, 16, 32, 32) on one core
+  (fp32 and bf16, forward + backward, batch 256: 53 vs 90 ms, 34 vs 59 ms).
 
 Any input size works (global average pooling); the real input is 100 x 50 (rows x columns).
 """
@@ -86,15 +90,26 @@ class ResNet18(nn.Module):
         return self.pool(x).flatten(1)  # (B, 512)
 
 
-class SmallCNN(nn.Module):
-    """CPU-friendly encoder: len(channels) x [conv3x3 stride 2, BN, ReLU], global average pool."""
+SMALL_CNN_STEMS = ("conv3x3", "patch4")
 
-    def __init__(self, in_channels: int = 6, channels: tuple[int, ...] = (16, 32, 64, 64)):
+
+def patch4(in_channels: int, out_channels: int) -> nn.Conv2d:
+    """4x4 stride-4 patchify conv; (H, W) -> (ceil(H / 4), ceil(W / 4)) for H, W = 2 mod 4 (100 x 50 -> 25 x 13)."""
+    return nn.Conv2d(in_channels, out_channels, kernel_size=4, stride=4, padding=(0, 1), bias=False)
+
+
+class SmallCNN(nn.Module):
+    """CPU-friendly encoder: a stem, then [conv3x3 stride 2, BN, ReLU] per further channel count, global average pool."""
+
+    def __init__(self, in_channels: int = 6, channels: tuple[int, ...] = (16, 32, 64, 64), stem: str = "conv3x3"):
         super().__init__()
+        if stem not in SMALL_CNN_STEMS:
+            raise ValueError(f"unknown SmallCNN stem {stem!r}; allowed: {', '.join(SMALL_CNN_STEMS)}")
         layers = []
         previous = in_channels
-        for out_channels in channels:
-            layers += [conv3x3(previous, out_channels, stride=2), nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True)]
+        for index, out_channels in enumerate(channels):
+            conv = patch4(previous, out_channels) if index == 0 and stem == "patch4" else conv3x3(previous, out_channels, 2)
+            layers += [conv, nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True)]
             previous = out_channels
         self.layers = nn.Sequential(*layers)
         self.pool = nn.AdaptiveAvgPool2d(1)
@@ -105,10 +120,11 @@ class SmallCNN(nn.Module):
         return self.pool(x).flatten(1)  # (B, channels[-1])
 
 
-def make_image_encoder(name: str, in_channels: int = 6, cnn_channels: tuple[int, ...] = (16, 32, 64, 64)) -> nn.Module:
+def make_image_encoder(name: str, in_channels: int = 6, cnn_channels: tuple[int, ...] = (16, 32, 64, 64),
+                       cnn_stem: str = "conv3x3") -> nn.Module:
     """Build an encoder by name; the result has an `out_dim` attribute."""
     if name == "resnet18":
         return ResNet18(in_channels)
     if name == "small_cnn":
-        return SmallCNN(in_channels, tuple(cnn_channels))
+        return SmallCNN(in_channels, tuple(cnn_channels), cnn_stem)
     raise ValueError(f"unknown image encoder {name!r}; allowed: {', '.join(IMAGE_ENCODERS)}")

@@ -14,8 +14,8 @@ T, F, V = 6, 106, 20
 PARAMETER_COUNTS = {
     "paper": {"mlp": 12_425_434, "transformer": 13_221_608, "transformer_aux": 13_221_608,
               "transformer_swap": 12_630_808, "swap_aux": 12_630_808},
-    "small": {"mlp": 381_626, "transformer": 520_832, "transformer_aux": 520_832,
-              "transformer_swap": 404_632, "swap_aux": 404_632},
+    "small": {"mlp": 381_562, "transformer": 520_768, "transformer_aux": 520_768,
+              "transformer_swap": 404_568, "swap_aux": 404_568},
 }
 README = Path(__file__).resolve().parents[1] / "README.md"
 

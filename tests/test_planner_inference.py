@@ -68,3 +68,21 @@ def test_gather_images_equals_indexing_then_the_lookup_table():
     gather_images(ring, rows, slots, valid, lut, out)
     expected = lut[np.where(valid[:, :, None, None], ring[rows[:, None], slots], 0)]
     assert np.array_equal(out, expected)
+
+
+def test_the_patchify_stem_sees_every_pixel_once_and_an_old_config_keeps_its_stem():
+    from planner.model import ModelConfig
+    from planner.resnet import SmallCNN
+
+    cnn = SmallCNN(6, (4, 8), stem="patch4")
+    stem = cnn.layers[0]
+    assert (stem.kernel_size, stem.stride) == ((4, 4), (4, 4))
+    assert tuple(stem(torch.zeros(1, 6, 100, 50)).shape) == (1, 4, 25, 13)  # 50 columns padded to 52
+    image = torch.zeros(1, 6, 100, 50, requires_grad=True)
+    stem(image).sum().backward()
+    assert bool((image.grad != 0).all())  # every pixel reaches exactly one patch, none is dropped
+    old = make_config("swap_aux", "small").to_dict()
+    del old["cnn_stem"]  # a checkpoint written before the field existed
+    assert ModelConfig.from_dict(old).cnn_stem == "conv3x3"
+    with pytest.raises(ValueError, match="stem"):
+        SmallCNN(6, (4,), stem="patch3")
