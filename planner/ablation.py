@@ -57,6 +57,7 @@ class AblationSettings:
     val_batches: int = 16  # validation batches per validation (16 x 256 = 4,096 samples)
     workers: int = 0
     speed_target: str = "set"
+    precision: str = "fp32"  # hwysim train --precision (an ablation.json from before the flag is fp32)
     episodes: int = 50  # per density
     densities: list = None
     eval_seed: int = 0
@@ -93,7 +94,7 @@ def train_argv(settings: AblationSettings, out: Path, variant: str, seed: int, r
             "--max-steps", str(settings.max_steps),
             "--epochs", "1000000", "--val-every", str(settings.validation_every),
             "--limit-val-batches", str(settings.val_batches), "--workers", str(settings.workers),
-            "--speed-target", settings.speed_target, "--no-progress"]
+            "--speed-target", settings.speed_target, "--precision", settings.precision, "--no-progress"]
     return argv + (["--resume"] if resume else [])
 
 

@@ -47,6 +47,13 @@ of scalars between blocks; there is no per-scalar embedding.
     attention.
   Every block returns (B, T, F), so the orientation after the torso is the readout's for any number of
   blocks, and the positional table always matches the tensor it was added to.
+  Deviation from the paper's layers, for CPU speed: no dropout on the attention weights (dropout acts on
+  the residual branches, `SwapBlock.drop`, and in the neck). Attention-weight dropout forces torch's
+  slow math kernel on CPU with a (B, H, L, L) Bernoulli mask; without it the fused (flash) kernel runs.
+  Attention also runs in float32 under bf16 autocast (--precision bf16, planner/precision.py): q, k and v
+  are cast to float32 with autocast disabled, because the CPU's bf16 flash-attention backward is many times
+  slower than its fp32 one. Neither change adds or renames a weight, so older checkpoints still load (they
+  were trained with attention-weight dropout, which inference never used).
 
 Image (as in the paper's figure: a CNN encoder beside the attention module). The image encoder sees the
 6-frame stack as 6 channels and returns one vector per sample, (B, image_dim); it joins the torso output at
@@ -205,7 +212,7 @@ class SwapBlock(nn.Module):
             raise ValueError(f"unknown attention axis {axis!r}; allowed: time, feature")
         self.axis = axis
         width = cfg.n_features if axis == "time" else cfg.n_frames  # W: token width
-        self.n_heads, self.attn_dim, self.dropout = cfg.n_heads, cfg.attn_dim, cfg.dropout
+        self.n_heads, self.attn_dim = cfg.n_heads, cfg.attn_dim
         self.norm1 = nn.LayerNorm(width)
         self.qkv = nn.Linear(width, 3 * cfg.attn_dim)  # the block's own projection W -> 3 A
         self.proj = nn.Linear(cfg.attn_dim, width)  # A -> W, back to the token width
@@ -221,8 +228,10 @@ class SwapBlock(nn.Module):
         H, A = self.n_heads, self.attn_dim
         qkv = self.qkv(seq).view(B, L, 3, H, A // H)  # (B, L, 3, H, Dh)
         q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # 3 x (B, H, L, Dh): heads split per token
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=key_valid[:, None, None, :],
-                                           dropout_p=self.dropout if self.training else 0.0)  # (B, H, L, Dh)
+        with torch.autocast(device_type=seq.device.type, enabled=False):  # fp32 attention, also under bf16
+            y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(),
+                                               attn_mask=key_valid[:, None, None, :])  # (B, H, L, Dh) float32
+        y = y.to(qkv.dtype)  # back to the projection's dtype (bf16 under autocast)
         return self.proj(y.transpose(1, 2).reshape(B, L, A))  # (B, L, A) heads merged per token -> (B, L, W)
 
     def forward(self, x: torch.Tensor, frame_valid: torch.Tensor, feature_valid: torch.Tensor) -> torch.Tensor:

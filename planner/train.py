@@ -2,7 +2,7 @@
 
     hwysim train --data DATA --out RUN --model swap_aux [--preset small|paper] [--epochs 10] [--batch-size 256]
                  [--lr 1e-4] [--seed 0] [--workers 0] [--val-fraction 0.1] [--max-steps N] [--val-every N]
-                 [--speed-target future|set] [--resume [CKPT]] [--device auto|cpu|cuda]
+                 [--speed-target future|set] [--precision fp32|bf16] [--resume [CKPT]] [--device auto|cpu|cuda]
     python -m torch.distributed.run --nproc_per_node 2 -m hwysim.cli train ...   # DDP, unchanged flags
 
 What a run does
@@ -20,7 +20,10 @@ What a run does
        head learns --speed-target: "set" (default: the expert's set speed at t ... t+2.0 s, which is what the
        policy feeds back as the set speed) or "future" (the paper's: the ego's realised speed at +0.5 ...
        +2.5 s, on average 1.9 m/s below the set speed behind leaders, so fed back it compounds; the README
-       has the measurement). A tqdm bar shows samples/s (all ranks together).
+       has the measurement). A tqdm bar shows samples/s (all ranks together). --precision bf16 runs the
+       forward pass (training and validation) under bf16 autocast, the loss in float32 (planner/precision.py;
+       refused on a CPU without native bf16); the precision is in the checkpoint's train_config and in every
+       metrics.jsonl record.
     4. After each epoch, every --val-every steps and when --max-steps stops it: validation metrics
        (planner/metrics.py), then RUN/checkpoint.pt (atomic; planner/checkpoint.py lists its contents); when
        the validation score (metrics.selection_score: step-0 macro-F1 - 0.1 x step-0 speed MAE [m/s]) is the
@@ -38,7 +41,9 @@ the model. A checkpoint stores the epoch and the number of batches already done 
 states and the epoch's running loss sums; --resume skips exactly those batches, so a run stopped by
 --max-steps (or any checkpoint) and resumed reproduces the uninterrupted run's weights and losses (the
 resumed history additionally holds the `partial` record written at the stop). --epochs and --max-steps count
-from the start of the run, not from the resume point.
+from the start of the run, not from the resume point. Determinism holds at a given --precision (bf16 and fp32
+runs of one seed differ); a resume keeps the checkpoint's precision (checkpoints from before --precision
+existed are fp32) and refuses another one, like --seed, since a switch would break the exact resume.
 
 DDP (torchrun sets RANK / WORLD_SIZE / LOCAL_RANK): gloo on CPU, nccl on CUDA; --batch-size is per process
 (global batch = world size x batch size); rank r takes the epoch's batches r, r + W, ... (padded by wrapping
@@ -73,6 +78,7 @@ from planner.losses import inverse_frequency_weights, planner_loss
 from planner.metrics import CLASS_NAMES, MetricAccumulator, selection_score
 from planner.model import PRESETS, VARIANTS, ModelConfig, Planner, make_config, uses_aux
 from planner.normalise import OBJECT_COLUMNS, Normaliser
+from planner.precision import PRECISIONS, autocast, check_precision, outputs_float, prepare_inputs, prepare_model
 
 CHECKPOINT_NAME = "checkpoint.pt"
 BEST_NAME = "best.pt"
@@ -82,7 +88,7 @@ METRICS_NAME = "metrics.jsonl"
 RERUN_NAME = "training.rrd"
 RUN_FILES = (CHECKPOINT_NAME, BEST_NAME, METRICS_NAME, RERUN_NAME)
 DEFAULTS = {"preset": "small", "batch_size": 256, "lr": 1e-4, "seed": 0, "val_fraction": 0.1, "bezier_weight": 1.0,
-            "speed_target": "set"}
+            "speed_target": "set", "precision": "fp32"}
 # dataset columns the trainer reads (checked up front)
 NEEDED_COLUMNS = tuple(OBJECT_COLUMNS) + ("ego_x", "ego_y", "ego_heading", "future_xy", "future_speed",
                                           "future_label", "set_speed")
@@ -103,6 +109,7 @@ class TrainOptions:
     val_fraction: float | None = None  # None: 0.1, or the checkpoint's
     speed_target: str | None = None  # None: "set", or the checkpoint's
     bezier_weight: float | None = None  # None: 1 (the paper's), or the checkpoint's
+    precision: str | None = None  # "fp32" or "bf16" (planner/precision.py); None: "fp32", or the checkpoint's
     val_every: int | None = None  # optimiser steps between validations (and checkpoints) within an epoch
     resume: str | None = None  # a checkpoint path, or "auto" for OUT/checkpoint.pt
     device: str = "auto"
@@ -120,6 +127,8 @@ class TrainOptions:
             raise ConfigError(f"unknown --preset {self.preset!r}; allowed: {', '.join(PRESETS)}")
         if self.speed_target is not None and self.speed_target not in SPEED_TARGETS:
             raise ConfigError(f"unknown --speed-target {self.speed_target!r}; allowed: {', '.join(SPEED_TARGETS)}")
+        if self.precision is not None and self.precision not in PRECISIONS:
+            raise ConfigError(f"unknown --precision {self.precision!r}; allowed: {', '.join(PRECISIONS)}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ConfigError(f"unknown --device {self.device!r}; allowed: auto, cpu, cuda")
         checks = [("--epochs", self.epochs, 1), ("--workers", self.workers, 0), ("--log-every", self.log_every, 1)]
@@ -213,12 +222,12 @@ def _resolve_settings(opts: TrainOptions, checkpoint: dict | None) -> dict:
     return settings
 
 
-def _to_device(batch: dict, device: torch.device, normaliser: Normaliser):
+def _to_device(batch: dict, device: torch.device, normaliser: Normaliser, precision: str = "fp32"):
     non_blocking = device.type == "cuda"
     inputs = {key: batch[key].to(device, non_blocking=non_blocking) for key in INPUT_KEYS}
     inputs["images"] = normaliser.images_torch(inputs["images"])  # uint8 -> [0, 1] on the device
     targets = {key: batch[key].to(device, non_blocking=non_blocking) for key in TARGET_KEYS}
-    return inputs, targets
+    return prepare_inputs(inputs, precision), targets
 
 
 def _loss_keys(variant: str) -> tuple[str, ...]:
@@ -288,14 +297,17 @@ def _curves_from_tensors(curves: dict) -> dict:
 # ---------------------------------------------------------------------------------------------- evaluation
 @torch.no_grad()
 def evaluate(module: Planner, data: PlannerData, sampler: EpochBatchSampler, normaliser: Normaliser, variant: str,
-             class_weights: torch.Tensor, device: torch.device, workers: int = 0, bezier_weight: float = 1.0) -> dict:
+             class_weights: torch.Tensor, device: torch.device, workers: int = 0, bezier_weight: float = 1.0,
+             precision: str = "fp32") -> dict:
     """Validation metrics of the unwrapped model on this rank's share of `data`, all-reduced over ranks."""
     was_training = module.training
     module.eval()
     accumulator = MetricAccumulator(normaliser, loss_keys=_loss_keys(variant))
     for batch in make_loader(data, sampler, workers=workers, pin_memory=device.type == "cuda"):
-        inputs, targets = _to_device(batch, device, normaliser)
-        outputs = module(**inputs)
+        inputs, targets = _to_device(batch, device, normaliser, precision)
+        with autocast(precision, device):
+            outputs = module(**inputs)
+        outputs = outputs_float(outputs)
         losses = planner_loss(outputs, targets, variant, class_weights, normaliser.points_scale, bezier_weight)
         accumulator.update(outputs, targets, {k: float(v) for k, v in losses.items()})
     accumulator.all_reduce()
@@ -349,6 +361,7 @@ def train(opts: TrainOptions) -> dict:
     if not torch.all(torch.isfinite(weights)):
         raise ConfigError("class weights are not finite")
     device = _resolve_device(opts.device, local_rank)
+    check_precision(str(settings["precision"]), device)
     start_epoch = int(checkpoint["epoch"]) if checkpoint is not None else 0
     done_steps = int(checkpoint["global_step"]) if checkpoint is not None else 0
     if checkpoint is not None and (start_epoch >= opts.epochs or
@@ -387,7 +400,8 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
     random.seed(seed)
     np.random.seed(seed % (1 << 32))
     torch.manual_seed(seed)
-    model = Planner(config).to(device)
+    precision = str(settings["precision"])
+    model = prepare_model(Planner(config).to(device), precision)
     n_params = model.num_parameters()
     optimizer = torch.optim.Adam(model.parameters(), lr=lr, betas=ADAM_BETAS)
     epoch, batch_in_epoch, global_step = 0, 0, 0
@@ -439,7 +453,7 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
         n_train_ep, n_val_ep = len(split.train_episodes), len(split.val_episodes)
         print(f"train: {variant} ({preset} preset), {n_params:,} parameters, device {device}, {world} process(es), "
               f"batch {batch_size} per process, Adam lr {lr:g} betas {ADAM_BETAS}, seed {seed}, speed target "
-              f"{speed_target}")
+              f"{speed_target}, precision {precision}")
         print(f"data: {dataset.root}: train {n_train_ep} episode(s) / {len(train_data):,} samples, validation "
               f"{n_val_ep} episode(s) / {len(val_data):,} samples (split by episode)")
         shown = ", ".join(f"{name} {float(w):.3f} (n={int(c):,})" for name, w, c in zip(CLASS_NAMES, weights, counts))
@@ -475,8 +489,10 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
         running = torch.zeros(len(loss_keys), dtype=torch.float64, device=device)
         batches_run = 0
         for batch in loader:
-            inputs, targets = _to_device(batch, device, normaliser)
-            outputs = net(**inputs)
+            inputs, targets = _to_device(batch, device, normaliser, precision)
+            with autocast(precision, device):
+                outputs = net(**inputs)
+            outputs = outputs_float(outputs)  # the loss terms in float32
             losses = planner_loss(outputs, targets, variant, class_weights, points_scale, bezier_weight)
             optimizer.zero_grad(set_to_none=True)
             losses["total"].backward()
@@ -510,11 +526,11 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
         seconds = time.perf_counter() - t_epoch
         finished = batch_in_epoch >= n_batches
         record = _epoch_record(epoch, global_step, batch_in_epoch, n_batches, epoch_sums, loss_keys, world, finished,
-                               epoch_samples * world / max(seconds, 1e-9), lr, device)
+                               epoch_samples * world / max(seconds, 1e-9), lr, device, precision)
         if len(val_data) and (opts.limit_val_batches is None or opts.limit_val_batches > 0):
             val_sampler.set_epoch(0)
             metrics = evaluate(model, val_data, val_sampler, normaliser, variant, class_weights, device, opts.workers,
-                               bezier_weight)
+                               bezier_weight, precision)
             record.update({f"val_{k}": v for k, v in metrics.items()})
         score = selection_score(record)
         record["val_score"] = score
@@ -560,7 +576,8 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
             "seconds": time.perf_counter() - t_start, "samples": samples_seen * world}
 
 
-def _epoch_record(epoch, step, batch_in_epoch, n_batches, sums, loss_keys, world, finished, rate, lr, device) -> dict:
+def _epoch_record(epoch, step, batch_in_epoch, n_batches, sums, loss_keys, world, finished, rate, lr, device,
+                  precision) -> dict:
     """One metrics.jsonl record: the epoch's mean training loss pieces over all ranks (sums[-1] = batches)."""
     totals = sums.clone()
     if world > 1:
@@ -570,7 +587,7 @@ def _epoch_record(epoch, step, batch_in_epoch, n_batches, sums, loss_keys, world
         dist.all_reduce(totals)
         totals = totals.cpu()
     record = {"epoch": epoch + 1, "step": step, "partial": not finished, "batches": batch_in_epoch,
-              "batches_per_epoch": n_batches, "samples_per_s": rate, "lr": lr}
+              "batches_per_epoch": n_batches, "samples_per_s": rate, "lr": lr, "precision": precision}
     count = float(totals[-1])
     for k, key in enumerate(loss_keys):
         record[f"train_loss_{key}"] = float(totals[k]) / count if count > 0 else None
@@ -646,28 +663,32 @@ def measure_loader_samples_per_s_per_worker(data_dir, batch_size: int = 256, bat
 
 
 def measure_train_samples_per_s(data_dir, preset: str = "small", variant: str = "swap_aux", batch_size: int = 64,
-                                steps: int = 5, warmup: int = 2, device: str = "cpu") -> float:
+                                steps: int = 5, warmup: int = 2, device: str = "cpu", precision: str = "fp32") -> float:
     """Optimiser-step throughput (forward + backward + Adam), samples/s, median over `steps` after `warmup`.
 
     Batches are built beforehand (the loader is measured separately), so this is the model's cost alone.
+    precision: "fp32" or "bf16", as `hwysim train --precision` runs it (ConfigError where not native).
     """
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
     dev = _resolve_device(device, 0)
+    check_precision(precision, dev)
     data = _bench_data(data_dir, "uint8")
     torch.manual_seed(0)
-    model = Planner(make_config(variant, preset)).to(dev)
+    model = prepare_model(Planner(make_config(variant, preset)).to(dev), precision)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, betas=ADAM_BETAS)
     sampler = EpochBatchSampler(len(data), batch_size, seed=0)
     batches = [batch for _, batch in zip(range(min(warmup + steps, len(sampler))), make_loader(data, sampler))]
     weights = torch.ones(4, device=dev)
     rates = []
     for i in range(warmup + steps):
-        inputs, targets = _to_device(batches[i % len(batches)], dev, data.normaliser)
+        inputs, targets = _to_device(batches[i % len(batches)], dev, data.normaliser, precision)
         if dev.type == "cuda":
             torch.cuda.synchronize()
         t0 = time.perf_counter()
-        losses = planner_loss(model(**inputs), targets, variant, weights, data.normaliser.points_scale)
+        with autocast(precision, dev):
+            outputs = model(**inputs)
+        losses = planner_loss(outputs_float(outputs), targets, variant, weights, data.normaliser.points_scale)
         optimizer.zero_grad(set_to_none=True)
         losses["total"].backward()
         optimizer.step()

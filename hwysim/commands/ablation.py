@@ -34,6 +34,8 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers of every run (default: 0)")
     p.add_argument("--speed-target", choices=("future", "set"), default="set",
                    help="speed head target of every run (hwysim train --speed-target; default: set)")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="training precision of every run (hwysim train --precision; default: fp32)")
     p.add_argument("--episodes", type=int, default=50, help="evaluation episodes per density (default: 50)")
     p.add_argument("--densities", default="5,15,25", help="comma-separated vehicles/km (default: 5,15,25)")
     p.add_argument("--eval-seed", type=int, default=0, help="seed of the evaluation episodes (default: 0)")
@@ -92,6 +94,7 @@ def run(args) -> int:
             samples=args.samples, batch_size=args.batch_size, lr=args.lr, bezier_weight=args.bezier_weight,
             val_every=args.val_every,
             val_batches=args.val_batches, workers=args.workers, speed_target=args.speed_target,
+            precision=args.precision,
             episodes=args.episodes, densities=parse_densities(args.densities), eval_seed=args.eval_seed,
             eval_envs=args.eval_envs, eval_max_steps=args.eval_max_steps, track=args.track)
     elif args.print_commands:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 VARIANTS = ("mlp", "transformer", "transformer_aux", "transformer_swap", "swap_aux")  # = planner.model.VARIANTS
 PRESETS = ("paper", "small")  # = planner.model.PRESETS
+PRECISIONS = ("fp32", "bf16")  # = planner.precision.PRECISIONS
 
 
 def register(sub) -> None:
@@ -38,6 +39,10 @@ def register(sub) -> None:
                    help="what the speed head learns: set = the expert's set speed at t..t+2.0 s (what the "
                         "policy feeds back as the set speed), future = the ego's realised speed at +0.5..2.5 s "
                         "(the paper's) (default: set; on --resume the checkpoint's)")
+    p.add_argument("--precision", choices=PRECISIONS, default=None,
+                   help="fp32, or bf16: forward pass under bf16 autocast (attention and the loss in fp32), "
+                        "weights and Adam in fp32; needs a CPU with AVX512-BF16/AMX or a bf16 GPU (default: "
+                        "fp32; on --resume the checkpoint's, which a resume cannot change)")
     p.add_argument("--resume", nargs="?", const="auto", default=None, metavar="CHECKPOINT",
                    help="continue a run (default checkpoint: OUT/checkpoint.pt)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default: auto")
@@ -63,7 +68,7 @@ def run(args) -> int:
         data=args.data, out=args.out, model=args.model, preset=args.preset, epochs=args.epochs,
         batch_size=args.batch_size, lr=args.lr, seed=args.seed, workers=args.workers, max_steps=args.max_steps,
         val_fraction=args.val_fraction, resume=args.resume, device=args.device, val_every=args.val_every,
-        speed_target=args.speed_target, bezier_weight=args.bezier_weight,
+        speed_target=args.speed_target, bezier_weight=args.bezier_weight, precision=args.precision,
         limit_train_batches=args.limit_train_batches, limit_val_batches=args.limit_val_batches,
         log_every=args.log_every, progress=not args.no_progress, verify=args.verify, rerun=not args.no_rerun)
     train(options)

@@ -1,0 +1,80 @@
+"""Training precision (`hwysim train --precision fp32|bf16`): the autocast context and the memory layout.
+
+    fp32  every op in float32 (the default).
+    bf16  forward pass and loss under torch.autocast(device, dtype=bfloat16): matrix products and convolutions
+          run in bfloat16 (on CPU through oneDNN, with AMX or AVX512-BF16 where the CPU has them), while
+          weights, gradients and Adam's state stay float32 (autocast casts copies) and the loss terms are
+          computed in float32 from the outputs cast back (`outputs_float`). Scaled dot-product attention runs
+          in float32 under autocast too (planner/model.py, SwapBlock.attention). bf16 has the range of fp32,
+          so no loss scaling is needed.
+
+The image encoder's weights and its input images are in channels_last memory format under bf16 (oneDNN's
+bf16 convolutions prefer NHWC). Measured on the 2-core Sapphire Rapids, contended, paper preset, batch 64,
+samples/s: bf16 channels_last 129-142, bf16 contiguous 132-142, fp32 contiguous 89-94, fp32 channels_last
+85-94; so channels_last is no slower under bf16 and no faster under fp32, where the contiguous layout stays.
+The layout changes no value a checkpoint stores (a checkpoint loads into either layout).
+
+bf16 is refused (ConfigError, exit 2) on a CPU without native bf16 instructions (AVX512-BF16 or AMX-BF16):
+there oneDNN emulates bf16 and is slower than fp32. On CUDA it needs a GPU with bf16 (Ampere or newer).
+"""
+from __future__ import annotations
+
+import contextlib
+
+import torch
+import torch.nn as nn
+
+from hwysim.errors import ConfigError
+
+PRECISIONS = ("fp32", "bf16")
+
+
+def cpu_has_native_bf16() -> bool:
+    """True when this CPU has bf16 dot-product instructions (AVX512-BF16 or AMX-BF16), as torch reports them."""
+    checks = [getattr(torch.cpu, name, None) for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")]
+    return any(check is not None and bool(check()) for check in checks)
+
+
+def check_precision(precision: str, device: torch.device) -> None:
+    """ConfigError unless `precision` is known and `device` runs it natively."""
+    if precision not in PRECISIONS:
+        raise ConfigError(f"unknown --precision {precision!r}; allowed: {', '.join(PRECISIONS)}")
+    if precision != "bf16":
+        return
+    if device.type == "cpu" and not cpu_has_native_bf16():
+        raise ConfigError("--precision bf16: this CPU has no native bf16 instructions (AVX512-BF16 or AMX-BF16), "
+                          "so bf16 would be emulated and slower than fp32; use --precision fp32")
+    if device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        raise ConfigError(f"--precision bf16: {torch.cuda.get_device_name(device)} has no bf16 support; use "
+                          f"--precision fp32")
+
+
+def autocast(precision: str, device: torch.device):
+    """The context of a forward pass: bf16 autocast on `device`'s type, or nothing for fp32."""
+    if precision == "bf16":
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def uses_channels_last(precision: str) -> bool:
+    return precision == "bf16"
+
+
+def prepare_model(model: nn.Module, precision: str) -> nn.Module:
+    """Put the image encoder's weights in channels_last for bf16 (in place; values unchanged)."""
+    if uses_channels_last(precision):
+        model.image_encoder.to(memory_format=torch.channels_last)
+    return model
+
+
+def prepare_inputs(inputs: dict, precision: str) -> dict:
+    """The images (B, T, H, W) in channels_last for bf16 (the T frames are the encoder's channels)."""
+    if uses_channels_last(precision):
+        inputs = dict(inputs)
+        inputs["images"] = inputs["images"].contiguous(memory_format=torch.channels_last)
+    return inputs
+
+
+def outputs_float(outputs: dict) -> dict:
+    """Model outputs as float32 (autocast leaves the heads' outputs in bf16), for the loss and the metrics."""
+    return {key: value.float() for key, value in outputs.items()}
