@@ -177,6 +177,8 @@ CASES = [
     ("train val fraction nan", "train --data {data} --out {out} --model mlp --val-fraction nan",
      "--val-fraction", {}),
     ("train val fraction 1", "train --data {data} --out {out} --model mlp --val-fraction 1", "--val-fraction", {}),
+    ("train precision fp16", "train --data {data} --out {out} --model mlp --precision fp16", "--precision", {}),
+    ("ablation precision fp16", "ablation --data {data} --out {out} --precision fp16", "--precision", {}),
     ("eval rrd -1", "eval --out {out} --rrd -1", "--rrd must be non-negative", {}),
     ("collect num-shards 0", "collect --out {out} --num-shards 0", "--num-shards must be at least 1", {}),
     ("eval episodes not int", "eval --out {out} --episodes 1e3", "invalid int value", {}),

@@ -120,3 +120,15 @@ def test_bootstrap_interval_over_seeds():
     low, high = bootstrap_interval([200.0, 210.0, 220.0])
     assert 200.0 <= low < 210.0 < high <= 220.0
     assert bootstrap_interval([5.0, 5.0]) == [5.0, 5.0]
+
+
+def test_precision_reaches_every_train_command_and_old_settings_are_fp32(tmp_path):
+    from dataclasses import asdict
+
+    from planner.ablation import AblationSettings, train_argv
+
+    settings = AblationSettings(data="d", variants=["mlp"], precision="bf16", densities=[5.0])
+    argv = train_argv(settings, tmp_path, "mlp", 0)
+    assert argv[argv.index("--precision") + 1] == "bf16"
+    old = {k: v for k, v in asdict(settings).items() if k != "precision"}  # an ablation.json from before the flag
+    assert AblationSettings.from_dict(old).precision == "fp32"
