@@ -75,4 +75,8 @@ def test_bench_quick_json_has_the_keys():
                 "eval_episodes_per_min_expert", "rrd_logging_overhead_fraction",
                 "rrd_logging_overhead_fraction_expert"):
         assert key in figures and math.isfinite(figures[key]), key
+    from planner.precision import cpu_has_native_bf16
+
+    for key in ("train_samples_per_s_small_cpu_bf16", "train_samples_per_s_paper_cpu_bf16"):
+        assert (key in figures and math.isfinite(figures[key])) == cpu_has_native_bf16(), key
     assert figures["sim_vehicle_updates_per_s"] > 0 and figures["collect_samples_per_s"] > 0
