@@ -29,7 +29,11 @@ def bf16_runs(planner_tiny_dataset, tmp_path_factory):
     base = tmp_path_factory.mktemp("bf16")
     for name in ("a", "b"):
         assert train_cli("--data", planner_tiny_dataset, "--out", base / name, "--precision", "bf16", *COMMON) == 0
-    return base / "a", base / "b"
+    # c: stopped after 2 steps, then resumed without --precision (the checkpoint's bf16)
+    assert train_cli("--data", planner_tiny_dataset, "--out", base / "c", "--precision", "bf16", *COMMON,
+                     "--max-steps", "2") == 0
+    assert train_cli("--data", planner_tiny_dataset, "--out", base / "c", "--resume", *COMMON) == 0
+    return base / "a", base / "b", base / "c"
 
 
 @needs_bf16
@@ -48,10 +52,19 @@ def test_bf16_training_runs_and_records_its_precision(bf16_runs):
 
 @needs_bf16
 def test_bf16_training_is_deterministic(bf16_runs):
-    a, b = (load_checkpoint(run / "checkpoint.pt") for run in bf16_runs)
+    a, b = (load_checkpoint(run / "checkpoint.pt") for run in bf16_runs[:2])
     for key in a["model_state"]:
         assert torch.equal(a["model_state"][key], b["model_state"][key]), key
     assert torch.equal(a["curves"]["total"], b["curves"]["total"])
+
+
+@needs_bf16
+def test_bf16_resume_is_exact(bf16_runs):
+    a, c = load_checkpoint(bf16_runs[0] / "checkpoint.pt"), load_checkpoint(bf16_runs[2] / "checkpoint.pt")
+    assert c["train_config"]["precision"] == "bf16" and c["global_step"] == a["global_step"] == 4
+    for key in a["model_state"]:
+        assert torch.equal(a["model_state"][key], c["model_state"][key]), key
+    assert torch.equal(a["curves"]["total"], c["curves"]["total"])
 
 
 @needs_bf16
