@@ -1,7 +1,7 @@
 """Training precision (`hwysim train --precision fp32|bf16`): the autocast context and the memory layout.
 
     fp32  every op in float32 (the default).
-    bf16  forward pass and loss under torch.autocast(device, dtype=bfloat16): matrix products and convolutions
+    bf16  forward pass under torch.autocast(device, dtype=bfloat16): matrix products and convolutions
           run in bfloat16 (on CPU through oneDNN, with AMX or AVX512-BF16 where the CPU has them), while
           weights, gradients and Adam's state stay float32 (autocast casts copies) and the loss terms are
           computed in float32 from the outputs cast back (`outputs_float`). Scaled dot-product attention runs
@@ -9,13 +9,15 @@
           so no loss scaling is needed.
 
 The image encoder's weights and its input images are in channels_last memory format under bf16 (oneDNN's
-bf16 convolutions prefer NHWC). Measured on the 2-core Sapphire Rapids, contended, paper preset, batch 64,
-samples/s: bf16 channels_last 129-142, bf16 contiguous 132-142, fp32 contiguous 89-94, fp32 channels_last
-85-94; so channels_last is no slower under bf16 and no faster under fp32, where the contiguous layout stays.
+bf16 convolutions prefer NHWC). Measured on the Sapphire Rapids, one thread (the other core busy), swap_aux,
+samples/s of forward + backward + Adam: paper batch 64: bf16 channels_last 77-81, bf16 contiguous 67-72,
+fp32 contiguous 46-52, fp32 channels_last 48-49; small batch 256: bf16 channels_last 1,331-1,493, bf16
+contiguous 1,378-1,431, fp32 1,239-1,277. So channels_last helps bf16 and not fp32, which stays contiguous.
 The layout changes no value a checkpoint stores (a checkpoint loads into either layout).
 
 bf16 is refused (ConfigError, exit 2) on a CPU without native bf16 instructions (AVX512-BF16 or AMX-BF16):
-there oneDNN emulates bf16 and is slower than fp32. On CUDA it needs a GPU with bf16 (Ampere or newer).
+there oneDNN would emulate bf16 (conversions around fp32 arithmetic), so it would bring no speed (not measured
+here: this machine has AMX). On CUDA it needs a GPU with bf16 (Ampere or newer).
 """
 from __future__ import annotations
 
@@ -43,7 +45,7 @@ def check_precision(precision: str, device: torch.device) -> None:
         return
     if device.type == "cpu" and not cpu_has_native_bf16():
         raise ConfigError("--precision bf16: this CPU has no native bf16 instructions (AVX512-BF16 or AMX-BF16), "
-                          "so bf16 would be emulated and slower than fp32; use --precision fp32")
+                          "so bf16 would only be emulated; use --precision fp32")
     if device.type == "cuda" and not torch.cuda.is_bf16_supported():
         raise ConfigError(f"--precision bf16: {torch.cuda.get_device_name(device)} has no bf16 support; use "
                           f"--precision fp32")
