@@ -29,6 +29,9 @@ Figures (medians over repeats after warm-up; this machine is shared and noisy):
   train_samples_per_s_small_cpu   optimiser steps (forward + backward + Adam) of small swap_aux, batch 256 (the
                               training default), on this CPU, batches prepared beforehand (target >= 3,000)
   train_samples_per_s_paper_cpu   the same for the paper preset (ResNet-18), batch 64 (target >= 150)
+  train_samples_per_s_small_cpu_bf16 / train_samples_per_s_paper_cpu_bf16   the same two with
+                              `hwysim train --precision bf16` (bf16 autocast, fp32 attention and loss; planner/
+                              precision.py); left out, with a note on stderr, on a CPU without native bf16
   eval_policy_decisions_per_s_small  small swap_aux decisions (history, 6 images, forward) per second, batched
                               over 150 environments deciding every step, as `hwysim eval` batches its default
                               protocol (target >= 5,000); `_50_envs`: the same over 50 (eval's batch before)
@@ -287,6 +290,15 @@ def measure_planner(quick: bool) -> dict:
             data, "small", batch_size=256, steps=3 if quick else 5)
         results["train_samples_per_s_paper_cpu"] = measure_train_samples_per_s(
             data, "paper", batch_size=64, steps=1 if quick else 3, warmup=1)
+        from planner.precision import cpu_has_native_bf16
+
+        if cpu_has_native_bf16():
+            results["train_samples_per_s_small_cpu_bf16"] = measure_train_samples_per_s(
+                data, "small", batch_size=256, steps=3 if quick else 5, precision="bf16")
+            results["train_samples_per_s_paper_cpu_bf16"] = measure_train_samples_per_s(
+                data, "paper", batch_size=64, steps=1 if quick else 3, warmup=1, precision="bf16")
+        else:
+            print("bench: this CPU has no native bf16 (AVX512-BF16/AMX): no train_*_cpu_bf16 keys", file=sys.stderr)
     results["eval_policy_decisions_per_s_small"] = measure_eval_decisions_per_s(model, normaliser,
                                                                                  steps=12 if quick else 40)
     results["eval_policy_decisions_per_s_small_50_envs"] = measure_eval_decisions_per_s(
