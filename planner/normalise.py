@@ -197,11 +197,14 @@ class Normaliser:
 
     # ------------------------------------------------------------------ torch side (on the device)
     def images_torch(self, images):
-        """uint8 tensor -> float32 tensor in [0, 1] on the same device (float input: returned as is)."""
+        """uint8 tensor -> float32 tensor in [0, 1] on the same device (float input: returned as is); the same
+        values as `images` (one lookup table)."""
         import torch
 
         if images.dtype != torch.uint8:
             return images
+        if images.device.type == "cpu":  # the numba pass: ~1 ns per pixel, against ~2 for indexing with int64
+            return torch.from_numpy(self.images(images.numpy()))
         key = str(images.device)
         if key not in self._lut_torch:
             self._lut_torch[key] = torch.from_numpy(self.lut).to(images.device)

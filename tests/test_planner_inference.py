@@ -86,3 +86,15 @@ def test_the_patchify_stem_sees_every_pixel_once_and_an_old_config_keeps_its_ste
     assert ModelConfig.from_dict(old).cnn_stem == "conv3x3"
     with pytest.raises(ValueError, match="stem"):
         SmallCNN(6, (4,), stem="patch3")
+
+
+def test_the_trainers_image_lookup_on_cpu_equals_indexing_the_table():
+    from planner.normalise import N_FEATURES, Normaliser
+
+    lut = image_lut().copy()
+    lut[7] = 0.33  # any table, not only the default
+    normaliser = Normaliser(np.zeros(N_FEATURES), np.ones(N_FEATURES), 20.0, 5.0, [10.0, 2.0], 30.0, 10.0, lut=lut)
+    images = torch.randint(0, 256, (3, 6, 100, 50), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    got = normaliser.images_torch(images)
+    assert got.dtype == torch.float32
+    assert torch.equal(got, torch.from_numpy(lut)[images.long()])
