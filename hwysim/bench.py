@@ -286,17 +286,20 @@ def measure_planner(quick: bool) -> dict:
         normaliser, model = planner_fixture(data)
         results["loader_samples_per_s_per_worker"] = measure_loader_samples_per_s_per_worker(
             data, batch_size=256, batches=3 if quick else 10)
+        # warm-up: oneDNN builds its kernels for each new shape and precision in the first steps (with one
+        # warm-up step the paper preset's bf16 figure read 96 samples/s, against 135-144 from the third step on)
+        warmup = 1 if quick else 3
         results["train_samples_per_s_small_cpu"] = measure_train_samples_per_s(
-            data, "small", batch_size=256, steps=3 if quick else 5)
+            data, "small", batch_size=256, steps=3 if quick else 6, warmup=warmup)
         results["train_samples_per_s_paper_cpu"] = measure_train_samples_per_s(
-            data, "paper", batch_size=64, steps=1 if quick else 3, warmup=1)
+            data, "paper", batch_size=64, steps=1 if quick else 4, warmup=warmup)
         from planner.precision import cpu_has_native_bf16
 
         if cpu_has_native_bf16():
             results["train_samples_per_s_small_cpu_bf16"] = measure_train_samples_per_s(
-                data, "small", batch_size=256, steps=3 if quick else 5, precision="bf16")
+                data, "small", batch_size=256, steps=3 if quick else 6, warmup=warmup, precision="bf16")
             results["train_samples_per_s_paper_cpu_bf16"] = measure_train_samples_per_s(
-                data, "paper", batch_size=64, steps=1 if quick else 3, warmup=1, precision="bf16")
+                data, "paper", batch_size=64, steps=1 if quick else 4, warmup=warmup, precision="bf16")
         else:
             print("bench: this CPU has no native bf16 (AVX512-BF16/AMX): no train_*_cpu_bf16 keys", file=sys.stderr)
     results["eval_policy_decisions_per_s_small"] = measure_eval_decisions_per_s(model, normaliser,
