@@ -4,7 +4,7 @@
     bf16  forward pass under torch.autocast(device, dtype=bfloat16): matrix products and convolutions
           run in bfloat16 (on CPU through oneDNN, with AMX or AVX512-BF16 where the CPU has them), while
           weights, gradients and Adam's state stay float32 (autocast casts copies) and the loss terms are
-          computed in float32 from the outputs cast back (`outputs_float`). Scaled dot-product attention runs
+          computed in float32 from the outputs cast back (`forward`). Scaled dot-product attention runs
           in float32 under autocast too (planner/model.py, SwapBlock.attention). bf16 has the range of fp32,
           so no loss scaling is needed.
 
@@ -77,6 +77,9 @@ def prepare_inputs(inputs: dict, precision: str) -> dict:
     return inputs
 
 
-def outputs_float(outputs: dict) -> dict:
-    """Model outputs as float32 (autocast leaves the heads' outputs in bf16), for the loss and the metrics."""
+def forward(model: nn.Module, inputs: dict, precision: str, device: torch.device) -> dict:
+    """model(**inputs) under `precision`'s autocast, outputs as float32 (autocast leaves the heads' outputs in
+    bf16) for the loss and the metrics: the one forward pass of training, validation and the bench."""
+    with autocast(precision, device):
+        outputs = model(**inputs)
     return {key: value.float() for key, value in outputs.items()}

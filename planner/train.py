@@ -78,7 +78,7 @@ from planner.losses import inverse_frequency_weights, planner_loss
 from planner.metrics import CLASS_NAMES, MetricAccumulator, selection_score
 from planner.model import PRESETS, VARIANTS, ModelConfig, Planner, make_config, uses_aux
 from planner.normalise import OBJECT_COLUMNS, Normaliser
-from planner.precision import PRECISIONS, autocast, check_precision, outputs_float, prepare_inputs, prepare_model
+from planner.precision import PRECISIONS, check_precision, forward, prepare_inputs, prepare_model
 
 CHECKPOINT_NAME = "checkpoint.pt"
 BEST_NAME = "best.pt"
@@ -305,9 +305,7 @@ def evaluate(module: Planner, data: PlannerData, sampler: EpochBatchSampler, nor
     accumulator = MetricAccumulator(normaliser, loss_keys=_loss_keys(variant))
     for batch in make_loader(data, sampler, workers=workers, pin_memory=device.type == "cuda"):
         inputs, targets = _to_device(batch, device, normaliser, precision)
-        with autocast(precision, device):
-            outputs = module(**inputs)
-        outputs = outputs_float(outputs)
+        outputs = forward(module, inputs, precision, device)
         losses = planner_loss(outputs, targets, variant, class_weights, normaliser.points_scale, bezier_weight)
         accumulator.update(outputs, targets, {k: float(v) for k, v in losses.items()})
     accumulator.all_reduce()
@@ -490,9 +488,7 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
         batches_run = 0
         for batch in loader:
             inputs, targets = _to_device(batch, device, normaliser, precision)
-            with autocast(precision, device):
-                outputs = net(**inputs)
-            outputs = outputs_float(outputs)  # the loss terms in float32
+            outputs = forward(net, inputs, precision, device)  # float32 outputs: the loss terms in float32
             losses = planner_loss(outputs, targets, variant, class_weights, points_scale, bezier_weight)
             optimizer.zero_grad(set_to_none=True)
             losses["total"].backward()
@@ -686,9 +682,8 @@ def measure_train_samples_per_s(data_dir, preset: str = "small", variant: str = 
         if dev.type == "cuda":
             torch.cuda.synchronize()
         t0 = time.perf_counter()
-        with autocast(precision, dev):
-            outputs = model(**inputs)
-        losses = planner_loss(outputs_float(outputs), targets, variant, weights, data.normaliser.points_scale)
+        outputs = forward(model, inputs, precision, dev)
+        losses = planner_loss(outputs, targets, variant, weights, data.normaliser.points_scale)
         optimizer.zero_grad(set_to_none=True)
         losses["total"].backward()
         optimizer.step()
