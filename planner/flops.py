@@ -5,9 +5,12 @@
 FLOPs are counted by torch.utils.flop_counter.FlopCounterMode on one forward pass of a batch of 8 in eval
 mode, divided by 8: matrix multiplies, convolutions and attention, 2 FLOPs per multiply-add (norms,
 activations and element-wise work are not counted). The counter does not see inside CPU
-scaled_dot_product_attention, so its two products are added by formula: 4 L^2 A FLOPs per block and sample
-(L tokens: T = 6 for a time block, F = 106 for a feature block; A the q/k/v width). "torso" is the attention
-blocks alone (the object history), "image" the image encoder alone.
+scaled_dot_product_attention, so its two products are added by formula: 4 L^2 D FLOPs per block and sample
+(L tokens: T = 6 for a time block, F = 106 for a feature block; D = A, the q/k/v width, for a time block, and
+D = H (T + 1) for a feature block, which attends through its token width: planner/model.py,
+SwapBlock.attention_through_token_width). These are the FLOPs the model computes; the textbook form of the
+same feature attention would take 4 F^2 A + its (B, F, 3 A) projection. "torso" is the attention blocks alone
+(the object history), "image" the image encoder alone.
 """
 from __future__ import annotations
 
@@ -35,6 +38,14 @@ def _count(fn) -> int:
     return int(counter.get_total_flops())
 
 
+def attention_products_flops(block) -> int:
+    """FLOPs per sample of one block's two attention products (scores and weighted values), 4 L^2 D."""
+    cfg = block.cfg
+    tokens, width = (cfg.n_frames, cfg.n_features) if block.axis == "time" else (cfg.n_features, cfg.n_frames)
+    depth = cfg.n_heads * (width + 1) if block.through_token_width else cfg.attn_dim
+    return 4 * tokens ** 2 * depth
+
+
 def model_costs(variant: str, preset: str) -> dict:
     """{"parameters", "forward_flops", "torso_flops", "image_flops"} per sample for one variant and preset."""
     torch.manual_seed(0)
@@ -46,9 +57,7 @@ def model_costs(variant: str, preset: str) -> dict:
     if variant != "mlp":
         embedded = model.embed(*inputs[:3])
         torso = _count(lambda: model.torso(*embedded))
-        cfg = model.cfg
-        attention = sum(4 * (cfg.n_frames if axis == "time" else cfg.n_features) ** 2 * cfg.attn_dim
-                        for axis in cfg.block_axes)
+        attention = sum(attention_products_flops(block) for block in model.blocks)
         torso += attention * BATCH
         total += attention * BATCH
     return {"parameters": model.num_parameters(), "forward_flops": total // BATCH,

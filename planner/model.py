@@ -44,7 +44,9 @@ of scalars between blocks; there is no per-scalar embedding.
     history), q/k/v = Linear(T, 3 A), attention over the 106 features (vehicle slots absent in every frame
     are masked keys; the ego features never are), Linear(A, T), residual, FFN T -> 4 T -> T, residual, and
     transposed back. Time steps of one feature meet in the projections; features meet only through
-    attention.
+    attention. Its tokens (T = 6) are narrower than a head (A / H = 64 or 32), so it computes the same
+    attention through the token width (`SwapBlock.attention_through_token_width`): 7 / (A / H) of the
+    products, and no (B, F, 3 A) projection in memory.
   Every block returns (B, T, F), so the orientation after the torso is the readout's for any number of
   blocks, and the positional table always matches the tensor it was added to.
   Deviation from the paper's layers, for CPU speed: no dropout on the attention weights (dropout acts on
@@ -213,7 +215,7 @@ class SwapBlock(nn.Module):
         super().__init__()
         if axis not in ("time", "feature"):
             raise ValueError(f"unknown attention axis {axis!r}; allowed: time, feature")
-        self.axis = axis
+        self.axis, self.cfg = axis, cfg
         width = cfg.n_features if axis == "time" else cfg.n_frames  # W: token width
         self.n_heads, self.attn_dim = cfg.n_heads, cfg.attn_dim
         self.norm1 = nn.LayerNorm(width)
@@ -224,18 +226,55 @@ class SwapBlock(nn.Module):
         # weight gradients, 6 x 128 matrices summed over 27 k tokens per batch, a top cost in the profile)
         self.ffn = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, width))
         self.drop = nn.Dropout(cfg.dropout)
+        # feature blocks: tokens narrower than a head, so attention is computed through the token width
+        self.through_token_width = width + 1 < cfg.attn_dim // cfg.n_heads
 
     def attention(self, seq: torch.Tensor, key_valid: torch.Tensor) -> torch.Tensor:
         """Multi-head self-attention: seq (B, L, W) tokens, key_valid (B, L) bool -> (B, L, W)."""
+        if self.through_token_width:
+            return self.attention_through_token_width(seq, key_valid)
+        return self.attention_through_heads(seq, key_valid)
+
+    def attention_through_heads(self, seq: torch.Tensor, key_valid: torch.Tensor) -> torch.Tensor:
+        """The textbook form: project to q, k, v (B, H, L, Dh) each, attend, merge heads, project back."""
         B, L, _ = seq.shape
         H, A = self.n_heads, self.attn_dim
         qkv = self.qkv(seq).view(B, L, 3, H, A // H)  # (B, L, 3, H, Dh)
         q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)  # 3 x (B, H, L, Dh): heads split per token
         with torch.autocast(device_type=seq.device.type, enabled=False):  # fp32 attention, also under bf16
-            y = F.scaled_dot_product_attention(q.float(), k.float(), v.float(),
+            dtype = self.qkv.weight.dtype  # float32 (the weights' own dtype)
+            y = F.scaled_dot_product_attention(q.to(dtype), k.to(dtype), v.to(dtype),
                                                attn_mask=key_valid[:, None, None, :])  # (B, H, L, Dh) float32
         y = y.to(qkv.dtype)  # back to the projection's dtype (bf16 under autocast)
         return self.proj(y.transpose(1, 2).reshape(B, L, A))  # (B, L, A) heads merged per token -> (B, L, W)
+
+    def attention_through_token_width(self, seq: torch.Tensor, key_valid: torch.Tensor) -> torch.Tensor:
+        """The same attention, with the same weights, computed in the token width W + 1 instead of Dh.
+
+        With x = [seq, 1] (B, L, W + 1) and each head's projections written with their bias as one more
+        column, Wq_h, Wk_h, Wv_h (Dh, W + 1), and Wo_h (W, Dh) the head's columns of the output projection:
+            q_h k_h^T = x (Wq_h^T Wk_h) x^T = (x M_h) x^T          M_h = Wq_h^T Wk_h   (W + 1, W + 1)
+            out = sum_h softmax(q_h k_h^T / sqrt(Dh)) v_h Wo_h^T + b_o
+                = sum_h softmax((x M_h) x^T / sqrt(Dh)) x N_h + b_o     N_h = Wv_h^T Wo_h^T (W + 1, W)
+        So one attention per head runs with queries x M_h, keys and values x, all (B, H, L, W + 1), and the
+        (B, L, 3 A) projection never exists. Exact (up to rounding) for any W; cheaper when W + 1 < Dh,
+        which is the feature block (W = T = 6 against Dh = 32 or 64): 7 / Dh of the products and memory.
+        """
+        B, L, W = seq.shape
+        H, Dh = self.n_heads, self.attn_dim // self.n_heads
+        with torch.autocast(device_type=seq.device.type, enabled=False):  # float32, also under bf16 autocast
+            dtype = self.qkv.weight.dtype  # float32 (the weights' own dtype)
+            x = torch.cat([seq.to(dtype), seq.new_ones(B, L, 1, dtype=dtype)], dim=-1)  # (B, L, W + 1)
+            weights = torch.cat([self.qkv.weight, self.qkv.bias[:, None]], dim=1)  # (3 A, W + 1)
+            wq, wk, wv = weights.view(3, H, Dh, W + 1).unbind(0)  # 3 x (H, Dh, W + 1)
+            wo = self.proj.weight.view(W, H, Dh).permute(1, 2, 0)  # (H, Dh, W): wo[h, d, w] = Wo[w, h Dh + d]
+            m = wq.transpose(1, 2) @ wk  # (H, W + 1, W + 1)
+            n = wv.transpose(1, 2) @ wo  # (H, W + 1, W)
+            query = torch.einsum("blk,hkj->bhlj", x, m)  # (B, H, L, W + 1)
+            key = x[:, None].expand(B, H, L, W + 1)  # (B, H, L, W + 1), keys and values
+            z = F.scaled_dot_product_attention(query, key, key, attn_mask=key_valid[:, None, None, :],
+                                               scale=Dh ** -0.5)  # (B, H, L, W + 1)
+            return torch.einsum("bhlk,hkw->blw", z, n) + self.proj.bias  # (B, L, W)
 
     def forward(self, x: torch.Tensor, frame_valid: torch.Tensor, feature_valid: torch.Tensor) -> torch.Tensor:
         # x: (B, T, F); frame_valid: (B, T) bool; feature_valid: (B, F) bool

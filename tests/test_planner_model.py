@@ -159,7 +159,8 @@ def test_attention_runs_over_the_paper_tokens(variant, monkeypatch):
     with torch.no_grad():
         model(*make_inputs(B=2))
     head = cfg.attn_dim // cfg.n_heads
-    expected = [(2, cfg.n_heads, T if axis == "time" else F, head) for axis in cfg.block_axes]
+    # a feature block attends in its token width plus one (T + 1 = 7 < head width; see the next test)
+    expected = [(2, cfg.n_heads, T, head) if axis == "time" else (2, cfg.n_heads, F, T + 1) for axis in cfg.block_axes]
     assert seen == expected
     if variant == "mlp":
         assert seen == [] and not any(isinstance(m, SwapBlock) for m in model.modules())
@@ -336,3 +337,28 @@ def test_same_seed_same_weights_and_loss():
     torch.manual_seed(124)
     other = Planner(make_config("swap_aux", "small")).state_dict()
     assert not torch.equal(other["position"], state_a["position"])
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_feature_attention_through_the_token_width_is_the_textbook_attention(preset):
+    """The feature block computes attention through its token width (queries x M_h, keys and values x, all
+    (B, H, F, T + 1)); outputs and weight gradients equal the textbook q/k/v form with the same weights."""
+    torch.manual_seed(1)
+    model = Planner(make_config("swap_aux", preset)).double()
+    assert [block.through_token_width for block in model.blocks] == [axis == "feature" for axis in model.cfg.block_axes]
+    block = model.blocks[1]
+    g = torch.Generator().manual_seed(2)
+    seq = torch.randn(4, F, T, generator=g, dtype=torch.float64)  # (B, F, T) feature tokens
+    key_valid = torch.rand(4, F, generator=g) > 0.4
+    key_valid[:, :6] = True  # the ego features are always valid keys
+    results = []
+    for attend in (block.attention_through_heads, block.attention_through_token_width):
+        block.zero_grad(set_to_none=True)
+        out = attend(seq, key_valid)  # (B, F, T)
+        (out * torch.linspace(-1, 1, out.numel(), dtype=out.dtype).view_as(out)).sum().backward()
+        grads = [p.grad.clone() for p in (block.qkv.weight, block.qkv.bias, block.proj.weight, block.proj.bias)]
+        results.append((out.detach(), grads))
+    (out_a, grads_a), (out_b, grads_b) = results
+    torch.testing.assert_close(out_b, out_a, rtol=1e-9, atol=1e-10)
+    for grad_b, grad_a in zip(grads_b, grads_a):
+        torch.testing.assert_close(grad_b, grad_a, rtol=1e-9, atol=1e-10)
