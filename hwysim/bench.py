@@ -28,7 +28,7 @@ Figures (medians over repeats after warm-up; this machine is shared and noisy):
   loader_samples_per_s_per_worker   planner batches (6-frame history + 6 rendered images per sample), one worker
   train_samples_per_s_small_cpu   optimiser steps (forward + backward + Adam) of small swap_aux, batch 256 (the
                               training default), on this CPU, batches prepared beforehand (target >= 3,000)
-  train_samples_per_s_paper_cpu   the same for the paper preset (ResNet-18), batch 64 (target >= 150)
+  train_samples_per_s_paper_cpu   the same for the paper preset (ResNet-18), batch 256 too (target >= 150)
   train_samples_per_s_small_cpu_bf16 / train_samples_per_s_paper_cpu_bf16   the same two with
                               `hwysim train --precision bf16` (bf16 autocast, fp32 attention and loss; planner/
                               precision.py); left out, with a note on stderr, on a CPU without native bf16
@@ -292,14 +292,14 @@ def measure_planner(quick: bool) -> dict:
         results["train_samples_per_s_small_cpu"] = measure_train_samples_per_s(
             data, "small", batch_size=256, steps=3 if quick else 6, warmup=warmup)
         results["train_samples_per_s_paper_cpu"] = measure_train_samples_per_s(
-            data, "paper", batch_size=64, steps=1 if quick else 4, warmup=warmup)
+            data, "paper", batch_size=256, steps=1 if quick else 4, warmup=warmup)
         from planner.precision import cpu_has_native_bf16
 
         if cpu_has_native_bf16():
             results["train_samples_per_s_small_cpu_bf16"] = measure_train_samples_per_s(
                 data, "small", batch_size=256, steps=3 if quick else 6, warmup=warmup, precision="bf16")
             results["train_samples_per_s_paper_cpu_bf16"] = measure_train_samples_per_s(
-                data, "paper", batch_size=64, steps=1 if quick else 4, warmup=warmup, precision="bf16")
+                data, "paper", batch_size=256, steps=1 if quick else 4, warmup=warmup, precision="bf16")
         else:
             print("bench: this CPU has no native bf16 (AVX512-BF16/AMX): no train_*_cpu_bf16 keys", file=sys.stderr)
     results["eval_policy_decisions_per_s_small"] = measure_eval_decisions_per_s(model, normaliser,
