@@ -14,10 +14,18 @@ So no fixed setting is right for both; the count is chosen by measuring:
   count may change at any step. `numba_thread_tuner()` is the one the rollout loop uses.
 - torch is different: its CPU kernels are NOT bit-identical across thread counts (checked: 3 Adam steps of the
   small model at 1 vs 2 threads give other weights), so training and evaluation keep torch's thread count fixed
-  for a run. What they get instead is the passive wait policy for torch's own OpenMP runtime
-  (`preload_torch_openmp`, run by `import hwysim`): training beside a busy process went from 89.2 s to 50.6 s
-  with it (36.6 s quiet, 36.0 s quiet with it). torch and numba load separate copies of libgomp, each reading
-  OMP_WAIT_POLICY once when it loads, so torch's copy gets PASSIVE and numba's keeps the default.
+  for a run. What they get instead is a short spin for torch's own OpenMP runtime (`preload_torch_openmp`, run
+  by `import hwysim`): its threads spin TORCH_SPIN_COUNT (3,000) iterations waiting for work, then sleep.
+  libgomp's default (300,000) lets a thread spin through its time slice while its partner is descheduled by
+  another process; passive (0) wakes a sleeping thread for each of the thousands of small parallel regions
+  of a training step. Measured 2026-12-15 (small swap_aux, batch 256, samples/s, quiet / beside one busy
+  process; bf16 then fp32 batch 64): passive 2,450-2,660 / 1,795, 1,075-1,289 / 1,259; spin 3,000
+  2,944-3,201 / 1,545-1,654, 1,887-1,973 / 902-909; 10,000 3,484-3,608 / 1,207-1,225, 2,142-2,212 / 592;
+  the default 3,755 / 217, 2,220 / 154. 3,000 is the largest spin tried that keeps every busy figure above
+  0.4 of its quiet one. (Before, torch waited passively: training beside a busy process took 50.6 s instead
+  of 89.2 s with the default, then with larger per-scalar token tensors where waking cost little.) torch
+  and numba load separate copies of libgomp, each reading GOMP_SPINCOUNT once when it loads, so torch's
+  copy gets the short spin and numba's keeps the default.
 
 HWYSIM_ADAPTIVE_THREADS=0 turns the tuner off (numba then keeps its own count, NUMBA_NUM_THREADS or all cores).
 """
@@ -228,13 +236,16 @@ def numba_thread_tuner() -> ThreadTuner | FixedThreads:
     return NumbaThreadTuner(cap)
 
 
+TORCH_SPIN_COUNT = 3000  # GOMP_SPINCOUNT of torch's OpenMP threads (see the module docstring)
+
+
 def preload_torch_openmp(environ=os.environ) -> str | None:
-    """Load torch's OpenMP runtime now, with OMP_WAIT_POLICY=PASSIVE, unless the user chose a policy.
+    """Load torch's OpenMP runtime now, with GOMP_SPINCOUNT=TORCH_SPIN_COUNT, unless the user chose a policy.
 
     libgomp reads its settings once, when it loads. torch ships its own copy (torch/lib/libgomp.so.1) and numba's
     OpenMP layer loads the system one (libgomp.so.1.0.0); whichever loads first with the soname libgomp.so.1
     serves torch too. So this runs at `import hwysim`, before any numba parallel region: torch's copy loads
-    passive, the variable is removed again right after, and numba's copy (loaded later under its own name)
+    with the short spin, the variable is removed again right after, and numba's copy (loaded later under its own name)
     and child processes keep the default. Nothing is imported from torch (a few ms, no torch start-up); does
     nothing when torch is already imported, not installed, or ships no libgomp. Returns the library loaded.
     """
@@ -253,11 +264,11 @@ def preload_torch_openmp(environ=os.environ) -> str | None:
     libraries = sorted(glob.glob(os.path.join(list(spec.submodule_search_locations)[0], "lib", "libgomp*.so*")))
     if not libraries:
         return None
-    environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    environ["GOMP_SPINCOUNT"] = str(TORCH_SPIN_COUNT)
     try:
         ctypes.CDLL(libraries[0])
     except OSError:
         return None
     finally:
-        environ.pop("OMP_WAIT_POLICY", None)
+        environ.pop("GOMP_SPINCOUNT", None)
     return libraries[0]

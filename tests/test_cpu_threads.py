@@ -207,8 +207,8 @@ def test_numba_tuner_sets_and_restores_numba_threads():
 _WAIT_PROBE = """
 import os
 import numpy as np
-import hwysim.sim  # import hwysim: torch's libgomp is loaded passive here
-assert "OMP_WAIT_POLICY" not in os.environ
+import hwysim.sim  # import hwysim: torch's libgomp is loaded with a short spin here
+assert "OMP_WAIT_POLICY" not in os.environ and "GOMP_SPINCOUNT" not in os.environ
 sim = hwysim.sim.BatchSim(hwysim.track.load_track("train"), 2)  # numba's OpenMP layer loads at the first kernels
 sim.reset(np.arange(2), np.full(2, 20.0), seed=0)
 sim.step()
@@ -219,7 +219,9 @@ print(sorted(line.split()[-1] for line in open("/proc/self/maps") if "libgomp" i
 
 
 @pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="reads /proc/self/maps")
-def test_torch_openmp_waits_passively_and_numba_keeps_the_default():
+def test_torch_openmp_spins_briefly_and_numba_keeps_the_default():
+    from hwysim.cpu import TORCH_SPIN_COUNT
+
     pytest.importorskip("torch")
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
     env.update(PYTHONPATH=str(REPO), OMP_DISPLAY_ENV="VERBOSE", NUMBA_NUM_THREADS="2", OMP_NUM_THREADS="2")
@@ -228,7 +230,7 @@ def test_torch_openmp_waits_passively_and_numba_keeps_the_default():
     assert out.returncode == 0, out.stderr
     spins = [line.split("=")[1].strip() for line in (out.stdout + out.stderr).splitlines()
              if "GOMP_SPINCOUNT" in line]
-    assert spins == ["'0'", "'300000'"], spins  # torch's copy first (passive), then numba's (default spin)
+    assert spins == [f"'{TORCH_SPIN_COUNT}'", "'300000'"], spins  # torch's copy first, then numba's (default)
     libraries = out.stdout.strip().splitlines()[-1]
     assert "torch/lib/libgomp" in libraries and "libgomp.so.1.0.0" in libraries  # two copies
 
