@@ -278,7 +278,7 @@ def planner_fixture(data: Path):
 def measure_planner(quick: bool) -> dict:
     """Loader, training and decision throughput of the planner on a small temporary dataset (needs torch)."""
     from planner.policy import ModelPolicy
-    from planner.train import measure_loader_samples_per_s_per_worker, measure_train_samples_per_s
+    from planner.train_bench import measure_loader_samples_per_s_per_worker, measure_train_samples_per_s
 
     results = {}
     with tempfile.TemporaryDirectory(prefix="hwysim-bench-planner-") as tmp:

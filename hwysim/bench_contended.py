@@ -102,7 +102,7 @@ def measure_side_by_side(n_processes: int, episodes: int, steps_per_episode: int
 def measure_contended(results: dict, quick: bool, track_name: str = "train") -> dict:
     """The contended keys and their fractions; `results` may hold the bench's quiet collect_samples_per_s."""
     from hwysim.bench import collect_config, measure_collect, measure_eval_decisions_per_s, planner_fixture
-    from planner.train import measure_train_samples_per_s
+    from planner.train_bench import measure_train_samples_per_s
 
     config = collect_config(quick)
     out = {}

@@ -53,7 +53,6 @@ gradient).
 """
 from __future__ import annotations
 
-import json
 import math
 import os
 import random
@@ -66,19 +65,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hwysim.atomic import remove_stale_temporaries, temp_name
+from hwysim.atomic import remove_stale_temporaries
 from hwysim.dataset.reader import Dataset
 from hwysim.dataset.storage import DatasetError
 from hwysim.errors import ConfigError
 from planner.checkpoint import (CheckpointError, check_resume, dataset_identity, load_checkpoint, rng_state,
                                 save_checkpoint, set_rng_state)
 from planner.data import INPUT_KEYS, TARGET_KEYS, EpochBatchSampler, PlannerData, class_counts, make_loader
-from planner.data import SPEED_TARGETS, make_per_sample_loader, split_episodes
+from planner.data import SPEED_TARGETS, split_episodes
 from planner.losses import inverse_frequency_weights, planner_loss
 from planner.metrics import CLASS_NAMES, MetricAccumulator, selection_score
 from planner.model import PRESETS, VARIANTS, ModelConfig, Planner, make_config, uses_aux
 from planner.normalise import OBJECT_COLUMNS, Normaliser
 from planner.precision import PRECISIONS, check_precision, forward, prepare_inputs, prepare_model
+from planner.train_logs import write_metrics_jsonl, write_rerun
 
 CHECKPOINT_NAME = "checkpoint.pt"
 BEST_NAME = "best.pt"
@@ -233,57 +233,6 @@ def _to_device(batch: dict, device: torch.device, normaliser: Normaliser, precis
 def _loss_keys(variant: str) -> tuple[str, ...]:
     return ("lane_change", "speed", "bezier", "car_network", "total") if uses_aux(variant) else \
         ("lane_change", "speed", "total")
-
-
-def _json_safe(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
-# ---------------------------------------------------------------------------------------------- outputs
-def write_metrics_jsonl(path: Path, history: list[dict]) -> None:
-    tmp = path.with_name(temp_name(path.name))
-    with open(tmp, "w") as handle:
-        for record in history:
-            handle.write(json.dumps({k: _json_safe(v) for k, v in record.items()}, sort_keys=True) + "\n")
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-
-
-def write_rerun(path: Path, curves: dict, history: list[dict], recording_id: str) -> bool:
-    """Training curves as Rerun scalars; False (and no file) when rerun-sdk is not installed."""
-    try:
-        import rerun as rr
-    except ImportError:
-        return False
-    tmp = path.with_name(temp_name(path.name))
-    rec = rr.RecordingStream("hwysim-train", recording_id=recording_id)
-    rec.save(str(tmp))
-    for name, points in curves.items():
-        if points:
-            steps = [int(p[0]) for p in points]
-            rec.send_columns(f"train/{name}", indexes=[rr.TimeColumn("step", sequence=steps)],
-                             columns=rr.Scalars.columns(scalars=[float(p[1]) for p in points]))
-    full = [r for r in history if not r.get("partial")]
-    if history:  # epoch means of the training loss from whole epochs; validation from every record
-        keys = sorted({k for r in history for k, v in r.items()
-                       if (k.startswith("train_") or k.startswith("val_")) and isinstance(v, (int, float))
-                       and not isinstance(v, bool)})
-        for key in keys:
-            pool = full if key.startswith("train_") else history
-            rows = [r for r in pool if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])]
-            if not rows:
-                continue
-            entity = ("epoch/" + key[len("train_"):]) if key.startswith("train_") else "val/" + key[len("val_"):]
-            rec.send_columns(entity, indexes=[rr.TimeColumn("step", sequence=[r["step"] for r in rows]),
-                                              rr.TimeColumn("epoch", sequence=[r["epoch"] for r in rows])],
-                             columns=rr.Scalars.columns(scalars=[float(r[key]) for r in rows]))
-    rec.flush()
-    rec.disconnect()
-    os.replace(tmp, path)
-    return True
 
 
 def _curves_to_tensors(curves: dict) -> dict:
@@ -611,89 +560,4 @@ def _hwysim_version() -> str:
         return "unknown"
 
 
-# ---------------------------------------------------------------------------------------------- benchmarks
-def _bench_data(data_dir, image_dtype: str = "float32") -> PlannerData:
-    dataset = open_dataset(data_dir)
-    from hwysim.track import load_track
-
-    split = split_episodes(dataset, 0.0)
-    normaliser = Normaliser.fit(dataset, split.train_rows, max_rows=20_000)
-    return PlannerData(dataset, split.train_rows, normaliser, load_track(dataset.config.get("track", "train")),
-                       image_dtype=image_dtype)
-
-
-def measure_loader_samples_per_s_per_worker(data_dir, batch_size: int = 256, batches: int = 10, warmup: int = 1,
-                                            path: str = "batched", image_dtype: str = "float32") -> float:
-    """Samples/s that ONE DataLoader worker produces (6-frame history + 6 rendered images per sample).
-
-    Runs the worker's job in this process with one torch thread and threads=1 rendering (what a worker does);
-    path "batched" (the trainer's: one take per column and one render call per batch) or "per_sample"
-    (one __getitem__ per sample and default collate). image_dtype "float32" (CPU training) or "uint8" (GPU
-    training ships uint8 and converts on the device). Median over `batches` batches after `warmup`.
-    """
-    if path not in ("batched", "per_sample"):
-        raise ValueError(f"path must be batched or per_sample, got {path!r}")
-    data = _bench_data(data_dir, image_dtype)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        if path == "batched":
-            sampler = EpochBatchSampler(len(data), batch_size, seed=0)
-            loader = make_loader(data, sampler)
-        else:
-            loader = make_per_sample_loader(data, batch_size)
-        rates = []
-        iterator = iter(loader)
-        for i in range(warmup + batches):
-            t0 = time.perf_counter()
-            try:
-                batch = next(iterator)
-            except StopIteration:
-                iterator = iter(loader)
-                batch = next(iterator)
-            if i >= warmup:
-                rates.append(batch["objects"].shape[0] / (time.perf_counter() - t0))
-        return float(np.median(rates))
-    finally:
-        torch.set_num_threads(threads)
-
-
-def measure_train_samples_per_s(data_dir, preset: str = "small", variant: str = "swap_aux", batch_size: int = 64,
-                                steps: int = 5, warmup: int = 2, device: str = "cpu", precision: str = "fp32") -> float:
-    """Optimiser-step throughput (forward + backward + Adam), samples/s, median over `steps` after `warmup`.
-
-    Batches are built beforehand (the loader is measured separately), so this is the model's cost alone.
-    precision: "fp32" or "bf16", as `hwysim train --precision` runs it (ConfigError where not native).
-    """
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
-    dev = _resolve_device(device, 0)
-    check_precision(precision, dev)
-    data = _bench_data(data_dir, "uint8")
-    torch.manual_seed(0)
-    model = prepare_model(Planner(make_config(variant, preset)).to(dev), precision)
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, betas=ADAM_BETAS)
-    sampler = EpochBatchSampler(len(data), batch_size, seed=0)
-    batches = [batch for _, batch in zip(range(min(warmup + steps, len(sampler))), make_loader(data, sampler))]
-    weights = torch.ones(4, device=dev)
-    rates = []
-    for i in range(warmup + steps):
-        inputs, targets = _to_device(batches[i % len(batches)], dev, data.normaliser, precision)
-        if dev.type == "cuda":
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        outputs = forward(model, inputs, precision, dev)
-        losses = planner_loss(outputs, targets, variant, weights, data.normaliser.points_scale)
-        optimizer.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        optimizer.step()
-        if dev.type == "cuda":
-            torch.cuda.synchronize()
-        if i >= warmup:
-            rates.append(inputs["objects"].shape[0] / (time.perf_counter() - t0))
-    return float(np.median(rates))
-
-
-__all__ = ["TrainOptions", "train", "evaluate", "open_dataset", "write_rerun", "write_metrics_jsonl",
-           "measure_loader_samples_per_s_per_worker", "measure_train_samples_per_s", "CHECKPOINT_NAME",
-           "METRICS_NAME", "RERUN_NAME"]
+__all__ = ["TrainOptions", "train", "evaluate", "open_dataset", "CHECKPOINT_NAME", "METRICS_NAME", "RERUN_NAME"]

@@ -1,0 +1,98 @@
+"""Throughput of the planner's data loader and optimiser steps, for `hwysim bench` (hwysim/bench.py)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import torch
+
+from planner.data import EpochBatchSampler, PlannerData, make_loader, make_per_sample_loader, split_episodes
+from planner.losses import planner_loss
+from planner.model import PRESETS, Planner, make_config
+from planner.normalise import Normaliser
+from planner.precision import check_precision, forward, prepare_model
+from planner.train import ADAM_BETAS, _resolve_device, _to_device, open_dataset
+
+__all__ = ["measure_loader_samples_per_s_per_worker", "measure_train_samples_per_s"]
+
+
+def _bench_data(data_dir, image_dtype: str = "float32") -> PlannerData:
+    dataset = open_dataset(data_dir)
+    from hwysim.track import load_track
+
+    split = split_episodes(dataset, 0.0)
+    normaliser = Normaliser.fit(dataset, split.train_rows, max_rows=20_000)
+    return PlannerData(dataset, split.train_rows, normaliser, load_track(dataset.config.get("track", "train")),
+                       image_dtype=image_dtype)
+
+
+def measure_loader_samples_per_s_per_worker(data_dir, batch_size: int = 256, batches: int = 10, warmup: int = 1,
+                                            path: str = "batched", image_dtype: str = "float32") -> float:
+    """Samples/s that ONE DataLoader worker produces (6-frame history + 6 rendered images per sample).
+
+    Runs the worker's job in this process with one torch thread and threads=1 rendering (what a worker does);
+    path "batched" (the trainer's: one take per column and one render call per batch) or "per_sample"
+    (one __getitem__ per sample and default collate). image_dtype "float32" (CPU training) or "uint8" (GPU
+    training ships uint8 and converts on the device). Median over `batches` batches after `warmup`.
+    """
+    if path not in ("batched", "per_sample"):
+        raise ValueError(f"path must be batched or per_sample, got {path!r}")
+    data = _bench_data(data_dir, image_dtype)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        if path == "batched":
+            sampler = EpochBatchSampler(len(data), batch_size, seed=0)
+            loader = make_loader(data, sampler)
+        else:
+            loader = make_per_sample_loader(data, batch_size)
+        rates = []
+        iterator = iter(loader)
+        for i in range(warmup + batches):
+            t0 = time.perf_counter()
+            try:
+                batch = next(iterator)
+            except StopIteration:
+                iterator = iter(loader)
+                batch = next(iterator)
+            if i >= warmup:
+                rates.append(batch["objects"].shape[0] / (time.perf_counter() - t0))
+        return float(np.median(rates))
+    finally:
+        torch.set_num_threads(threads)
+
+
+def measure_train_samples_per_s(data_dir, preset: str = "small", variant: str = "swap_aux", batch_size: int = 64,
+                                steps: int = 5, warmup: int = 2, device: str = "cpu", precision: str = "fp32") -> float:
+    """Optimiser-step throughput (forward + backward + Adam), samples/s, median over `steps` after `warmup`.
+
+    Batches are built beforehand (the loader is measured separately), so this is the model's cost alone.
+    precision: "fp32" or "bf16", as `hwysim train --precision` runs it (ConfigError where not native).
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
+    dev = _resolve_device(device, 0)
+    check_precision(precision, dev)
+    data = _bench_data(data_dir, "uint8")
+    torch.manual_seed(0)
+    model = prepare_model(Planner(make_config(variant, preset)).to(dev), precision)
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, betas=ADAM_BETAS)
+    sampler = EpochBatchSampler(len(data), batch_size, seed=0)
+    batches = [batch for _, batch in zip(range(min(warmup + steps, len(sampler))), make_loader(data, sampler))]
+    weights = torch.ones(4, device=dev)
+    rates = []
+    for i in range(warmup + steps):
+        inputs, targets = _to_device(batches[i % len(batches)], dev, data.normaliser, precision)
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        outputs = forward(model, inputs, precision, dev)
+        losses = planner_loss(outputs, targets, variant, weights, data.normaliser.points_scale)
+        optimizer.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        optimizer.step()
+        if dev.type == "cuda":
+            torch.cuda.synchronize()
+        if i >= warmup:
+            rates.append(inputs["objects"].shape[0] / (time.perf_counter() - t0))
+    return float(np.median(rates))
