@@ -121,6 +121,7 @@ class Normaliser:
                 and np.all(self.points_scale > 0) and self.car_network_std > 0):
             raise ValueError("normalisation scales must be finite and positive")
         self._lut_torch = {}
+        self._lut_bf16_bits = None
 
     # ------------------------------------------------------------------ fitting
     @classmethod
@@ -196,19 +197,38 @@ class Normaliser:
         return np.where(mask, out, 0.0).astype(np.float32)
 
     # ------------------------------------------------------------------ torch side (on the device)
-    def images_torch(self, images):
+    def images_torch(self, images, precision: str = "fp32"):
         """uint8 tensor -> float32 tensor in [0, 1] on the same device (float input: returned as is); the same
-        values as `images` (one lookup table)."""
+        values as `images` (one lookup table).
+
+        precision "bf16" with (B, T, H, W) images on the CPU: bfloat16 in channels_last memory format instead,
+        the values of the float32 result cast to bfloat16 (what bf16 autocast does at the first convolution)
+        in one pass, so neither the float32 array, the channels_last copy nor autocast's cast is made.
+        """
         import torch
 
         if images.dtype != torch.uint8:
             return images
+        if images.device.type == "cpu" and precision == "bf16" and images.dim() == 4:
+            return self._images_bf16_channels_last(images)
         if images.device.type == "cpu":  # the numba pass: ~1 ns per pixel, against ~2 for indexing with int64
             return torch.from_numpy(self.images(images.numpy()))
         key = str(images.device)
         if key not in self._lut_torch:
             self._lut_torch[key] = torch.from_numpy(self.lut).to(images.device)
         return self._lut_torch[key][images.long()]
+
+    def _images_bf16_channels_last(self, images):
+        """(B, T, H, W) uint8 CPU tensor -> (B, T, H, W) bfloat16 view of a (B, H, W, T) array."""
+        import torch
+
+        if self._lut_bf16_bits is None:  # (256,) int16: the bit patterns of torch's float32 -> bf16 rounding
+            self._lut_bf16_bits = torch.from_numpy(self.lut).to(torch.bfloat16).view(torch.int16).numpy()
+        src = np.ascontiguousarray(images.numpy())
+        B, T, H, W = src.shape
+        out = np.empty((B, H, W, T), np.int16)
+        _apply_lut_channels_last(src, self._lut_bf16_bits, out)
+        return torch.from_numpy(out).view(torch.bfloat16).permute(0, 3, 1, 2)  # channels_last strides
 
     def speed_to_ms(self, speed):
         """Normalised speed (tensor or array) -> m/s."""
@@ -231,6 +251,15 @@ class Normaliser:
 def _apply_lut(src, lut, dst):  # (n,) uint8, (256,) float32, (n,) float32
     for i in range(src.size):
         dst[i] = lut[src[i]]
+
+
+@numba.njit(cache=True, nogil=True)
+def _apply_lut_channels_last(src, lut, dst):  # (B, T, H, W) uint8, (256,) int16, (B, H, W, T) int16
+    for b in range(src.shape[0]):
+        for r in range(src.shape[2]):
+            for c in range(src.shape[3]):
+                for t in range(src.shape[1]):
+                    dst[b, r, c, t] = lut[src[b, t, r, c]]
 
 
 @numba.njit(cache=True, nogil=True)

@@ -225,7 +225,7 @@ def _resolve_settings(opts: TrainOptions, checkpoint: dict | None) -> dict:
 def _to_device(batch: dict, device: torch.device, normaliser: Normaliser, precision: str = "fp32"):
     non_blocking = device.type == "cuda"
     inputs = {key: batch[key].to(device, non_blocking=non_blocking) for key in INPUT_KEYS}
-    inputs["images"] = normaliser.images_torch(inputs["images"])  # uint8 -> [0, 1] on the device
+    inputs["images"] = normaliser.images_torch(inputs["images"], precision)  # uint8 -> [0, 1] on the device
     targets = {key: batch[key].to(device, non_blocking=non_blocking) for key in TARGET_KEYS}
     return prepare_inputs(inputs, precision), targets
 
@@ -381,7 +381,8 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
         net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
                                       find_unused_parameters=not uses_aux(variant))
     class_weights = weights.to(device)
-    image_dtype = "uint8" if device.type == "cuda" else "float32"  # GPU: ship uint8, convert on the device
+    # GPU, and CPU bf16: ship uint8 and convert in the training process (bf16: straight to bf16 channels_last)
+    image_dtype = "uint8" if device.type == "cuda" or precision == "bf16" else "float32"
     speed_target = str(settings["speed_target"])
     train_data = PlannerData(dataset, split.train_rows, normaliser, track, image_dtype, speed_target)
     val_data = PlannerData(dataset, split.val_rows, normaliser, track, image_dtype, speed_target)

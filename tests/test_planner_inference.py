@@ -98,3 +98,19 @@ def test_the_trainers_image_lookup_on_cpu_equals_indexing_the_table():
     got = normaliser.images_torch(images)
     assert got.dtype == torch.float32
     assert torch.equal(got, torch.from_numpy(lut)[images.long()])
+
+
+def test_the_bf16_image_lookup_gives_autocasts_values_in_channels_last():
+    """--precision bf16 on the CPU: uint8 images go straight to bfloat16 in channels_last, with exactly the
+    values of the float32 lookup cast to bfloat16 (what autocast would feed the first convolution)."""
+    from planner.normalise import N_FEATURES, Normaliser
+
+    lut = image_lut().copy()
+    lut[7] = 0.33  # not exactly representable in bf16: rounded as torch rounds
+    normaliser = Normaliser(np.zeros(N_FEATURES), np.ones(N_FEATURES), 20.0, 5.0, [10.0, 2.0], 30.0, 10.0, lut=lut)
+    images = torch.randint(0, 256, (3, 6, 100, 50), dtype=torch.uint8, generator=torch.Generator().manual_seed(1))
+    got = normaliser.images_torch(images, "bf16")
+    assert got.dtype == torch.bfloat16 and tuple(got.shape) == (3, 6, 100, 50)
+    assert got.is_contiguous(memory_format=torch.channels_last)
+    assert torch.equal(got, torch.from_numpy(lut)[images.long()].to(torch.bfloat16))
+    assert normaliser.images_torch(images, "fp32").dtype == torch.float32
