@@ -53,8 +53,9 @@ of scalars between blocks; there is no per-scalar embedding.
   the residual branches, `SwapBlock.drop`, and in the neck). Attention-weight dropout forces torch's
   slow math kernel on CPU with a (B, H, L, L) Bernoulli mask; without it the fused (flash) kernel runs.
   Attention also runs in float32 under bf16 autocast (--precision bf16, planner/precision.py): q, k and v
-  are cast to float32 with autocast disabled, because the CPU's bf16 flash-attention backward is many times
-  slower than its fp32 one. Neither change adds or renames a weight, so older checkpoints still load (they
+  are cast to float32 with autocast disabled (a feature block's whole attention, projections included, is
+  float32: its products are small), because the CPU's bf16 flash-attention backward is many times slower
+  than its fp32 one. Neither change adds or renames a weight, so older checkpoints still load (they
   were trained with attention-weight dropout, which inference never used).
 
 Image (as in the paper's figure: a CNN encoder beside the attention module). The image encoder sees the
