@@ -14,7 +14,8 @@ samples/s of forward + backward + Adam: paper batch 64: bf16 channels_last 77-81
 fp32 contiguous 46-52, fp32 channels_last 48-49; small batch 256: bf16 channels_last 1,331-1,493, bf16
 contiguous 1,378-1,431, fp32 1,239-1,277. So channels_last helps bf16 and not fp32, which stays contiguous.
 On the CPU the trainer hands bf16 runs their images already in bf16 channels_last (Normaliser.images_torch),
-so neither the layout copy nor autocast's cast happens there. The layout changes no value a checkpoint stores (a checkpoint loads into either layout).
+so neither the layout copy nor autocast's cast happens there. The layout changes no value a checkpoint
+stores (a checkpoint loads into either layout).
 
 bf16 is refused (ConfigError, exit 2) on a CPU without native bf16 instructions (AVX512-BF16 or AMX-BF16):
 there oneDNN would emulate bf16 (conversions around fp32 arithmetic), so it would bring no speed (not measured
