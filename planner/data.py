@@ -14,7 +14,8 @@ One sample (a batch adds a leading B):
     frame_mask       (6,) bool         True where the frame lies inside the episode (frame 0 always)
     object_mask      (6, 20) bool      True where the vehicle slot holds a vehicle (and the frame exists)
     images           (6, 100, 50)      lane-ID images of the same frames: float32 in [0, 1] (the
-                                       normaliser's lookup table), or the raw uint8 with image_dtype="uint8"
+                                       normaliser's lookup table; a batch's in channels_last memory format,
+                                       the image encoder's), or the raw uint8 with image_dtype="uint8"
                                        (the trainer ships uint8 and converts on the device: 4x less to move)
     lane_change      (5,) int64        future_label: 0 keep, 1 left, 2 right, 3 transition
     speed            (5,) float32      normalised speed targets: speed_target "future" (the paper's): the
@@ -179,9 +180,9 @@ class PlannerData(torch.utils.data.Dataset):
         features, present = object_features(columns)  # (B, 6, 106), (B, 6, 20)
         object_mask = present & frame_valid[:, :, None]  # (B, 6, 20)
         objects = norm.objects(features, cell_validity(frame_valid, present))  # (B, 6, 106)
-        images = ds.images(rows, self.track)  # (B, 6, 100, 50) uint8, 0 for invalid frames
-        if self.image_dtype == "float32":
-            images = norm.images(images)
+        images = torch.from_numpy(ds.images(rows, self.track))  # (B, 6, 100, 50) uint8, 0 for invalid frames
+        if self.image_dtype == "float32":  # (B, 6, 100, 50) view of (B, 100, 50, 6): channels_last strides
+            images = torch.from_numpy(norm.images_channels_last(images.numpy())).permute(0, 3, 1, 2)
         dist, cn_mask = ds.car_network(rows)  # (B, 21, 21)
         if self.speed_target == "future":
             speed = ds.take("future_speed", rows)  # (B, 5) [m/s]
@@ -191,7 +192,7 @@ class PlannerData(torch.utils.data.Dataset):
             "objects": torch.from_numpy(objects),
             "frame_mask": torch.from_numpy(frame_valid),
             "object_mask": torch.from_numpy(object_mask),
-            "images": torch.from_numpy(np.ascontiguousarray(images)),
+            "images": images,
             "lane_change": torch.from_numpy(ds.take("future_label", rows).astype(np.int64)),
             "speed": torch.from_numpy(norm.speed(speed)),  # (B, 5)
             "future_points": torch.from_numpy(norm.points(ds.take("future_xy", rows))),

@@ -186,6 +186,16 @@ class Normaliser:
         _apply_lut(src.reshape(-1), self.lut, out.reshape(-1))
         return out
 
+    def images_channels_last(self, images_uint8: np.ndarray) -> np.ndarray:
+        """(B, T, H, W) uint8 lane-ID images -> (B, H, W, T) float32 in [0, 1], the same values as `images` laid
+        out as the image encoder's channels_last input (planner/precision.py) in the same single pass; the
+        training loader hands torch the (B, T, H, W) view of it (permute(0, 3, 1, 2)), so no layout copy."""
+        src = np.ascontiguousarray(images_uint8, dtype=np.uint8)
+        B, T, H, W = src.shape
+        out = np.empty((B, H, W, T), np.float32)
+        _apply_lut_channels_last(src, self.lut, out)
+        return out
+
     def speed(self, speed_ms):
         return ((np.asarray(speed_ms, np.float32) - self.speed_mean) / self.speed_std).astype(np.float32)
 
@@ -254,7 +264,7 @@ def _apply_lut(src, lut, dst):  # (n,) uint8, (256,) float32, (n,) float32
 
 
 @numba.njit(cache=True, nogil=True)
-def _apply_lut_channels_last(src, lut, dst):  # (B, T, H, W) uint8, (256,) int16, (B, H, W, T) int16
+def _apply_lut_channels_last(src, lut, dst):  # (B, T, H, W) uint8, (256,) float32 or int16, (B, H, W, T) as lut
     for b in range(src.shape[0]):
         for r in range(src.shape[2]):
             for c in range(src.shape[3]):

@@ -8,14 +8,19 @@
           in float32 under autocast too (planner/model.py, SwapBlock.attention). bf16 has the range of fp32,
           so no loss scaling is needed.
 
-The image encoder's weights and its input images are in channels_last memory format under bf16 (oneDNN's
-bf16 convolutions prefer NHWC). Measured on the Sapphire Rapids, one thread (the other core busy), swap_aux,
-samples/s of forward + backward + Adam: paper batch 64: bf16 channels_last 77-81, bf16 contiguous 67-72,
-fp32 contiguous 46-52, fp32 channels_last 48-49; small batch 256: bf16 channels_last 1,331-1,493, bf16
-contiguous 1,378-1,431, fp32 1,239-1,277. So channels_last helps bf16 and not fp32, which stays contiguous.
-On the CPU the trainer hands bf16 runs their images already in bf16 channels_last (Normaliser.images_torch),
-so neither the layout copy nor autocast's cast happens there. The layout changes no value a checkpoint
-stores (a checkpoint loads into either layout).
+The image encoder's weights and its input images are in channels_last memory format, in both precisions
+(oneDNN's convolutions prefer NHWC, above all the small preset's 4x4 patchify stem over 6 input channels).
+Measured on the Sapphire Rapids, samples/s of forward + backward + Adam (swap_aux, batch 256 unless said):
+small fp32, quiet, the layout alternated with the code before it, three rounds each (2026-12-15):
+contiguous 2,376-2,568 (median 2,467), channels_last 2,913-3,228 (median 3,051), 1.24x; the stem's
+convolution + BN + ReLU + the next convolution, forward and backward, 28-29 ms contiguous against 10-11 ms.
+paper fp32, quiet: 104.8 / 113.5 contiguous against 106.1 / 108.9 channels_last (no difference). Earlier, one
+thread with the other core busy: paper batch 64: bf16 channels_last 77-81, bf16 contiguous 67-72; small bf16
+channels_last 1,331-1,493, contiguous 1,378-1,431. On the GPU the layout is not measured (no GPU here).
+The trainer hands the CPU its images already in channels_last: fp32 as float32 from the loader
+(Normaliser.images_channels_last), bf16 as uint8 turned into bf16 channels_last in the training process
+(Normaliser.images_torch), so neither the layout copy nor autocast's cast happens there. The layout changes
+no value a checkpoint stores (a checkpoint loads into either layout).
 
 bf16 is refused (ConfigError, exit 2) on a CPU without native bf16 instructions (AVX512-BF16 or AMX-BF16):
 there oneDNN would emulate bf16 (conversions around fp32 arithmetic), so it would bring no speed (not measured
@@ -60,22 +65,18 @@ def autocast(precision: str, device: torch.device):
     return contextlib.nullcontext()
 
 
-def uses_channels_last(precision: str) -> bool:
-    return precision == "bf16"
-
-
-def prepare_model(model: nn.Module, precision: str) -> nn.Module:
-    """Put the image encoder's weights in channels_last for bf16 (in place; values unchanged)."""
-    if uses_channels_last(precision):
-        model.image_encoder.to(memory_format=torch.channels_last)
+def prepare_model(model: nn.Module) -> nn.Module:
+    """Put the image encoder's weights in channels_last, the layout of both precisions (in place; values
+    unchanged)."""
+    model.image_encoder.to(memory_format=torch.channels_last)
     return model
 
 
-def prepare_inputs(inputs: dict, precision: str) -> dict:
-    """The images (B, T, H, W) in channels_last for bf16 (the T frames are the encoder's channels)."""
-    if uses_channels_last(precision):
-        inputs = dict(inputs)
-        inputs["images"] = inputs["images"].contiguous(memory_format=torch.channels_last)
+def prepare_inputs(inputs: dict) -> dict:
+    """The images (B, T, H, W) in channels_last (the T frames are the encoder's channels); no copy when they
+    already are (the trainer's CPU images, Normaliser.images_torch)."""
+    inputs = dict(inputs)
+    inputs["images"] = inputs["images"].contiguous(memory_format=torch.channels_last)
     return inputs
 
 

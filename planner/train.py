@@ -227,7 +227,14 @@ def _to_device(batch: dict, device: torch.device, normaliser: Normaliser, precis
     inputs = {key: batch[key].to(device, non_blocking=non_blocking) for key in INPUT_KEYS}
     inputs["images"] = normaliser.images_torch(inputs["images"], precision)  # uint8 -> [0, 1] on the device
     targets = {key: batch[key].to(device, non_blocking=non_blocking) for key in TARGET_KEYS}
-    return prepare_inputs(inputs, precision), targets
+    return prepare_inputs(inputs), targets
+
+
+def training_image_dtype(device: torch.device, precision: str) -> str:
+    """What the loader ships: "uint8" to a GPU and to CPU bf16 (converted in the training process, bf16 straight
+    to bf16 channels_last: Normaliser.images_torch); "float32" in channels_last to CPU fp32
+    (Normaliser.images_channels_last, in the loader's process)."""
+    return "uint8" if device.type == "cuda" or precision == "bf16" else "float32"
 
 
 def _loss_keys(variant: str) -> tuple[str, ...]:
@@ -348,7 +355,7 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
     np.random.seed(seed % (1 << 32))
     torch.manual_seed(seed)
     precision = str(settings["precision"])
-    model = prepare_model(Planner(config).to(device), precision)
+    model = prepare_model(Planner(config).to(device))
     n_params = model.num_parameters()
     optimizer = torch.optim.Adam(model.parameters(), lr=lr, betas=ADAM_BETAS)
     epoch, batch_in_epoch, global_step = 0, 0, 0
@@ -381,8 +388,7 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
         net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None,
                                       find_unused_parameters=not uses_aux(variant))
     class_weights = weights.to(device)
-    # GPU, and CPU bf16: ship uint8 and convert in the training process (bf16: straight to bf16 channels_last)
-    image_dtype = "uint8" if device.type == "cuda" or precision == "bf16" else "float32"
+    image_dtype = training_image_dtype(device, precision)
     speed_target = str(settings["speed_target"])
     train_data = PlannerData(dataset, split.train_rows, normaliser, track, image_dtype, speed_target)
     val_data = PlannerData(dataset, split.val_rows, normaliser, track, image_dtype, speed_target)

@@ -11,7 +11,7 @@ from planner.losses import planner_loss
 from planner.model import PRESETS, Planner, make_config
 from planner.normalise import Normaliser
 from planner.precision import check_precision, forward, prepare_model
-from planner.train import ADAM_BETAS, _resolve_device, _to_device, open_dataset
+from planner.train import ADAM_BETAS, _resolve_device, _to_device, open_dataset, training_image_dtype
 
 __all__ = ["measure_loader_samples_per_s_per_worker", "measure_train_samples_per_s"]
 
@@ -32,8 +32,8 @@ def measure_loader_samples_per_s_per_worker(data_dir, batch_size: int = 256, bat
 
     Runs the worker's job in this process with one torch thread and threads=1 rendering (what a worker does);
     path "batched" (the trainer's: one take per column and one render call per batch) or "per_sample"
-    (one __getitem__ per sample and default collate). image_dtype "float32" (CPU training) or "uint8" (GPU
-    training ships uint8 and converts on the device). Median over `batches` batches after `warmup`.
+    (one __getitem__ per sample and default collate). image_dtype "float32" (CPU fp32 training: channels_last)
+    or "uint8" (GPU and CPU bf16 training ship uint8 and convert in the training process). Median over `batches` batches after `warmup`.
     """
     if path not in ("batched", "per_sample"):
         raise ValueError(f"path must be batched or per_sample, got {path!r}")
@@ -73,9 +73,9 @@ def measure_train_samples_per_s(data_dir, preset: str = "small", variant: str = 
         raise ValueError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
     dev = _resolve_device(device, 0)
     check_precision(precision, dev)
-    data = _bench_data(data_dir, "uint8")
+    data = _bench_data(data_dir, training_image_dtype(dev, precision))  # what `hwysim train` ships
     torch.manual_seed(0)
-    model = prepare_model(Planner(make_config(variant, preset)).to(dev), precision)
+    model = prepare_model(Planner(make_config(variant, preset)).to(dev))
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, betas=ADAM_BETAS)
     sampler = EpochBatchSampler(len(data), batch_size, seed=0)
     batches = [batch for _, batch in zip(range(min(warmup + steps, len(sampler))), make_loader(data, sampler))]

@@ -41,6 +41,17 @@ def test_shapes_and_dtypes(tiny):
         assert torch.all(torch.isfinite(value.float()))
 
 
+def test_float32_images_come_in_channels_last_with_the_lookup_tables_values(tiny):
+    """The CPU fp32 trainer's images: the image encoder's channels_last layout, made in the loader's one pass."""
+    ds, split, norm, track = tiny
+    idx = np.arange(0, 1200, 97)
+    images = PlannerData(ds, split.train_rows, norm, track)[idx]["images"]  # (B, 6, 100, 50)
+    raw = PlannerData(ds, split.train_rows, norm, track, image_dtype="uint8")[idx]["images"]
+    assert images.dtype == torch.float32 and images.is_contiguous(memory_format=torch.channels_last)
+    assert not images.is_contiguous()  # the layout, not a copy of it
+    assert torch.equal(images, torch.from_numpy(norm.images(raw.numpy())))
+
+
 def test_batched_path_equals_per_sample_path(tiny):
     ds, split, norm, track = tiny
     data = PlannerData(ds, split.train_rows, norm, track)

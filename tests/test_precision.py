@@ -129,3 +129,28 @@ def test_attention_runs_in_float32_under_autocast(monkeypatch):
     fp32 = block.attention(seq, valid)  # no autocast: the same within bf16 rounding
     torch.testing.assert_close(y.float(), fp32, rtol=0, atol=1e-2)
     assert torch.equal(fp32, block.attention(seq, valid))  # training mode, yet no dropout on the weights
+
+
+@pytest.mark.parametrize("preset", ["small", "paper"])
+def test_the_channels_last_layout_computes_the_same_function(preset):
+    """prepare_model / prepare_inputs change the image encoder's memory layout only (both precisions use it)."""
+    from planner.model import Planner
+    from planner.precision import prepare_inputs, prepare_model
+
+    torch.manual_seed(0)
+    plain = Planner(make_config("swap_aux", preset)).double()
+    laid_out = Planner(make_config("swap_aux", preset)).double()
+    laid_out.load_state_dict(plain.state_dict())
+    prepare_model(laid_out)
+    conv = next(m for m in laid_out.image_encoder.modules() if isinstance(m, torch.nn.Conv2d))
+    assert conv.weight.is_contiguous(memory_format=torch.channels_last) and not conv.weight.is_contiguous()
+    B = 3
+    inputs = {"objects": torch.randn(B, 6, 106, dtype=torch.float64), "frame_mask": torch.ones(B, 6, dtype=torch.bool),
+              "object_mask": torch.rand(B, 6, 20) > 0.3, "images": torch.rand(B, 6, 100, 50, dtype=torch.float64)}
+    prepared = prepare_inputs(inputs)
+    assert prepared["images"].is_contiguous(memory_format=torch.channels_last)
+    assert prepared["objects"] is inputs["objects"] and inputs["images"].is_contiguous()  # the caller's dict kept
+    plain.eval(), laid_out.eval()
+    a, b = plain(**inputs), laid_out(**prepared)
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=1e-10, atol=1e-10)
