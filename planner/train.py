@@ -1,8 +1,9 @@
 """`hwysim train`: supervised training of the planner variants (SPEC section 6).
 
     hwysim train --data DATA --out RUN --model swap_aux [--preset small|paper] [--epochs 10] [--batch-size 256]
-                 [--lr 1e-4] [--seed 0] [--workers 0] [--val-fraction 0.1] [--max-steps N] [--val-every N]
-                 [--speed-target future|set] [--precision fp32|bf16] [--resume [CKPT]] [--device auto|cpu|cuda]
+                 [--lr 1e-4] [--lr-schedule constant|cosine] [--lr-decay-steps N] [--seed 0] [--workers 0]
+                 [--val-fraction 0.1] [--max-steps N] [--val-every N] [--speed-target future|set]
+                 [--precision fp32|bf16] [--resume [CKPT]] [--device auto|cpu|cuda]
     python -m torch.distributed.run --nproc_per_node 2 -m hwysim.cli train ...   # DDP, unchanged flags
 
 What a run does
@@ -14,7 +15,9 @@ What a run does
        fits the normalisation on the training split (planner/normalise.py) and the inverse-frequency class
        weights of the cross-entropy from the training split's future_label counts over all 5 steps
        (w_c = n / (C n_c), planner/losses.py); prints the parameter count and the class weights.
-    3. Trains with Adam (the paper's: lr 1e-4, betas (0.5, 0.999), batch 256 per process by default): loss =
+    3. Trains with Adam (the paper's: lr 1e-4, betas (0.5, 0.999), batch 256 per process by default; the rate
+       constant, the paper's, or with --lr-schedule cosine falling from --lr to 0 over --lr-decay-steps, by
+       default --max-steps or every batch of --epochs, fixed when the run starts): loss =
        planner_loss (CE + MSE speed, plus Bezier in metres (times --bezier-weight, default 1: the paper's) and
        car network for the aux variants). The speed
        head learns --speed-target: "set" (default: the expert's set speed at t ... t+2.0 s, which is what the
@@ -74,6 +77,7 @@ from planner.checkpoint import (CheckpointError, check_resume, dataset_identity,
 from planner.data import INPUT_KEYS, TARGET_KEYS, EpochBatchSampler, PlannerData, class_counts, make_loader
 from planner.data import SPEED_TARGETS, split_episodes
 from planner.losses import inverse_frequency_weights, planner_loss
+from planner.lr_schedule import LR_SCHEDULES, lr_decay_steps, scheduled_lr
 from planner.metrics import CLASS_NAMES, MetricAccumulator, selection_score
 from planner.model import PRESETS, VARIANTS, ModelConfig, Planner, make_config, uses_aux
 from planner.normalise import OBJECT_COLUMNS, Normaliser
@@ -88,7 +92,7 @@ METRICS_NAME = "metrics.jsonl"
 RERUN_NAME = "training.rrd"
 RUN_FILES = (CHECKPOINT_NAME, BEST_NAME, METRICS_NAME, RERUN_NAME)
 DEFAULTS = {"preset": "small", "batch_size": 256, "lr": 1e-4, "seed": 0, "val_fraction": 0.1, "bezier_weight": 1.0,
-            "speed_target": "set", "precision": "fp32"}
+            "speed_target": "set", "precision": "fp32", "lr_schedule": "constant"}
 # dataset columns the trainer reads (checked up front)
 NEEDED_COLUMNS = tuple(OBJECT_COLUMNS) + ("ego_x", "ego_y", "ego_heading", "future_xy", "future_speed",
                                           "future_label", "set_speed")
@@ -110,6 +114,9 @@ class TrainOptions:
     speed_target: str | None = None  # None: "set", or the checkpoint's
     bezier_weight: float | None = None  # None: 1 (the paper's), or the checkpoint's
     precision: str | None = None  # "fp32" or "bf16" (planner/precision.py); None: "fp32", or the checkpoint's
+    lr_schedule: str | None = None  # "constant" or "cosine" (scheduled_lr); None: "constant", or the checkpoint's
+    lr_decay_steps: int | None = None  # the cosine's length; None: --max-steps, else every batch of --epochs;
+    # fixed when the run starts (a resume keeps the checkpoint's)
     val_every: int | None = None  # optimiser steps between validations (and checkpoints) within an epoch
     resume: str | None = None  # a checkpoint path, or "auto" for OUT/checkpoint.pt
     device: str = "auto"
@@ -129,11 +136,14 @@ class TrainOptions:
             raise ConfigError(f"unknown --speed-target {self.speed_target!r}; allowed: {', '.join(SPEED_TARGETS)}")
         if self.precision is not None and self.precision not in PRECISIONS:
             raise ConfigError(f"unknown --precision {self.precision!r}; allowed: {', '.join(PRECISIONS)}")
+        if self.lr_schedule is not None and self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"unknown --lr-schedule {self.lr_schedule!r}; allowed: {', '.join(LR_SCHEDULES)}")
         if self.device not in ("auto", "cpu", "cuda"):
             raise ConfigError(f"unknown --device {self.device!r}; allowed: auto, cpu, cuda")
         checks = [("--epochs", self.epochs, 1), ("--workers", self.workers, 0), ("--log-every", self.log_every, 1)]
         for flag, value, low in checks + [("--batch-size", self.batch_size, 1), ("--max-steps", self.max_steps, 1),
                                           ("--val-every", self.val_every, 1),
+                                          ("--lr-decay-steps", self.lr_decay_steps, 1),
                                           ("--limit-train-batches", self.limit_train_batches, 1),
                                           ("--limit-val-batches", self.limit_val_batches, 0),
                                           ("--seed", self.seed, 0)]:
@@ -296,6 +306,9 @@ def train(opts: TrainOptions) -> dict:
                                   f"is {opts.preset!r}")
     _check_out(out, resume_path)
     settings = _resolve_settings(opts, checkpoint)
+    if checkpoint is not None:
+        # a resume refuses another --lr-decay-steps before anything else
+        lr_decay_steps(opts.lr_decay_steps, opts.max_steps, opts.epochs, 0, checkpoint)
     preset = checkpoint.get("preset") if checkpoint is not None else (opts.preset or DEFAULTS["preset"])
     seed, batch_size, lr = int(settings["seed"]), int(settings["batch_size"]), float(settings["lr"])
     split = split_episodes(dataset, float(settings["val_fraction"]))
@@ -396,13 +409,16 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
     bezier_weight = float(settings["bezier_weight"])
     sampler = EpochBatchSampler(len(train_data), batch_size, seed=seed, shuffle=True, rank=rank, world_size=world,
                                 drop_last=True, limit=opts.limit_train_batches)
+    lr_schedule = str(settings["lr_schedule"])
+    total_steps = lr_decay_steps(opts.lr_decay_steps, opts.max_steps, opts.epochs, len(sampler), checkpoint)
     # validation in one fixed shuffled order (the same for every seed and run): the full set gives the same
     # metrics in any order, and --limit-val-batches then picks samples from every validation episode
     val_sampler = EpochBatchSampler(len(val_data), batch_size, seed=VAL_ORDER_SEED, shuffle=True, rank=rank,
                                     world_size=world, pad=False, limit=opts.limit_val_batches)
     train_config = {"variant": variant, "preset": preset, **settings, "epochs": opts.epochs, "world_size": world,
                     "limit_train_batches": opts.limit_train_batches, "recording_id": recording_id,
-                    "log_every": opts.log_every, "val_every": opts.val_every, "adam_betas": list(ADAM_BETAS)}
+                    "log_every": opts.log_every, "val_every": opts.val_every, "adam_betas": list(ADAM_BETAS),
+                    "lr_decay_steps": total_steps}
     if is_main:
         n_train_ep, n_val_ep = len(split.train_episodes), len(split.val_episodes)
         print(f"train: {variant} ({preset} preset), {n_params:,} parameters, device {device}, {world} process(es), "
@@ -448,6 +464,9 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
             losses = planner_loss(outputs, targets, variant, class_weights, points_scale, bezier_weight)
             optimizer.zero_grad(set_to_none=True)
             losses["total"].backward()
+            step_lr = scheduled_lr(lr, lr_schedule, global_step, total_steps)
+            for group in optimizer.param_groups:
+                group["lr"] = step_lr
             optimizer.step()
             global_step += 1
             batch_in_epoch += 1
@@ -478,7 +497,8 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
         seconds = time.perf_counter() - t_epoch
         finished = batch_in_epoch >= n_batches
         record = _epoch_record(epoch, global_step, batch_in_epoch, n_batches, epoch_sums, loss_keys, world, finished,
-                               epoch_samples * world / max(seconds, 1e-9), lr, device, precision)
+                               epoch_samples * world / max(seconds, 1e-9),
+                               scheduled_lr(lr, lr_schedule, max(global_step - 1, 0), total_steps), device, precision)
         if len(val_data) and (opts.limit_val_batches is None or opts.limit_val_batches > 0):
             val_sampler.set_epoch(0)
             metrics = evaluate(model, val_data, val_sampler, normaliser, variant, class_weights, device, opts.workers,

@@ -25,6 +25,12 @@ def register(sub) -> None:
     p.add_argument("--epochs", type=int, default=10, help="total epochs of the run (default: 10)")
     p.add_argument("--batch-size", type=int, default=None, help="samples per batch and process (default: 256)")
     p.add_argument("--lr", type=float, default=None, help="Adam learning rate (default: 1e-4)")
+    p.add_argument("--lr-schedule", choices=("constant", "cosine"), default=None,
+                   help="constant, or cosine: the learning rate decays from --lr to 0 over the run (--max-steps, "
+                        "else every batch of --epochs) (default: constant; on --resume the checkpoint's)")
+    p.add_argument("--lr-decay-steps", type=int, default=None, metavar="STEPS",
+                   help="length of the cosine in optimiser steps (default: --max-steps, else every batch of "
+                        "--epochs; fixed when the run starts, on --resume the checkpoint's)")
     p.add_argument("--seed", type=int, default=None, help="seed of the model init and batch order (default: 0)")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes (default: 0)")
     p.add_argument("--val-fraction", type=float, default=None,
@@ -66,7 +72,8 @@ def run(args) -> int:
 
     options = TrainOptions(
         data=args.data, out=args.out, model=args.model, preset=args.preset, epochs=args.epochs,
-        batch_size=args.batch_size, lr=args.lr, seed=args.seed, workers=args.workers, max_steps=args.max_steps,
+        batch_size=args.batch_size, lr=args.lr, lr_schedule=args.lr_schedule, lr_decay_steps=args.lr_decay_steps,
+        seed=args.seed, workers=args.workers, max_steps=args.max_steps,
         val_fraction=args.val_fraction, resume=args.resume, device=args.device, val_every=args.val_every,
         speed_target=args.speed_target, bezier_weight=args.bezier_weight, precision=args.precision,
         limit_train_batches=args.limit_train_batches, limit_val_batches=args.limit_val_batches,
