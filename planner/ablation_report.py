@@ -6,7 +6,8 @@ table.md    the paper's Table 2 layout: one row per variant (all seeds' episodes
             (10,000 resamples of the per-seed means, seeded); then the rules columns (completion, right
             passes, keep-right violations where `hwysim eval` reports them, collisions with ego fault).
 offline.md  the validation metrics of each run's best.pt record (the validation batches its training used),
-            mean ± std over seeds: step-0 and all-step lane-change macro-F1, step-0 recall per class, speed MAE,
+            mean ± std over seeds: step-0 and all-step lane-change macro-F1, step-0 recall per class and
+            precision of left and right (n/a for runs from before the precision existed), speed MAE,
             ADE / FDE and car-network MAE (trained only in the aux variants).
 results.json  settings, per run (best record, timing), per variant and density the statistics above.
 curves.png  training loss and validation score of every run (Pillow; skipped with a note without it).
@@ -32,6 +33,7 @@ RULE_METRICS = (("completed", "Completed", None), ("mean_speed_mps", "Mean speed
 OFFLINE_METRICS = (("val_lc0_macro_f1", "macro-F1 (step 0)", 3), ("val_lc_macro_f1", "macro-F1 (5 steps)", 3),
                    ("val_lc0_recall_keep", "recall keep", 3), ("val_lc0_recall_left", "recall left", 3),
                    ("val_lc0_recall_right", "recall right", 3), ("val_lc0_recall_transition", "recall transition", 3),
+                   ("val_lc0_precision_left", "precision left", 3), ("val_lc0_precision_right", "precision right", 3),
                    ("val_speed0_mae", "speed MAE step 0 (m/s)", 2), ("val_speed_mae", "speed MAE (m/s)", 2),
                    ("val_ade", "ADE (m)", 2), ("val_fde", "FDE (m)", 2),
                    ("val_car_network_mae", "car-network MAE (m)", 2))

@@ -7,6 +7,7 @@ policy acts on):
     macro_f1          mean F1 over the classes that occur in the targets or the predictions (a class present
                       in neither is left out; a class present in one only has F1 0)
     recall_<class>    per-class recall; None where the class has no target sample
+    precision_<class> per-class precision; None where the class is never predicted
 Regression, in SI units (the normaliser is inverted first):
     speed_mae         mean |v_pred - v| [m/s] over the 5 future speeds; speed0_mae at step 0 only
     ade / fde         the predicted Bezier curve (C0 = origin, C1..C4 predicted) evaluated at the 5 future
@@ -118,7 +119,8 @@ class MetricAccumulator:
 
 
 def classification_metrics(confusion: torch.Tensor, prefix: str = "lc") -> dict:
-    """Accuracy, macro-F1 and per-class recall from a (C, C) confusion matrix (rows = truth, cols = prediction)."""
+    """Accuracy, macro-F1, per-class recall and precision from a (C, C) confusion matrix (rows = truth, cols =
+    prediction)."""
     confusion = confusion.double()
     total = float(confusion.sum())
     tp = confusion.diag()
@@ -128,8 +130,8 @@ def classification_metrics(confusion: torch.Tensor, prefix: str = "lc") -> dict:
     f1s = []
     for c in range(confusion.shape[0]):
         name = CLASS_NAMES[c] if c < len(CLASS_NAMES) else str(c)
-        recall = float(tp[c] / support[c]) if support[c] > 0 else None
-        out[f"{prefix}_recall_{name}"] = recall
+        out[f"{prefix}_recall_{name}"] = float(tp[c] / support[c]) if support[c] > 0 else None
+        out[f"{prefix}_precision_{name}"] = float(tp[c] / predicted[c]) if predicted[c] > 0 else None
         if support[c] > 0 or predicted[c] > 0:
             f1s.append(float(2 * tp[c] / (support[c] + predicted[c])))
     out[f"{prefix}_macro_f1"] = sum(f1s) / len(f1s) if f1s else None

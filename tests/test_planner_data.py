@@ -200,6 +200,8 @@ def test_metrics_by_hand():
     assert m["lc_accuracy"] == pytest.approx(11 / 15)
     assert m["lc_recall_keep"] == pytest.approx(0.8) and m["lc_recall_left"] == pytest.approx(2 / 3)
     assert m["lc_recall_right"] is None and m["lc_recall_transition"] == pytest.approx(0.5)
+    assert m["lc_precision_keep"] == pytest.approx(8 / 9) and m["lc_precision_left"] == pytest.approx(2 / 3)
+    assert m["lc_precision_right"] == 0.0 and m["lc_precision_transition"] == pytest.approx(0.5)
     f1 = [2 * 8 / (10 + 9), 2 * 2 / (3 + 3), 0.0, 2 * 1 / (2 + 2)]  # right: predicted once, never true
     assert m["lc_macro_f1"] == pytest.approx(sum(f1) / 4)
 
