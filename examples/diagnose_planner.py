@@ -94,6 +94,8 @@ def _next_command_steps(dataset, rows: np.ndarray, command: int) -> np.ndarray:
     """(n,) steps from each row to the next `command` of its episode (inf where none follows)."""
     episode, step = dataset.column("episode"), dataset.column("step")
     issued = np.flatnonzero(dataset.column("command") == command)  # rows in order; an episode's rows are contiguous
+    if issued.size == 0:
+        return np.full(rows.shape, np.inf)
     k = np.searchsorted(issued, rows, side="left")
     found = k < issued.size
     target = issued[np.minimum(k, issued.size - 1)]
@@ -104,6 +106,7 @@ def _next_command_steps(dataset, rows: np.ndarray, command: int) -> np.ndarray:
 def offline(checkpoint: str, data: str, val_batches: int) -> dict:
     import torch
 
+    from hwysim.params import SimParams
     from hwysim.state import CMD_LEFT, CMD_RIGHT
     from hwysim.track import load_track
     from planner.checkpoint import load_planner
@@ -162,7 +165,7 @@ def offline(checkpoint: str, data: str, val_batches: int) -> dict:
     for c, command in ((1, CMD_LEFT), (2, CMD_RIGHT)):
         false_calls = rows[(pred == c) & (truth == 0)]
         if false_calls.size:
-            ahead = _next_command_steps(dataset, false_calls, command) * 0.02  # [s]
+            ahead = _next_command_steps(dataset, false_calls, command) * SimParams().dt  # [s]
             print(f"  false {CLASS_NAMES[c]} calls: {false_calls.size:,}; the next {CLASS_NAMES[c]} command within "
                   + ", ".join(f"{s:g} s: {np.mean(ahead <= s):.0%}" for s in (0.5, 2, 5, 20)))
     print("  decision argmax(log p - t log w), t: macro-F1 (left F1, right F1)")
