@@ -190,11 +190,7 @@ class Normaliser:
         """(B, T, H, W) uint8 lane-ID images -> (B, H, W, T) float32 in [0, 1], the same values as `images` laid
         out as the image encoder's channels_last input (planner/precision.py) in the same single pass; the
         training loader hands torch the (B, T, H, W) view of it (permute(0, 3, 1, 2)), so no layout copy."""
-        src = np.ascontiguousarray(images_uint8, dtype=np.uint8)
-        B, T, H, W = src.shape
-        out = np.empty((B, H, W, T), np.float32)
-        _apply_lut_channels_last(src, self.lut, out)
-        return out
+        return _lut_channels_last(images_uint8, self.lut)
 
     def speed(self, speed_ms):
         return ((np.asarray(speed_ms, np.float32) - self.speed_mean) / self.speed_std).astype(np.float32)
@@ -234,10 +230,7 @@ class Normaliser:
 
         if self._lut_bf16_bits is None:  # (256,) int16: the bit patterns of torch's float32 -> bf16 rounding
             self._lut_bf16_bits = torch.from_numpy(self.lut).to(torch.bfloat16).view(torch.int16).numpy()
-        src = np.ascontiguousarray(images.numpy())
-        B, T, H, W = src.shape
-        out = np.empty((B, H, W, T), np.int16)
-        _apply_lut_channels_last(src, self._lut_bf16_bits, out)
+        out = _lut_channels_last(images.numpy(), self._lut_bf16_bits)  # (B, H, W, T) int16 bf16 bit patterns
         return torch.from_numpy(out).view(torch.bfloat16).permute(0, 3, 1, 2)  # channels_last strides
 
     def speed_to_ms(self, speed):
@@ -261,6 +254,15 @@ class Normaliser:
 def _apply_lut(src, lut, dst):  # (n,) uint8, (256,) float32, (n,) float32
     for i in range(src.size):
         dst[i] = lut[src[i]]
+
+
+def _lut_channels_last(images_uint8: np.ndarray, lut: np.ndarray) -> np.ndarray:
+    """(B, T, H, W) uint8 -> (B, H, W, T) lut[pixel] in lut's dtype, in one pass."""
+    src = np.ascontiguousarray(images_uint8, dtype=np.uint8)
+    B, T, H, W = src.shape
+    out = np.empty((B, H, W, T), lut.dtype)
+    _apply_lut_channels_last(src, lut, out)
+    return out
 
 
 @numba.njit(cache=True, nogil=True)

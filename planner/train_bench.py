@@ -33,7 +33,8 @@ def measure_loader_samples_per_s_per_worker(data_dir, batch_size: int = 256, bat
     Runs the worker's job in this process with one torch thread and threads=1 rendering (what a worker does);
     path "batched" (the trainer's: one take per column and one render call per batch) or "per_sample"
     (one __getitem__ per sample and default collate). image_dtype "float32" (CPU fp32 training: channels_last)
-    or "uint8" (GPU and CPU bf16 training ship uint8 and convert in the training process). Median over `batches` batches after `warmup`.
+    or "uint8" (GPU and CPU bf16 training ship uint8 and convert in the training process). Median over
+    `batches` batches after `warmup`.
     """
     if path not in ("batched", "per_sample"):
         raise ValueError(f"path must be batched or per_sample, got {path!r}")
