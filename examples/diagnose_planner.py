@@ -143,15 +143,14 @@ def offline(checkpoint: str, data: str, val_batches: int) -> dict:
     C = len(CLASS_NAMES)
 
     def scores(pred):
-        """(confusion (C, C), precision (C,), recall (C,), F1 (C,), macro-F1 as the trainer reports it)."""
+        """(confusion (C, C), precision (C,), recall (C,), F1 (C,), macro-F1), from planner.metrics' definitions."""
         confusion = np.zeros((C, C), np.int64)
         np.add.at(confusion, (truth, pred), 1)
-        tp = np.diag(confusion).astype(np.float64)
-        precision_c = tp / np.maximum(confusion.sum(0), 1)
-        recall_c = tp / np.maximum(confusion.sum(1), 1)
-        f1 = 2 * tp / np.maximum(confusion.sum(0) + confusion.sum(1), 1)
-        macro = classification_metrics(torch.from_numpy(confusion), "lc0")["lc0_macro_f1"]  # one definition
-        return confusion, precision_c, recall_c, f1, macro
+        m = classification_metrics(torch.from_numpy(confusion), "lc0")
+        precision_c = np.array([m[f"lc0_precision_{name}"] or 0.0 for name in CLASS_NAMES])
+        recall_c = np.array([m[f"lc0_recall_{name}"] or 0.0 for name in CLASS_NAMES])
+        f1 = 2 * precision_c * recall_c / np.maximum(precision_c + recall_c, 1e-12)
+        return confusion, precision_c, recall_c, f1, m["lc0_macro_f1"]
 
     pred = log_p.argmax(1)
     confusion, precision_c, recall_c, f1, macro = scores(pred)
