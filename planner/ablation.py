@@ -58,6 +58,7 @@ class AblationSettings:
     workers: int = 0
     speed_target: str = "set"
     precision: str = "fp32"  # hwysim train --precision (an ablation.json from before the flag is fp32)
+    speed_expectile: float = 0.5  # hwysim train --speed-expectile (before the flag: 0.5, the MSE)
     episodes: int = 50  # per density
     densities: list = None
     eval_seed: int = 0
@@ -94,7 +95,8 @@ def train_argv(settings: AblationSettings, out: Path, variant: str, seed: int, r
             "--max-steps", str(settings.max_steps),
             "--epochs", "1000000", "--val-every", str(settings.validation_every),
             "--limit-val-batches", str(settings.val_batches), "--workers", str(settings.workers),
-            "--speed-target", settings.speed_target, "--precision", settings.precision, "--no-progress"]
+            "--speed-target", settings.speed_target, "--speed-expectile", repr(float(settings.speed_expectile)),
+            "--precision", settings.precision, "--no-progress"]
     return argv + (["--resume"] if resume else [])
 
 

@@ -2,6 +2,8 @@
 
     total = CE(lane change) + MSE(speed) [+ L_BZ + masked MSE(car network), aux variants only]
 
+The speed term is the MSE (the paper's) or, with speed_expectile != 0.5, an asymmetric squared error (speed_loss).
+
 Targets (dict of tensors, B samples):
     lane_change       (B, 5) int64   class per future step: 0 keep, 1 left, 2 right, 3 transition
     speed             (B, 5) float   future speeds, same normalisation as the model's speed output
@@ -80,9 +82,21 @@ def lane_change_loss(logits: torch.Tensor, labels: torch.Tensor, class_weights: 
     return F.cross_entropy(logits.reshape(-1, C), labels.reshape(-1).long(), weight=weight)
 
 
-def speed_loss(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """MSE over samples and future steps: (B, S), (B, S) -> scalar."""
-    return F.mse_loss(predicted, target.to(predicted))
+def speed_loss(predicted: torch.Tensor, target: torch.Tensor, expectile: float = 0.5) -> torch.Tensor:
+    """Asymmetric squared error over samples and future steps: (B, S), (B, S) -> scalar.
+
+    Each squared error is weighted 2 (1 - expectile) where the prediction lies above the target and 2 expectile
+    where it lies below (expectile regression, Newey & Powell 1987): the model then learns the conditional
+    `expectile` of the target instead of its mean. expectile = 0.5 (the default) is the MSE exactly, the
+    paper's; below 0.5, a set speed that is too high costs more than one too low by (1 - expectile) /
+    expectile, so where the inputs leave it unsure whether a cap holds the model errs towards the lower speed.
+    """
+    target = target.to(predicted)
+    if expectile == 0.5:
+        return F.mse_loss(predicted, target)
+    error = predicted - target  # (B, S)
+    weight = torch.where(error > 0, 2.0 * (1.0 - expectile), 2.0 * expectile)
+    return (weight * error * error).mean()
 
 
 def bezier_loss(control: torch.Tensor, future_points: torch.Tensor, weights: torch.Tensor | None = None,
@@ -126,18 +140,19 @@ def inverse_frequency_weights(counts) -> torch.Tensor:
 
 
 def planner_loss(outputs: dict, targets: dict, variant: str, class_weights: torch.Tensor | None = None,
-                 points_scale=None, bezier_weight: float = 1.0) -> dict:
+                 points_scale=None, bezier_weight: float = 1.0, speed_expectile: float = 0.5) -> dict:
     """Loss pieces and their sum (the paper's total: all coefficients 1).
 
     points_scale: (2,) [m] the normaliser's points scale, so that L_BZ is in metres (None: points in metres).
     bezier_weight: coefficient of L_BZ in the total (the pieces are reported unweighted).
+    speed_expectile: the speed term's asymmetry (speed_loss; 0.5: the MSE, the paper's).
 
     Returns {"lane_change", "speed", "total"} and, for aux variants only, also {"bezier", "car_network"};
     for non-aux variants the aux outputs are not used at all (no gradient reaches the aux heads).
     """
     pieces = {
         "lane_change": lane_change_loss(outputs["lane_change"], targets["lane_change"], class_weights),
-        "speed": speed_loss(outputs["speed"], targets["speed"]),
+        "speed": speed_loss(outputs["speed"], targets["speed"], speed_expectile),
     }
     if uses_aux(variant):
         pieces["bezier"] = bezier_loss(outputs["bezier"], targets["future_points"], points_scale=points_scale)

@@ -3,7 +3,7 @@
     hwysim train --data DATA --out RUN --model swap_aux [--preset small|paper] [--epochs 10] [--batch-size 256]
                  [--lr 1e-4] [--lr-schedule constant|cosine] [--lr-decay-steps N] [--seed 0] [--workers 0]
                  [--val-fraction 0.1] [--max-steps N] [--val-every N] [--speed-target future|set]
-                 [--precision fp32|bf16] [--resume [CKPT]] [--device auto|cpu|cuda]
+                 [--speed-expectile 0.5] [--precision fp32|bf16] [--resume [CKPT]] [--device auto|cpu|cuda]
     python -m torch.distributed.run --nproc_per_node 2 -m hwysim.cli train ...   # DDP, unchanged flags
 
 What a run does
@@ -23,7 +23,9 @@ What a run does
        head learns --speed-target: "set" (default: the expert's set speed at t ... t+2.0 s, which is what the
        policy feeds back as the set speed) or "future" (the paper's: the ego's realised speed at +0.5 ...
        +2.5 s, on average 1.9 m/s below the set speed behind leaders, so fed back it compounds; the README
-       has the measurement). A tqdm bar shows samples/s (all ranks together). --precision bf16 runs the
+       has the measurement). --speed-expectile tau weighs a speed above the target 2 (1 - tau), one below it
+       2 tau (losses.speed_loss; 0.5, the default, is the paper's MSE; below 0.5 the speed head errs low where
+       it cannot tell whether the no-passing-on-the-right cap holds). A tqdm bar shows samples/s (all ranks together). --precision bf16 runs the
        forward pass (training and validation) under bf16 autocast, the loss in float32 (planner/precision.py;
        refused on a CPU without native bf16); the precision is in the checkpoint's train_config and in every
        metrics.jsonl record.
@@ -92,7 +94,7 @@ METRICS_NAME = "metrics.jsonl"
 RERUN_NAME = "training.rrd"
 RUN_FILES = (CHECKPOINT_NAME, BEST_NAME, METRICS_NAME, RERUN_NAME)
 DEFAULTS = {"preset": "small", "batch_size": 256, "lr": 1e-4, "seed": 0, "val_fraction": 0.1, "bezier_weight": 1.0,
-            "speed_target": "set", "precision": "fp32", "lr_schedule": "constant"}
+            "speed_target": "set", "precision": "fp32", "lr_schedule": "constant", "speed_expectile": 0.5}
 # dataset columns the trainer reads (checked up front)
 NEEDED_COLUMNS = tuple(OBJECT_COLUMNS) + ("ego_x", "ego_y", "ego_heading", "future_xy", "future_speed",
                                           "future_label", "set_speed")
@@ -113,6 +115,7 @@ class TrainOptions:
     val_fraction: float | None = None  # None: 0.1, or the checkpoint's
     speed_target: str | None = None  # None: "set", or the checkpoint's
     bezier_weight: float | None = None  # None: 1 (the paper's), or the checkpoint's
+    speed_expectile: float | None = None  # in (0, 1) (losses.speed_loss); None: 0.5 (the MSE), or the checkpoint's
     precision: str | None = None  # "fp32" or "bf16" (planner/precision.py); None: "fp32", or the checkpoint's
     lr_schedule: str | None = None  # "constant" or "cosine" (scheduled_lr); None: "constant", or the checkpoint's
     lr_decay_steps: int | None = None  # the cosine's length; None: --max-steps, else every batch of --epochs;
@@ -153,6 +156,8 @@ class TrainOptions:
             raise ConfigError(f"--lr must be a positive number, got {self.lr:g}")
         if self.bezier_weight is not None and not (math.isfinite(self.bezier_weight) and self.bezier_weight >= 0):
             raise ConfigError(f"--bezier-weight must be a non-negative number, got {self.bezier_weight:g}")
+        if self.speed_expectile is not None and not 0.0 < self.speed_expectile < 1.0:
+            raise ConfigError(f"--speed-expectile must be in (0, 1) (0.5: the MSE), got {self.speed_expectile:g}")
         if self.val_fraction is not None and not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"--val-fraction must be in [0, 1), got {self.val_fraction:g}")
 
@@ -264,7 +269,7 @@ def _curves_from_tensors(curves: dict) -> dict:
 @torch.no_grad()
 def evaluate(module: Planner, data: PlannerData, sampler: EpochBatchSampler, normaliser: Normaliser, variant: str,
              class_weights: torch.Tensor, device: torch.device, workers: int = 0, bezier_weight: float = 1.0,
-             precision: str = "fp32") -> dict:
+             precision: str = "fp32", speed_expectile: float = 0.5) -> dict:
     """Validation metrics of the unwrapped model on this rank's share of `data`, all-reduced over ranks."""
     was_training = module.training
     module.eval()
@@ -272,7 +277,8 @@ def evaluate(module: Planner, data: PlannerData, sampler: EpochBatchSampler, nor
     for batch in make_loader(data, sampler, workers=workers, pin_memory=device.type == "cuda"):
         inputs, targets = _to_device(batch, device, normaliser, precision)
         outputs = forward(module, inputs, precision, device)
-        losses = planner_loss(outputs, targets, variant, class_weights, normaliser.points_scale, bezier_weight)
+        losses = planner_loss(outputs, targets, variant, class_weights, normaliser.points_scale, bezier_weight,
+                              speed_expectile)
         accumulator.update(outputs, targets, {k: float(v) for k, v in losses.items()})
     accumulator.all_reduce()
     module.train(was_training)
@@ -407,6 +413,7 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
     val_data = PlannerData(dataset, split.val_rows, normaliser, track, image_dtype, speed_target)
     points_scale = torch.as_tensor(normaliser.points_scale, device=device)  # (2,) [m] for L_BZ in metres
     bezier_weight = float(settings["bezier_weight"])
+    speed_expectile = float(settings["speed_expectile"])
     sampler = EpochBatchSampler(len(train_data), batch_size, seed=seed, shuffle=True, rank=rank, world_size=world,
                                 drop_last=True, limit=opts.limit_train_batches)
     lr_schedule = str(settings["lr_schedule"])
@@ -423,7 +430,8 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
         n_train_ep, n_val_ep = len(split.train_episodes), len(split.val_episodes)
         print(f"train: {variant} ({preset} preset), {n_params:,} parameters, device {device}, {world} process(es), "
               f"batch {batch_size} per process, Adam lr {lr:g} betas {ADAM_BETAS}, seed {seed}, speed target "
-              f"{speed_target}, precision {precision}")
+              f"{speed_target}" + (f" (expectile {speed_expectile:g})" if speed_expectile != 0.5 else "")
+              + f", precision {precision}")
         print(f"data: {dataset.root}: train {n_train_ep} episode(s) / {len(train_data):,} samples, validation "
               f"{n_val_ep} episode(s) / {len(val_data):,} samples (split by episode)")
         shown = ", ".join(f"{name} {float(w):.3f} (n={int(c):,})" for name, w, c in zip(CLASS_NAMES, weights, counts))
@@ -461,7 +469,8 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
         for batch in loader:
             inputs, targets = _to_device(batch, device, normaliser, precision)
             outputs = forward(net, inputs, precision, device)  # float32 outputs: the loss terms in float32
-            losses = planner_loss(outputs, targets, variant, class_weights, points_scale, bezier_weight)
+            losses = planner_loss(outputs, targets, variant, class_weights, points_scale, bezier_weight,
+                                  speed_expectile)
             optimizer.zero_grad(set_to_none=True)
             losses["total"].backward()
             step_lr = scheduled_lr(lr, lr_schedule, global_step, total_steps)
@@ -502,7 +511,7 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
         if len(val_data) and (opts.limit_val_batches is None or opts.limit_val_batches > 0):
             val_sampler.set_epoch(0)
             metrics = evaluate(model, val_data, val_sampler, normaliser, variant, class_weights, device, opts.workers,
-                               bezier_weight, precision)
+                               bezier_weight, precision, speed_expectile)
             record.update({f"val_{k}": v for k, v in metrics.items()})
         score = selection_score(record)
         record["val_score"] = score

@@ -37,7 +37,7 @@ ARGS = ["--model", VARIANT, "--epochs", str(EPOCHS), "--batch-size", str(BATCH),
 REFERENCE = {"variant": VARIANT, "preset": DEFAULTS["preset"], "seed": SEED, "batch_size": BATCH, "lr": LR,
              "val_fraction": VAL_FRACTION, "epochs": EPOCHS, "limit_train_batches": STEPS,
              "speed_target": DEFAULTS["speed_target"], "bezier_weight": DEFAULTS["bezier_weight"],
-             "adam_betas": list(ADAM_BETAS)}
+             "speed_expectile": DEFAULTS["speed_expectile"], "adam_betas": list(ADAM_BETAS)}
 
 
 def reference_weights(root, world):
@@ -80,7 +80,7 @@ def reference_weights(root, world):
                     rank0_buffers = {k: v.clone() for k, v in model.named_buffers()}
                 inputs, targets = _to_device(batch, torch.device("cpu"), normaliser)
                 losses = planner_loss(model(**inputs), targets, cfg["variant"], weights, points_scale,
-                                      float(cfg["bezier_weight"]))
+                                      float(cfg["bezier_weight"]), float(cfg["speed_expectile"]))
                 for i, g in enumerate(torch.autograd.grad(losses["total"], params, allow_unused=True)):
                     if g is not None:
                         mean[i] = g / world if mean[i] is None else mean[i] + g / world

@@ -132,3 +132,19 @@ def test_precision_reaches_every_train_command_and_old_settings_are_fp32(tmp_pat
     assert argv[argv.index("--precision") + 1] == "bf16"
     old = {k: v for k, v in asdict(settings).items() if k != "precision"}  # an ablation.json from before the flag
     assert AblationSettings.from_dict(old).precision == "fp32"
+
+
+def test_speed_expectile_reaches_every_train_command_and_the_table_and_old_settings_are_the_mse(tmp_path):
+    from dataclasses import asdict
+
+    from planner.ablation import AblationSettings, train_argv
+    from planner.ablation_report import table_md
+
+    settings = AblationSettings(data="d", variants=["mlp"], speed_expectile=0.25, densities=[5.0])
+    argv = train_argv(settings, tmp_path, "mlp", 0)
+    assert float(argv[argv.index("--speed-expectile") + 1]) == 0.25
+    empty = {"densities": [5.0], "summary": []}
+    assert "speed loss expectile 0.25" in table_md(empty, settings)
+    old = {k: v for k, v in asdict(settings).items() if k != "speed_expectile"}  # from before the flag
+    assert AblationSettings.from_dict(old).speed_expectile == 0.5
+    assert "expectile" not in table_md(empty, AblationSettings.from_dict(old))

@@ -148,6 +148,33 @@ def test_speed_mse_by_hand():
     assert speed_loss(predicted, target).item() == pytest.approx(expected)
 
 
+def test_speed_expectile_by_hand():
+    predicted = torch.tensor([[3.0, 1.0], [2.0, 2.0]])
+    target = torch.tensor([[1.0, 2.0], [2.0, 5.0]])  # errors +2, -1, 0, -3
+    assert speed_loss(predicted, target, 0.5).item() == pytest.approx((4 + 1 + 0 + 9) / 4)  # the MSE
+    # tau = 0.25: above the target 2 x 0.75 = 1.5, below 2 x 0.25 = 0.5
+    assert speed_loss(predicted, target, 0.25).item() == pytest.approx((1.5 * 4 + 0.5 * 1 + 0.5 * 9) / 4)
+    assert speed_loss(predicted, target, 0.75).item() == pytest.approx((0.5 * 4 + 1.5 * 1 + 1.5 * 9) / 4)
+
+
+def test_speed_expectile_fits_below_the_mean_where_a_cap_may_hold():
+    """One input, the set speed 20 m/s on 80 % of its samples and a cap of 10 m/s on 20 %: the MSE's constant
+    is the mean, 18; tau = 0.25 minimises 0.8 x 0.5 (c - 20)^2 + 0.2 x 1.5 (c - 10)^2, at c = 11 / 0.7."""
+    target = torch.tensor([[20.0]] * 8 + [[10.0]] * 2)
+    for tau, optimum in ((0.5, 18.0), (0.25, 11.0 / 0.7)):
+        c = torch.zeros(1, requires_grad=True)
+        optimiser = torch.optim.LBFGS([c], lr=1.0, max_iter=100, line_search_fn="strong_wolfe")
+
+        def closure():
+            optimiser.zero_grad()
+            loss = speed_loss(c.expand(10, 1), target, tau)
+            loss.backward()
+            return loss
+
+        optimiser.step(closure)
+        assert c.item() == pytest.approx(optimum, abs=1e-4)
+
+
 def test_inverse_frequency_weights():
     weights = inverse_frequency_weights([70, 10, 20, 0])
     assert torch.allclose(weights, torch.tensor([100 / (4 * 70), 100 / (4 * 10), 100 / (4 * 20), 0.0]))

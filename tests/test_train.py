@@ -223,6 +223,11 @@ CASES = {
                           "invalid choice"),
     "negative Bezier weight": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux", "--bezier-weight",
                                                 "-1"], "--bezier-weight must be a non-negative number"),
+    "speed expectile of 1": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux", "--speed-expectile",
+                                              "1"], "--speed-expectile must be in (0, 1)"),
+    "resume with another speed expectile": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux",
+                                                             "--resume", "--speed-expectile", "0.3"],
+                                            "--speed-expectile 0.5"),
     "unknown speed target": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux", "--speed-target",
                                               "limit"], "invalid choice"),
 }

@@ -34,6 +34,9 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, default=0, help="DataLoader workers of every run (default: 0)")
     p.add_argument("--speed-target", choices=("future", "set"), default="set",
                    help="speed head target of every run (hwysim train --speed-target; default: set)")
+    p.add_argument("--speed-expectile", type=float, default=0.5, metavar="TAU",
+                   help="asymmetry of every run's speed loss (hwysim train --speed-expectile; default: 0.5, "
+                        "the MSE)")
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
                    help="training precision of every run (hwysim train --precision; default: fp32)")
     p.add_argument("--episodes", type=int, default=50, help="evaluation episodes per density (default: 50)")
@@ -81,6 +84,8 @@ def run(args) -> int:
         raise ConfigError(f"--lr must be a positive number, got {args.lr:g}")
     if not (math.isfinite(args.bezier_weight) and args.bezier_weight >= 0):
         raise ConfigError(f"--bezier-weight must be a non-negative number, got {args.bezier_weight:g}")
+    if not 0.0 < args.speed_expectile < 1.0:
+        raise ConfigError(f"--speed-expectile must be in (0, 1) (0.5: the MSE), got {args.speed_expectile:g}")
     from planner.ablation import AblationSettings, commands, load_or_store_settings, missing_steps, run_all
     from planner.ablation_report import write_reports
 
@@ -95,7 +100,7 @@ def run(args) -> int:
             samples=args.samples, batch_size=args.batch_size, lr=args.lr, bezier_weight=args.bezier_weight,
             val_every=args.val_every,
             val_batches=args.val_batches, workers=args.workers, speed_target=args.speed_target,
-            precision=args.precision,
+            precision=args.precision, speed_expectile=args.speed_expectile,
             episodes=args.episodes, densities=parse_densities(args.densities), eval_seed=args.eval_seed,
             eval_envs=args.eval_envs, eval_max_steps=args.eval_max_steps, track=args.track)
     elif args.print_commands:
