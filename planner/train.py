@@ -25,10 +25,10 @@ What a run does
        +2.5 s, on average 1.9 m/s below the set speed behind leaders, so fed back it compounds; the README
        has the measurement). --speed-expectile tau weighs a speed above the target 2 (1 - tau), one below it
        2 tau (losses.speed_loss; 0.5, the default, is the paper's MSE; below 0.5 the speed head errs low where
-       it cannot tell whether the no-passing-on-the-right cap holds). A tqdm bar shows samples/s (all ranks together). --precision bf16 runs the
-       forward pass (training and validation) under bf16 autocast, the loss in float32 (planner/precision.py;
-       refused on a CPU without native bf16); the precision is in the checkpoint's train_config and in every
-       metrics.jsonl record.
+       it cannot tell whether the no-passing-on-the-right cap holds). A tqdm bar shows samples/s (all ranks
+       together). --precision bf16 runs the forward pass (training and validation) under bf16 autocast, the
+       loss in float32 (planner/precision.py; refused on a CPU without native bf16); the precision is in the
+       checkpoint's train_config and in every metrics.jsonl record.
     4. After each epoch, every --val-every steps and when --max-steps stops it: validation metrics
        (planner/metrics.py), then RUN/checkpoint.pt (atomic; planner/checkpoint.py lists its contents); when
        the validation score (metrics.selection_score: step-0 macro-F1 - 0.1 x step-0 speed MAE [m/s]) is the
