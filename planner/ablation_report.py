@@ -114,8 +114,8 @@ def _cell(stat: dict | None, digits, percent: bool = False) -> str:
 
 
 def _expectile_note(settings) -> str:
-    """", speed loss expectile 0.3" where the runs did not train on the MSE (getattr: settings of older folders)."""
-    tau = float(getattr(settings, "speed_expectile", 0.5))
+    """", speed loss expectile 0.25" where the runs did not train on the MSE (0.5), else nothing."""
+    tau = float(settings.speed_expectile)
     return "" if tau == 0.5 else f", speed loss expectile {tau:g}"
 
 
@@ -126,7 +126,8 @@ def table_md(data: dict, settings) -> str:
     d_text = " / ".join(f"{d:g}" for d in densities)
     lines = [f"Closed loop on `{settings.track}`, {settings.episodes} episodes per density ({d_text} veh/km), "
              f"{settings.seeds} training seed(s) per variant ({settings.preset} preset, {settings.samples:,} samples "
-             f"seen per run{_expectile_note(settings)}); mean ± std over episodes and seeds; [95 % bootstrap interval over seeds].", ""]
+             f"seen per run{_expectile_note(settings)}); mean ± std over episodes and seeds; "
+             f"[95 % bootstrap interval over seeds].", ""]
     header = ["Policy"] + [f"{label} @ {d:g}" for _, label, _ in MAIN_METRICS for d in densities]
     lines += ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for name in names:
