@@ -6,9 +6,11 @@
     wrap_angle(a)                        angles (scalar or array) wrapped to [-pi, pi)
     track(name)                          a built-in track or the clockwise test loop, loaded once per session
     run_scripted(sim, policy, sinks, vehicles, prepare=None)  one hand-placed scene through the rollout loop
+    load_example(name)                   examples/<name>.py imported as a module (examples/ is not a package)
 """
 from __future__ import annotations
 
+import importlib.util
 import math
 import os
 import subprocess
@@ -100,3 +102,11 @@ def run_scripted(sim, policy, sinks, vehicles: dict, spec=None, prepare=None) ->
     assert sim.n_envs == 1
     spec = spec or EpisodeSpec(episode=0, density=0.0, behaviour_mix=(0.3, 0.5, 0.2))
     run_episodes(sim, Observer(sim), _PlaceScene(sim, policy, vehicles, prepare), [spec], 0, sinks)
+
+
+def load_example(name: str):
+    """examples/<name>.py, imported afresh as the module `name`."""
+    spec = importlib.util.spec_from_file_location(name, REPO / "examples" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

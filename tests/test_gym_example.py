@@ -1,24 +1,20 @@
 """The PPO example runs end to end for a few hundred environment steps and writes its curve and summary."""
 
 import csv
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
+
+from helpers import load_example
 
 pytest.importorskip("gymnasium")
 pytest.importorskip("torch")
 
-EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "train_ppo.py"
-
 
 def test_ppo_example_smoke(tmp_path):
-    spec = importlib.util.spec_from_file_location("train_ppo", EXAMPLE)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    summary = module.main(["--iterations", "3", "--envs", "8", "--rollout", "16", "--eval-episodes", "4",
-                           "--episode-s", "10", "--eval-every", "2", "--out", str(tmp_path)])
+    summary = load_example("train_ppo").main(["--iterations", "3", "--envs", "8", "--rollout", "16",
+                                              "--eval-episodes", "4", "--episode-s", "10", "--eval-every", "2",
+                                              "--out", str(tmp_path)])
     rows = list(csv.DictReader(open(tmp_path / "curve.csv")))
     assert [int(r["env_steps"]) for r in rows] == [128, 256, 384]  # 3 iterations x 8 envs x 16 decisions
     assert rows[1]["eval_return"] and rows[2]["eval_return"]
