@@ -205,7 +205,12 @@ def main(argv=None) -> dict:
     for name in ("steps", "batch_size", "train_every", "val_every"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    share = cooldown_bound_share(args.data)
+    from hwysim.errors import ConfigError
+
+    try:
+        share = cooldown_bound_share(args.data)
+    except ConfigError as error:  # no such dataset, a damaged one: one line, exit 2, as the CLI does
+        parser.exit(2, f"lane_change_probe.py: error: {error}\n")
     print(f"{args.data}: {share['commands']:,} commands; of the {share['with_previous']:,} after a first one, "
           f"{share['cooldown_bound']:,} ({share['cooldown_bound'] / max(share['with_previous'], 1):.0%}) within 5 "
           f"steps of the expert's 10 s wait running out ({share['left_bound']:,} of the {share['left']:,} left "

@@ -59,3 +59,11 @@ def test_cooldown_share_counts_only_commands_after_a_first_one(planner_tiny_data
     assert share["commands"] == int((command != 0).sum())
     assert 0 <= share["cooldown_bound"] <= share["with_previous"] <= share["commands"]
     assert share["left_bound"] <= share["left"] <= share["commands"]
+
+
+def test_a_missing_dataset_is_one_line_and_exit_2(tmp_path, capsys):
+    with pytest.raises(SystemExit) as stop:
+        load_example("lane_change_probe").main(["--data", str(tmp_path / "nope")])
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no such dataset directory" in err[0]
