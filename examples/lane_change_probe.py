@@ -5,12 +5,14 @@ README's analysis of the macro-F1 target.
                                          [--batch-size 1024] [--train-every 4] [--val-every 2] [--seed 0]
 
 It trains a plain MLP classifier on the step-0 lane-change label of `hwysim train`'s split of DATA (the same
-validation episodes at --val-fraction 0.1, the same inverse-frequency class weights, the same macro-F1 of
-planner/metrics.py). The classifier has 3 hidden layers (512, 512, 256, GELU) and is trained by Adam (lr 1e-3,
-cosine decay to 0 over --steps) on batches of --batch-size drawn with replacement from every --train-every-th
-training sample. Four times during training it prints the macro-F1 on every --val-every-th validation
-sample, at the argmax (what the trainer reports) and at argmax(log p - t log w) for t = 0.5 and 0.75
-(examples/diagnose_planner.py offline's decision sweep).
+validation episodes at --val-fraction 0.1, the same macro-F1 of planner/metrics.py) with inverse-frequency
+class weights as the trainer's, counted on the probe's own training samples' step-0 labels (on the README's
+abl/data400: keep / left / right / transition 0.31 / 40.80 / 41.23 / 1.41; the trainer's, over all 5 future
+steps of every training sample: 0.31 / 40.73 / 41.52 / 1.41). The classifier has 3 hidden layers (512, 512,
+256, GELU) and is trained by Adam (lr 1e-3, cosine decay to 0 over --steps) on batches of --batch-size drawn
+with replacement from every --train-every-th training sample. Four times during training it prints the
+macro-F1 on every --val-every-th validation sample, at the argmax (what the trainer reports) and at
+argmax(log p - t log w) for t = 0.5 and 0.75 (examples/diagnose_planner.py offline's decision sweep).
 
 Features, all of the current frame (t) only, each standardised on the training samples:
   raw          the planner's 106 object-list features (planner/normalise.py: the ego tuple and the 20 nearest
@@ -136,7 +138,7 @@ def probe(data: str, features: str = "lanes", steps: int = 24_000, batch_size: i
     y_train = torch.from_numpy(dataset.take("future_label", train_rows)[:, 0].astype(np.int64))  # (N,)
     y_val = torch.from_numpy(dataset.take("future_label", val_rows)[:, 0].astype(np.int64))
     counts = torch.bincount(y_train, minlength=4).double()
-    weights = (counts.sum() / (4 * counts.clamp(min=1))).float()  # inverse frequency, as the trainer's
+    weights = (counts.sum() / (4 * counts.clamp(min=1))).float()  # inverse frequency (module docstring)
     print(f"{features}: {x_train.shape[1]} features, {len(x_train):,} training / {len(x_val):,} validation samples, "
           f"class weights {', '.join(f'{w:.2f}' for w in weights.tolist())}", flush=True)
     width = x_train.shape[1]
