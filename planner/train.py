@@ -152,14 +152,20 @@ class TrainOptions:
                                           ("--seed", self.seed, 0)]:
             if value is not None and value < low:
                 raise ConfigError(f"{flag} must be at least {low}, got {value}")
-        if self.lr is not None and not (math.isfinite(self.lr) and self.lr > 0):
-            raise ConfigError(f"--lr must be a positive number, got {self.lr:g}")
-        if self.bezier_weight is not None and not (math.isfinite(self.bezier_weight) and self.bezier_weight >= 0):
-            raise ConfigError(f"--bezier-weight must be a non-negative number, got {self.bezier_weight:g}")
-        if self.speed_expectile is not None and not 0.0 < self.speed_expectile < 1.0:
-            raise ConfigError(f"--speed-expectile must be in (0, 1) (0.5: the MSE), got {self.speed_expectile:g}")
+        check_loss_settings(self.lr, self.bezier_weight, self.speed_expectile)
         if self.val_fraction is not None and not 0.0 <= self.val_fraction < 1.0:
             raise ConfigError(f"--val-fraction must be in [0, 1), got {self.val_fraction:g}")
+
+
+def check_loss_settings(lr: float | None, bezier_weight: float | None, speed_expectile: float | None) -> None:
+    """ConfigError unless --lr > 0, --bezier-weight >= 0 (both finite) and --speed-expectile in (0, 1); None is
+    not checked (the default or the checkpoint's). Shared by hwysim train and hwysim ablation."""
+    if lr is not None and not (math.isfinite(lr) and lr > 0):
+        raise ConfigError(f"--lr must be a positive number, got {lr:g}")
+    if bezier_weight is not None and not (math.isfinite(bezier_weight) and bezier_weight >= 0):
+        raise ConfigError(f"--bezier-weight must be a non-negative number, got {bezier_weight:g}")
+    if speed_expectile is not None and not 0.0 < speed_expectile < 1.0:
+        raise ConfigError(f"--speed-expectile must be in (0, 1) (0.5: the MSE), got {speed_expectile:g}")
 
 
 # ---------------------------------------------------------------------------------------------- helpers

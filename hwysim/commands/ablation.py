@@ -69,7 +69,6 @@ def _variants(text: str) -> list[str]:
 
 def run(args) -> int:
     import importlib.util
-    import math
     from pathlib import Path
 
     from hwysim.commands.eval import parse_densities
@@ -80,12 +79,9 @@ def run(args) -> int:
     require_at_least(args, 1, "seeds", "samples", "batch_size", "val_every", "val_batches", "episodes",
                      "eval_envs", "eval_max_steps")
     require_at_least(args, 0, "workers", "eval_seed")
-    if not (math.isfinite(args.lr) and args.lr > 0):
-        raise ConfigError(f"--lr must be a positive number, got {args.lr:g}")
-    if not (math.isfinite(args.bezier_weight) and args.bezier_weight >= 0):
-        raise ConfigError(f"--bezier-weight must be a non-negative number, got {args.bezier_weight:g}")
-    if not 0.0 < args.speed_expectile < 1.0:
-        raise ConfigError(f"--speed-expectile must be in (0, 1) (0.5: the MSE), got {args.speed_expectile:g}")
+    from planner.train import check_loss_settings
+
+    check_loss_settings(args.lr, args.bezier_weight, args.speed_expectile)
     from planner.ablation import AblationSettings, commands, load_or_store_settings, missing_steps, run_all
     from planner.ablation_report import write_reports
 
