@@ -14,7 +14,8 @@ Measured on the Sapphire Rapids, samples/s of forward + backward + Adam (swap_au
 small fp32, quiet, the layout alternated with the code before it, three rounds each (2026-12-15):
 contiguous 2,376-2,568 (median 2,467), channels_last 2,913-3,228 (median 3,051), 1.24x; the stem's
 convolution + BN + ReLU + the next convolution, forward and backward, 28-29 ms contiguous against 10-11 ms.
-paper fp32, quiet: 104.8 / 113.5 contiguous against 106.1 / 108.9 channels_last (no difference). Earlier, one
+paper fp32, quiet: 104.8 / 113.5 contiguous against 106.1 / 108.9 channels_last (no difference); since then
+the ResNet's last two stages run in NCHW on a CPU, faster than either (ResNet18.use_cpu_layout). Earlier, one
 thread with the other core busy: paper batch 64: bf16 channels_last 77-81, bf16 contiguous 67-72; small bf16
 channels_last 1,331-1,493, contiguous 1,378-1,431. On the GPU the layout is not measured (no GPU here).
 The trainer hands the CPU its images already in channels_last: fp32 as float32 from the loader
@@ -34,6 +35,7 @@ import torch
 import torch.nn as nn
 
 from hwysim.errors import ConfigError
+from planner.resnet import ResNet18
 
 PRECISIONS = ("fp32", "bf16")
 
@@ -65,10 +67,12 @@ def autocast(precision: str, device: torch.device):
     return contextlib.nullcontext()
 
 
-def prepare_model(model: nn.Module) -> nn.Module:
+def prepare_model(model: nn.Module, device: torch.device) -> nn.Module:
     """Put the image encoder's weights in channels_last, the layout of both precisions (in place; values
-    unchanged)."""
+    unchanged); on a CPU the ResNet's last two stages in NCHW instead (`ResNet18.use_cpu_layout`)."""
     model.image_encoder.to(memory_format=torch.channels_last)
+    if device.type == "cpu" and isinstance(model.image_encoder, ResNet18):
+        model.image_encoder.use_cpu_layout()
     return model
 
 

@@ -60,11 +60,17 @@ class ResNet18(nn.Module):
 
     def __init__(self, in_channels: int = 6):
         super().__init__()
+        # torchvision's stem is conv, BN, ReLU, max-pool. Max-pooling and ReLU commute (both are monotone:
+        # max(relu(a), relu(b)) == relu(max(a, b)), exactly, and the backward passes route the same
+        # gradients), so the ReLU runs after the pool, on a 4x smaller tensor: the same function, and for
+        # the paper preset's fp32 training step (batch 256) the stem's ReLU and its backward pass no longer
+        # sweep the largest activation, (B, 64, 50, 25), about 82 MB. The module indices stay those of a
+        # checkpoint from before (stem.0 conv, stem.1 BN; the pool and the ReLU hold no weights).
         self.stem = nn.Sequential(
             nn.Conv2d(in_channels, 64, kernel_size=7, stride=2, padding=3, bias=False),
             nn.BatchNorm2d(64),
-            nn.ReLU(inplace=True),
             nn.MaxPool2d(kernel_size=3, stride=2, padding=1),
+            nn.ReLU(inplace=True),
         )
         stages = []
         channels = 64
@@ -77,6 +83,9 @@ class ResNet18(nn.Module):
         self.stages = nn.Sequential(*stages)
         self.pool = nn.AdaptiveAvgPool2d(1)
         self.out_dim = channels
+        # Stages from this index on get their input in contiguous (NCHW) memory; len(stages) = none does.
+        # use_cpu_layout() sets it; the value stores no weight, so a checkpoint loads into either layout.
+        self.contiguous_from_stage = len(stages)
         for module in self.modules():  # torchvision's initialisation
             if isinstance(module, nn.Conv2d):
                 nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
@@ -84,9 +93,27 @@ class ResNet18(nn.Module):
                 nn.init.ones_(module.weight)
                 nn.init.zeros_(module.bias)
 
+    def use_cpu_layout(self) -> "ResNet18":
+        """The memory layout oneDNN trains fastest on a CPU (in place; values unchanged): the stem and the first
+        two stages in channels_last, the last two (256 and 512 channels on 7 x 4 and 4 x 2 maps for the 100 x 50
+        input) in contiguous NCHW, where oneDNN's NHWC convolutions are slow on such small maps (the 512-channel
+        3x3 convolution, forward + backward, batch 256: about 187 ms NCHW against 284 ms NHWC).
+
+        Measured on the Sapphire Rapids (2 threads, fp32, forward + backward + Adam of the encoder alone, batch
+        256, five alternated rounds, medians): channels_last everywhere 99.8 samples/s, this layout 111.6 (1.12x);
+        in bf16 the two are level (189.0 against 187.8)."""
+        self.to(memory_format=torch.channels_last)
+        self.contiguous_from_stage = 2
+        for stage in self.stages[self.contiguous_from_stage:]:
+            stage.to(memory_format=torch.contiguous_format)
+        return self
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, C, H, W), e.g. (B, 6, 100, 50)
         x = self.stem(x)  # (B, 64, H/4, W/4), e.g. (B, 64, 25, 13)
-        x = self.stages(x)  # (B, 512, H/32, W/32), e.g. (B, 512, 4, 2)
+        for index, stage in enumerate(self.stages):  # to (B, 512, H/32, W/32), e.g. (B, 512, 4, 2)
+            if index == self.contiguous_from_stage:
+                x = x.contiguous()
+            x = stage(x)
         return self.pool(x).flatten(1)  # (B, 512)
 
 

@@ -76,6 +76,7 @@ from hwysim.dataset.storage import DatasetError
 from hwysim.errors import ConfigError
 from planner.checkpoint import (CheckpointError, check_resume, dataset_identity, load_checkpoint, rng_state,
                                 save_checkpoint, set_rng_state)
+from planner.cpu_memory import keep_freed_memory
 from planner.data import INPUT_KEYS, TARGET_KEYS, EpochBatchSampler, PlannerData, class_counts, make_loader
 from planner.data import SPEED_TARGETS, split_episodes
 from planner.losses import inverse_frequency_weights, planner_loss
@@ -376,11 +377,13 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
     if device.type == "cuda":
         torch.cuda.set_device(device)
         torch.backends.cudnn.benchmark = False
+    else:
+        keep_freed_memory()  # big tensors reuse the last step's pages (planner/cpu_memory.py)
     random.seed(seed)
     np.random.seed(seed % (1 << 32))
     torch.manual_seed(seed)
     precision = str(settings["precision"])
-    model = prepare_model(Planner(config).to(device))
+    model = prepare_model(Planner(config).to(device), device)
     n_params = model.num_parameters()
     optimizer = torch.optim.Adam(model.parameters(), lr=lr, betas=ADAM_BETAS)
     epoch, batch_in_epoch, global_step = 0, 0, 0

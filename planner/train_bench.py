@@ -6,6 +6,7 @@ import time
 import numpy as np
 import torch
 
+from planner.cpu_memory import keep_freed_memory
 from planner.data import EpochBatchSampler, PlannerData, make_loader, make_per_sample_loader, split_episodes
 from planner.losses import planner_loss
 from planner.model import PRESETS, Planner, make_config
@@ -74,9 +75,11 @@ def measure_train_samples_per_s(data_dir, preset: str = "small", variant: str = 
         raise ValueError(f"unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
     dev = _resolve_device(device, 0)
     check_precision(precision, dev)
+    if dev.type == "cpu":
+        keep_freed_memory()  # as `hwysim train` runs on a CPU (planner/cpu_memory.py)
     data = _bench_data(data_dir, training_image_dtype(dev, precision))  # what `hwysim train` ships
     torch.manual_seed(0)
-    model = prepare_model(Planner(make_config(variant, preset)).to(dev))
+    model = prepare_model(Planner(make_config(variant, preset)).to(dev), dev)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, betas=ADAM_BETAS)
     sampler = EpochBatchSampler(len(data), batch_size, seed=0)
     batches = [batch for _, batch in zip(range(min(warmup + steps, len(sampler))), make_loader(data, sampler))]

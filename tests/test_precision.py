@@ -141,9 +141,11 @@ def test_the_channels_last_layout_computes_the_same_function(preset):
     plain = Planner(make_config("swap_aux", preset)).double()
     laid_out = Planner(make_config("swap_aux", preset)).double()
     laid_out.load_state_dict(plain.state_dict())
-    prepare_model(laid_out)
+    prepare_model(laid_out, torch.device("cpu"))
     conv = next(m for m in laid_out.image_encoder.modules() if isinstance(m, torch.nn.Conv2d))
     assert conv.weight.is_contiguous(memory_format=torch.channels_last) and not conv.weight.is_contiguous()
+    if preset == "paper":  # on a CPU the ResNet's last two stages are NCHW (tests/test_resnet.py)
+        assert laid_out.image_encoder.contiguous_from_stage == 2
     B = 3
     inputs = {"objects": torch.randn(B, 6, 106, dtype=torch.float64), "frame_mask": torch.ones(B, 6, dtype=torch.bool),
               "object_mask": torch.rand(B, 6, 20) > 0.3, "images": torch.rand(B, 6, 100, 50, dtype=torch.float64)}
