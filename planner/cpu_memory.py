@@ -6,8 +6,9 @@ training step of the `paper` preset allocates and frees tensors of up to 82 MB e
 (256, 64, 50, 25) activations and their gradients), so each step faults their pages in again: with the ResNet
 encoder alone (fp32, batch 256), its forward passes took 3-41 k minor page faults each and its backward passes
 20-40 k as glibc ships, none once this has run. Measured on the Sapphire Rapids (2026-12-18,
-`measure_train_samples_per_s`, paper swap_aux, fp32, batch 256, seven pairs of fresh processes alternated): 94.8 samples/s against 89.7 without it (medians, 1.06x;
-faster in 6 of the 7 pairs), with a peak RSS of 2,102 MB against 1,885 MB (medians). The small preset's
+`measure_train_samples_per_s`, paper swap_aux, fp32, batch 256, seven pairs of fresh processes alternated):
+94.8 samples/s against 89.7 without it (medians, 1.06x; faster in 6 of the 7 pairs), with a peak RSS of
+2,102 MB against 1,885 MB (medians). The small preset's
 tensors are small: three alternated rounds read 1,731 / 1,978 / 1,856 samples/s with it against 1,780 / 1,607 /
 1,659 without (ranges overlap).
 
