@@ -70,9 +70,10 @@ def autocast(precision: str, device: torch.device):
 def prepare_model(model: nn.Module, device: torch.device) -> nn.Module:
     """Put the image encoder's weights in channels_last, the layout of both precisions (in place; values
     unchanged); on a CPU the ResNet's last two stages in NCHW instead (`ResNet18.use_cpu_layout`)."""
-    model.image_encoder.to(memory_format=torch.channels_last)
     if device.type == "cpu" and isinstance(model.image_encoder, ResNet18):
         model.image_encoder.use_cpu_layout()
+    else:
+        model.image_encoder.to(memory_format=torch.channels_last)
     return model
 
 
