@@ -13,11 +13,17 @@ from pathlib import Path
 from hwysim.commands.checks import require_at_least
 
 SETTINGS = {
-    # collection: episodes x steps on the train track; training: optimiser steps of batch 64 (small preset);
-    # evaluation: episodes per density on the unseen eval track, step budget, recordings per policy/density
-    "default": dict(episodes=24, steps_per_episode=3000, train_steps=400, eval_episodes=2, eval_max_steps=20_000,
-                    rrd=1),
-    "quick": dict(episodes=4, steps_per_episode=800, train_steps=4, eval_episodes=1, eval_max_steps=600, rrd=1),
+    # collection: episodes x steps on the train track; training: optimiser steps of `batch` samples (small preset);
+    # evaluation: episodes per density on the unseen eval track, step budget, recordings per policy/density.
+    # The default's model drives about as fast as the expert (2026-12-18, 10 episodes per density on the eval
+    # track, seed 0, time to finish 207.5 / 224.4 / 236.8 s at 5 / 15 / 25 veh/km against the expert's 219.2 /
+    # 226.7 / 243.4). Before, with 24 episodes and 400 steps of 64, it took 252.5 / 247.7 / 258.9 s: too few
+    # distinct episodes (with 96 episodes and the old 400 steps of 64: 234.4 / 233.7 / 243.2 s). Collecting 96
+    # episodes takes about 5 s; training 400 steps of 256 about 60 s.
+    "default": dict(episodes=96, steps_per_episode=3000, train_steps=400, batch=256, eval_episodes=2,
+                    eval_max_steps=20_000, rrd=1),
+    "quick": dict(episodes=4, steps_per_episode=800, train_steps=4, batch=64, eval_episodes=1, eval_max_steps=600,
+                  rrd=1),
 }
 
 
@@ -50,16 +56,16 @@ def run(args) -> int:
 
     config = CollectConfig(track="train", episodes=settings["episodes"],
                            steps_per_episode=settings["steps_per_episode"], seed=args.seed,
-                           episodes_per_shard=max(1, settings["episodes"] // 4))
+                           episodes_per_shard=max(1, settings["episodes"] // 4))  # 4 shards
     summary = collect(out / "data", config, n_envs=settings["episodes"], progress=True)
     print(f"      {summary['samples']:,} samples at {summary['samples_per_s']:,.0f} samples/s", flush=True)
 
-    print(f"[2/3] train: the small SwapTransformer (swap_aux), {settings['train_steps']} steps of batch 64",
-          flush=True)
+    print(f"[2/3] train: the small SwapTransformer (swap_aux), {settings['train_steps']} steps of batch "
+          f"{settings['batch']}", flush=True)
     from planner.train import TrainOptions, train
 
     train(TrainOptions(data=str(out / "data"), out=str(out / "run"), model="swap_aux", preset="small",
-                       epochs=1000, batch_size=64, lr=1e-3, seed=args.seed, max_steps=settings["train_steps"],
+                       epochs=1000, batch_size=settings["batch"], lr=1e-3, seed=args.seed, max_steps=settings["train_steps"],
                        val_fraction=0.15, device="cpu", limit_val_batches=8))
 
     print(f"[3/3] eval: the model and the expert, {settings['eval_episodes']} episode(s) per density on the "
