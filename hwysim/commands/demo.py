@@ -19,8 +19,9 @@ SETTINGS = {
     # track, seed 0, time to finish 207.5 / 224.4 / 236.8 s at 5 / 15 / 25 veh/km against the expert's 219.2 /
     # 226.7 / 243.4). Before, with 24 episodes and 400 steps of 64, it took 252.5 / 247.7 / 258.9 s: too few
     # distinct episodes (with 96 episodes and the old 400 steps of 64: 234.4 / 233.7 / 243.2 s). Collecting 96
-    # episodes takes about 5 s; training 400 steps of 256 about 60 s.
-    "default": dict(episodes=96, steps_per_episode=3000, train_steps=400, batch=256, eval_episodes=2,
+    # episodes takes about 5 s; training 400 steps of 256 about 60 s. 4 evaluation episodes per density (2
+    # before) cost 2 s more as one wave of 24 environments, and scatter less.
+    "default": dict(episodes=96, steps_per_episode=3000, train_steps=400, batch=256, eval_episodes=4,
                     eval_max_steps=20_000, rrd=1),
     "quick": dict(episodes=4, steps_per_episode=800, train_steps=4, batch=64, eval_episodes=1, eval_max_steps=600,
                   rrd=1),
@@ -78,7 +79,8 @@ def run(args) -> int:
     eval_dir = out / "eval"
     eval_dir.mkdir(parents=True, exist_ok=True)
     result = evaluate_policies(load_track("eval"), [str(out / "run" / "checkpoint.pt"), "expert"], [5.0, 15.0, 25.0],
-                               settings["eval_episodes"], args.seed, settings["eval_max_steps"], n_envs=16,
+                               settings["eval_episodes"], args.seed, settings["eval_max_steps"],
+                               n_envs=2 * 3 * settings["eval_episodes"],  # 2 policies x 3 densities: one wave
                                rrd_dir=eval_dir / "recordings", rrd_episodes=settings["rrd"])
     write_atomic(eval_dir / "results.json", json.dumps(result["json"], indent=1, sort_keys=True))
     write_atomic(eval_dir / "table.md", result["table"] + "\n")
