@@ -272,9 +272,14 @@ class SwapBlock(nn.Module):
             m = wq.transpose(1, 2) @ wk  # (H, W + 1, W + 1)
             n = wv.transpose(1, 2) @ wo  # (H, W + 1, W)
             query = torch.einsum("blk,hkj->bhlj", x, m)  # (B, H, L, W + 1)
-            key = x[:, None].expand(B, H, L, W + 1)  # (B, H, L, W + 1), keys and values
-            z = F.scaled_dot_product_attention(query, key, key, attn_mask=key_valid[:, None, None, :],
-                                               scale=Dh ** -0.5)  # (B, H, L, W + 1)
+            # Every head attends to the same keys and values, x, under the same mask, so the H heads' queries
+            # are one sequence of H L queries: the same function bit for bit, and no (B, H, L, W + 1) copy of
+            # x whose gradient must be summed back over the heads. The CPU flash kernel also runs the longer
+            # query sequence faster: paper sizes (B 256, H 8, L 106), forward + backward, 105.5 -> 76.4 ms.
+            key = x[:, None]  # (B, 1, L, W + 1), keys and values
+            z = F.scaled_dot_product_attention(query.reshape(B, 1, H * L, W + 1), key, key,
+                                               attn_mask=key_valid[:, None, None, :],
+                                               scale=Dh ** -0.5).view(B, H, L, W + 1)  # (B, H, L, W + 1)
             return torch.einsum("bhlk,hkw->blw", z, n) + self.proj.bias  # (B, L, W)
 
     def forward(self, x: torch.Tensor, frame_valid: torch.Tensor, feature_valid: torch.Tensor) -> torch.Tensor:

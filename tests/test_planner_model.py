@@ -149,7 +149,7 @@ def test_attention_runs_over_the_paper_tokens(variant, monkeypatch):
     original = torch.nn.functional.scaled_dot_product_attention
 
     def spy(q, k, v, **kwargs):
-        seen.append(tuple(q.shape))  # (B, H, L, A / H)
+        seen.append((tuple(q.shape), tuple(k.shape)))  # queries and keys, (B, H, L, A / H) each
         return original(q, k, v, **kwargs)
 
     monkeypatch.setattr(torch.nn.functional, "scaled_dot_product_attention", spy)
@@ -159,8 +159,11 @@ def test_attention_runs_over_the_paper_tokens(variant, monkeypatch):
     with torch.no_grad():
         model(*make_inputs(B=2))
     head = cfg.attn_dim // cfg.n_heads
-    # a feature block attends in its token width plus one (T + 1 = 7 < head width; see the next test)
-    expected = [(2, cfg.n_heads, T, head) if axis == "time" else (2, cfg.n_heads, F, T + 1) for axis in cfg.block_axes]
+    # a feature block attends in its token width plus one (T + 1 = 7 < head width; see the next test), with its
+    # heads' queries as one sequence of H F queries over the F feature tokens shared by every head
+    time_call = ((2, cfg.n_heads, T, head), (2, cfg.n_heads, T, head))
+    feature_call = ((2, 1, cfg.n_heads * F, T + 1), (2, 1, F, T + 1))
+    expected = [time_call if axis == "time" else feature_call for axis in cfg.block_axes]
     assert seen == expected
     if variant == "mlp":
         assert seen == [] and not any(isinstance(m, SwapBlock) for m in model.modules())
