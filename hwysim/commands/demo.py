@@ -66,7 +66,8 @@ def run(args) -> int:
     from planner.train import TrainOptions, train
 
     train(TrainOptions(data=str(out / "data"), out=str(out / "run"), model="swap_aux", preset="small",
-                       epochs=1000, batch_size=settings["batch"], lr=1e-3, seed=args.seed, max_steps=settings["train_steps"],
+                       epochs=1000, batch_size=settings["batch"], lr=1e-3, seed=args.seed,
+                       max_steps=settings["train_steps"],
                        val_fraction=0.15, device="cpu", limit_val_batches=8))
 
     print(f"[3/3] eval: the model and the expert, {settings['eval_episodes']} episode(s) per density on the "
