@@ -4,7 +4,8 @@ table.md    the paper's Table 2 layout: one row per variant (all seeds' episodes
             episodes and seeds) and one per reference policy; speed difference, time to finish and left
             overtake ratio at every density; time to finish also with a 95 % bootstrap interval over seeds
             (10,000 resamples of the per-seed means, seeded); then the rules columns (completion, right
-            passes, keep-right violations where `hwysim eval` reports them, collisions with ego fault).
+            passes, keep-right violations where `hwysim eval` reports them, collisions with ego fault); then
+            left and right lane changes and Travel Assist failures per episode (SPEC section 7).
 offline.md  the validation metrics of each run's best.pt record (the validation batches its training used),
             mean ± std over seeds: step-0 and all-step lane-change macro-F1, step-0 recall per class and
             precision of left and right (n/a for runs from before the precision existed), speed MAE,
@@ -30,6 +31,8 @@ RULE_METRICS = (("completed", "Completed", None), ("mean_speed_mps", "Mean speed
                 ("right_passes", "Right passes", 2),
                 ("keep_right_violation_share", "Keep-right violation share", 3), ("collision", "Collisions", None),
                 ("ego_fault", "Ego fault", None))
+LANE_CHANGE_METRICS = (("left_lane_changes", "Left lane changes", 1), ("right_lane_changes", "Right lane changes", 1),
+                       ("ta_failures", "Travel Assist failures", 1))  # per episode
 OFFLINE_METRICS = (("val_lc0_macro_f1", "macro-F1 (step 0)", 3), ("val_lc_macro_f1", "macro-F1 (5 steps)", 3),
                    ("val_lc0_recall_keep", "recall keep", 3), ("val_lc0_recall_left", "recall left", 3),
                    ("val_lc0_recall_right", "recall right", 3), ("val_lc0_recall_transition", "recall transition", 3),
@@ -90,7 +93,7 @@ def collect(settings, out: Path) -> dict:
     for name, by_seed in rows.items():
         for density in densities:
             entry = {"policy": name, "density": density, "seeds": [s for s in by_seed if s is not None]}
-            for metric, _, _ in MAIN_METRICS + RULE_METRICS:
+            for metric, _, _ in MAIN_METRICS + RULE_METRICS + LANE_CHANGE_METRICS:
                 pooled = [r.get(metric) for eps in by_seed.values() for r in eps if r["density"] == density]
                 if not any(metric in r for eps in by_seed.values() for r in eps):
                     continue  # a column this `hwysim eval` does not report
@@ -141,21 +144,29 @@ def table_md(data: dict, settings) -> str:
                     text += f" [{low:.1f}, {high:.1f}]"
                 cells.append(text)
         lines.append("| " + " | ".join(cells) + " |")
-    present = [m for m in RULE_METRICS if any(m[0] in e for e in data["summary"])]
+    for metrics in (RULE_METRICS, LANE_CHANGE_METRICS):
+        lines += _per_density_table(data["summary"], by_key, names, densities, metrics)
+    return "\n".join(lines) + "\n"
+
+
+def _per_density_table(summary, by_key, names, densities, metrics) -> list[str]:
+    """A blank line and one table of `metrics` at every density, with the columns `hwysim eval` reported."""
+    present = [m for m in metrics if any(m[0] in e for e in summary)]
+    if not present:
+        return []
     header = ["Policy"] + [f"{label} @ {d:g}" for _, label, _ in present for d in densities]
-    lines += ["", "| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
+    lines = ["", "| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     for name in names:
         cells = [name]
         for metric, _, digits in present:
             for d in densities:
-                entry = by_key.get((name, d), {})
-                stat = entry.get(metric)
+                stat = by_key.get((name, d), {}).get(metric)
                 if metric in ("collision", "ego_fault"):  # counts over all episodes
                     cells.append("n/a" if stat is None else f"{round(stat['mean'] * stat['n'])}")
                 else:
                     cells.append(_cell(stat, digits, percent=metric == "completed"))
         lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def offline_md(data: dict) -> str:

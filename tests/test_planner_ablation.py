@@ -30,6 +30,7 @@ def check_reports(out: Path) -> None:
         assert f"| {name} |" in table, name
     assert "Speed diff (m/s) @ 25" in table and "Right passes @ 5" in table
     assert "Keep-right violation share @ 5" in table and "Mean speed (m/s) @ 15" in table
+    assert "Left lane changes @ 5" in table and "Travel Assist failures @ 25" in table
     offline = (out / "offline.md").read_text()
     assert "| mlp |" in offline and "| transformer |" in offline and "macro-F1 (step 0)" in offline
     results = json.loads((out / "results.json").read_text())
@@ -38,6 +39,8 @@ def check_reports(out: Path) -> None:
     keys = {(e["policy"], e["density"]) for e in results["summary"]}
     assert keys == {(p, d) for p in ("mlp", "transformer", *BUILTIN_POLICIES) for d in (5.0, 15.0, 25.0)}
     assert all(e["episodes"] == (1 if e["policy"] in BUILTIN_POLICIES else 2) for e in results["summary"])
+    assert all(e[m]["n"] == e["episodes"] for e in results["summary"]
+               for m in ("left_lane_changes", "right_lane_changes", "ta_failures"))
     assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert (out / "curves.rrd").read_bytes()[:4] == b"RRF2"
 
@@ -148,3 +151,31 @@ def test_speed_expectile_reaches_every_train_command_and_the_table_and_old_setti
     old = {k: v for k, v in asdict(settings).items() if k != "speed_expectile"}  # from before the flag
     assert AblationSettings.from_dict(old).speed_expectile == 0.5
     assert "expectile" not in table_md(empty, AblationSettings.from_dict(old))
+
+
+def test_table_reports_lane_changes_and_travel_assist_failures_per_episode(tmp_path):
+    """table_md prints lane changes and Travel Assist failures as mean ± std per episode at every density."""
+    import planner.ablation_report as report
+    from planner.ablation import AblationSettings
+
+    settings = AblationSettings(data="d", variants=["mlp"], seeds=1, densities=[5.0, 25.0])
+
+    def episode(density, left, right, failures):
+        return {"density": density, "speed_diff_mps": 1.0, "time_to_finish_s": 200.0, "left_overtake_ratio": 0.1,
+                "left_lane_changes": left, "right_lane_changes": right, "ta_failures": failures}
+
+    by_seed = {None: [episode(5.0, 2, 1, 0), episode(5.0, 4, 3, 2), episode(25.0, 7, 0, 5)]}
+    summary = []
+    for density in (5.0, 25.0):
+        entry = {"policy": "expert", "density": density}
+        for metric, _, _ in report.LANE_CHANGE_METRICS:
+            entry[metric] = report._stats([r[metric] for r in by_seed[None] if r["density"] == density])
+        summary.append(entry)
+    table = report.table_md({"densities": [5.0, 25.0], "summary": summary}, settings)
+    header = next(line for line in table.splitlines() if "Left lane changes @ 5" in line)
+    row = table.splitlines()[table.splitlines().index(header) + 2]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells == ["expert", "3.0 ± 1.0", "7.0 ± 0.0", "2.0 ± 1.0", "0.0 ± 0.0", "1.0 ± 1.0", "5.0 ± 0.0"]
+    assert "Travel Assist failures @ 25" in header
+    no_columns = report.table_md({"densities": [5.0], "summary": [{"policy": "x", "density": 5.0}]}, settings)
+    assert "Left lane changes" not in no_columns  # an `hwysim eval` without these columns gets no empty table
