@@ -273,8 +273,9 @@ class SwapBlock(nn.Module):
             n = wv.transpose(1, 2) @ wo  # (H, W + 1, W)
             query = torch.einsum("blk,hkj->bhlj", x, m)  # (B, H, L, W + 1)
             # Every head attends to the same keys and values, x, under the same mask, so the H heads' queries
-            # are one sequence of H L queries: the same function bit for bit, and no (B, H, L, W + 1) copy of
-            # x whose gradient must be summed back over the heads. The CPU flash kernel also runs the longer
+            # are one sequence of H L queries: the same outputs bit for bit, and no (B, H, L, W + 1) copy of
+            # x whose gradient must be summed back over the heads. (x's gradient is now summed in another order,
+            # within 5e-7, so swap-variant training no longer retraces runs made before this form.) The CPU flash kernel also runs the longer
             # query sequence faster: paper sizes (B 256, H 8, L 106), forward + backward, 105.5 -> 76.4 ms.
             key = x[:, None]  # (B, 1, L, W + 1), keys and values
             z = F.scaled_dot_product_attention(query.reshape(B, 1, H * L, W + 1), key, key,

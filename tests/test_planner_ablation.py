@@ -161,8 +161,7 @@ def test_table_reports_lane_changes_and_travel_assist_failures_per_episode(tmp_p
     settings = AblationSettings(data="d", variants=["mlp"], seeds=1, densities=[5.0, 25.0])
 
     def episode(density, left, right, failures):
-        return {"density": density, "speed_diff_mps": 1.0, "time_to_finish_s": 200.0, "left_overtake_ratio": 0.1,
-                "left_lane_changes": left, "right_lane_changes": right, "ta_failures": failures}
+        return {"density": density, "left_lane_changes": left, "right_lane_changes": right, "ta_failures": failures}
 
     by_seed = {None: [episode(5.0, 2, 1, 0), episode(5.0, 4, 3, 2), episode(25.0, 7, 0, 5)]}
     summary = []
