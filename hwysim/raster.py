@@ -37,7 +37,7 @@ ego_width <= 0 draws no ego footprint (useful to see the lane under the ego).
 
 A non-finite ego pose gives an all-OFF_ROAD image (plus nothing else).
 
-How it is fast (5000 pixels per image; ~150k images/s on one core here, see hwysim/bench_raster.py).
+How it is fast (5000 pixels per image; ~150k images/s on one core here, see hwysim/benchmarks/raster.py).
 Per image, the ego's distance to every "piece" of the reference line is computed once (pieces = the track's
 straights, and its arcs cut into pieces of at most 180 deg); only pieces within ``dmin + 2 * COVER_RADIUS_M``
 of the ego can hold the nearest point of any pixel (triangle inequality; COVER_RADIUS_M bounds the pixel

@@ -16,7 +16,7 @@ tensors are small: three alternated rounds read 1,731 / 1,978 / 1,856 samples/s 
 to 2 GiB of freed memory at the heap's top instead of returning it (M_TRIM_THRESHOLD), so a step reuses the
 previous step's pages. PyTorch's own CPU tuning guide reaches the same by preloading jemalloc or tcmalloc; this
 needs no extra library. The cost: the process keeps its peak heap for its lifetime (a training process holds it
-anyway). `hwysim train` calls it on a CPU, and the training benchmark does the same (planner/train_bench.py;
+anyway). `hwysim train` calls it on a CPU, and the training benchmark does the same (hwysim/benchmarks/training.py;
 `hwysim bench` measures the decision rate after it, in the same process).
 """
 from __future__ import annotations

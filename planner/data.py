@@ -31,7 +31,7 @@ Batched path. `PlannerData.__getitem__` accepts a list of indices and returns th
 is read with one `Dataset.take` per batch and the 6 x B images are rendered in one `render_lane_images`
 call (threads=1). `make_loader` uses it with a batch sampler as the DataLoader's sampler and
 batch_size=None, so each worker builds whole batches. It is several times faster than the per-sample path
-(DataLoader batch_size=B + default collate); `measure_loader_samples_per_s_per_worker` in planner/train_bench.py
+(DataLoader batch_size=B + default collate); `measure_loader_samples_per_s_per_worker` in hwysim/benchmarks/training.py
 measures both.
 
 Threads. DataLoader workers each run one thread: images are rendered with threads=1 and `worker_init`

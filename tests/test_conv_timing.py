@@ -1,4 +1,4 @@
-"""`python -m planner.conv_timing`: every convolution of the encoder, in its training layout, with the right FLOPs."""
+"""`python -m hwysim.benchmarks.conv_timing`: every convolution of the encoder, in its training layout, with the right FLOPs."""
 from __future__ import annotations
 
 import math
@@ -6,8 +6,8 @@ import math
 import pytest
 import torch
 
-from planner.conv_timing import main, table, time_convolutions
-from planner.flops import model_costs
+from hwysim.benchmarks.conv_timing import main, table, time_convolutions
+from hwysim.benchmarks.flops import model_costs
 
 
 @pytest.mark.parametrize("preset", ["small", "paper"])
@@ -17,7 +17,7 @@ def test_rows_cover_every_convolution_and_their_forward_flops_match_the_flop_cou
 
     encoder = Planner(make_config("swap_aux", preset)).image_encoder
     assert len(result["rows"]) == sum(isinstance(m, torch.nn.Conv2d) for m in encoder.modules())
-    # the hook's formula and torch's FlopCounterMode (planner/flops.py) count the same forward FLOPs
+    # the hook's formula and torch's FlopCounterMode (hwysim/benchmarks/flops.py) count the same forward FLOPs
     assert result["forward_flops"] / 2 == model_costs("swap_aux", preset)["image_flops"]
     assert result["rows"][0]["input"] == (2, 6, 100, 50)
     for row in result["rows"]:

@@ -1,17 +1,17 @@
-"""examples/gpu_throughput.py, the prepared device check, run on the CPU with the small preset."""
+"""hwysim/benchmarks/gpu_throughput.py, the prepared device check, run on the CPU with the small preset."""
 from __future__ import annotations
 
 import json
 
 import pytest
 
-from helpers import load_example
+from hwysim.benchmarks import gpu_throughput
 
 pytest.importorskip("torch")
 
 
 def test_runs_on_the_cpu_and_reports_every_worker_count(tmp_path, capsys):
-    script = load_example("gpu_throughput")
+    script = gpu_throughput
     out = tmp_path / "gt"
     result = script.main(["--device", "cpu", "--preset", "small", "--workers", "0,1", "--steps", "3",
                           "--episodes", "2", "--steps-per-episode", "700", "--out", str(out)])
@@ -31,7 +31,7 @@ def test_runs_on_the_cpu_and_reports_every_worker_count(tmp_path, capsys):
 
 @pytest.mark.parametrize("argv", [["--workers", "a,b"], ["--workers", "-1"], ["--steps", "2"]])
 def test_bad_arguments_exit_2_with_a_message(argv, capsys):
-    script = load_example("gpu_throughput")
+    script = gpu_throughput
     with pytest.raises(SystemExit) as exit_info:
         script.main(["--device", "cpu", *argv])
     assert exit_info.value.code == 2

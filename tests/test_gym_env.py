@@ -129,7 +129,7 @@ def test_history_frames_are_one_second_apart_newest_first():
 def test_bench_keys():
     import math
 
-    from hwysim.gym.bench import measure_gym
+    from hwysim.benchmarks.gym import measure_gym
 
     figures = measure_gym(quick=True)
     for key in ("gym_vector_env_steps_per_s", "gym_vector_vehicle_updates_per_s", "gym_single_env_steps_per_s"):

@@ -1,16 +1,16 @@
-"""examples/lane_change_probe.py: its per-lane summary of the object list, the expert's timer it reads back from
+"""planner/diagnostics/lane_change_probe.py: its per-lane summary of the object list, the expert's timer it reads back from
 the commands, and a deterministic probe."""
 
 import numpy as np
 import pytest
 
-from helpers import load_example
+from planner.diagnostics import lane_change_probe
 
 pytest.importorskip("torch")
 
 
 def test_lane_neighbours_picks_the_nearest_vehicle_ahead_and_behind_in_each_lane():
-    probe = load_example("lane_change_probe")
+    probe = lane_change_probe
     # the ego in lane 2 of 3 at a 30 m/s limit; 5 object slots, the last one padding (lane 0)
     lane_id = np.array([2])
     obj_lane = np.array([[2, 2, 3, 1, 0]])
@@ -28,7 +28,7 @@ def test_lane_neighbours_picks_the_nearest_vehicle_ahead_and_behind_in_each_lane
 
 
 def test_steps_since_previous_command_stays_within_the_episode():
-    probe = load_example("lane_change_probe")
+    probe = lane_change_probe
     episode = np.array([0, 0, 0, 0, 0, 1, 1, 1])
     step = np.array([0, 1, 2, 3, 4, 0, 1, 2])
     command = np.array([0, 1, 0, 0, 2, 0, 0, 1])
@@ -39,7 +39,7 @@ def test_steps_since_previous_command_stays_within_the_episode():
 
 @pytest.mark.parametrize("features", ["raw", "lanes", "lanes+timer"])
 def test_probe_is_deterministic_and_reports_the_trainers_metrics(planner_tiny_dataset, features):
-    probe = load_example("lane_change_probe")
+    probe = lane_change_probe
     run = dict(features=features, steps=6, batch_size=64, train_every=1, val_every=1, seed=3, reports=2)
     first, again = probe.probe(str(planner_tiny_dataset), **run), probe.probe(str(planner_tiny_dataset), **run)
     assert first == again
@@ -54,7 +54,7 @@ def test_probe_is_deterministic_and_reports_the_trainers_metrics(planner_tiny_da
 def test_cooldown_share_counts_only_commands_after_a_first_one(planner_tiny_dataset):
     from planner.train import open_dataset
 
-    share = load_example("lane_change_probe").cooldown_bound_share(str(planner_tiny_dataset))
+    share = lane_change_probe.cooldown_bound_share(str(planner_tiny_dataset))
     command = open_dataset(str(planner_tiny_dataset)).column("command")
     assert share["commands"] == int((command != 0).sum())
     assert 0 <= share["cooldown_bound"] <= share["with_previous"] <= share["commands"]
@@ -63,7 +63,7 @@ def test_cooldown_share_counts_only_commands_after_a_first_one(planner_tiny_data
 
 def test_a_missing_dataset_is_one_line_and_exit_2(tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
-        load_example("lane_change_probe").main(["--data", str(tmp_path / "nope")])
+        lane_change_probe.main(["--data", str(tmp_path / "nope")])
     assert stop.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no such dataset directory" in err[0]

@@ -4,6 +4,5 @@
     viz.replay                  a collected dataset's episode as a recording, from the stored columns
     viz.writer                  EpisodeTrace -> .rrd (column-wise); documents the entity layout
     viz.blueprint               the default blueprint (stored in each .rrd)
-    viz.bench                   measure_rrd_logging_overhead (hwysim bench: rrd_logging_overhead_fraction[_expert])
     viz.screenshot              headless viewer screenshots (docs/recording.png)
 """

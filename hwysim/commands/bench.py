@@ -11,7 +11,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from hwysim.bench import format_results, run_benchmarks
+    # lazy: the suite pulls numba, torch and rerun, which `hwysim --help` and the other commands do without
+    from hwysim.benchmarks.suite import format_results, run_benchmarks
     from hwysim.track import load_track
 
     load_track(args.track)  # validate before the long runs

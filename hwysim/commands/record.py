@@ -22,7 +22,7 @@ from hwysim.commands.checks import check_model_inputs, require_at_least
 POLICIES = ("expert", "keep-lane", "mobil", "left-camper")  # hwysim.evaluate.BUILTIN_POLICIES
 EVAL_STEPS = 20_000  # default --steps with --episode ID: `hwysim eval`'s default --max-steps
 SIMULATION_DEFAULTS = {"policy": "expert", "track": "eval", "episodes": 1, "density": 15.0, "steps": 3000}
-DEFAULT_LOG_EVERY = 5  # 10 Hz top-down scene: keeps the recording under ~10% of the rollout (viz.bench); 1 = 50 Hz
+DEFAULT_LOG_EVERY = 5  # 10 Hz top-down scene: keeps the recording under ~10% of the rollout (hwysim/benchmarks/viz.py); 1 = 50 Hz
 
 
 def register(sub) -> None:

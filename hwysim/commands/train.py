@@ -14,7 +14,7 @@ def register(sub) -> None:
     p = sub.add_parser(
         "train", help="train the SwapTransformer or a baseline on a dataset (needs torch)",
         description="Train one planner variant. Parameters and forward FLOPs per sample of every variant and "
-                    "preset: python -m planner.flops (the table is in the README, section The planner).",
+                    "preset: python -m hwysim.benchmarks.flops (the table is in the README, section The planner).",
         epilog="Writes RUN/checkpoint.pt (latest), RUN/best.pt (best validation score: step-0 macro-F1 - 0.1 x "
                "step-0 speed MAE in m/s), RUN/metrics.jsonl and RUN/training.rrd.")
     p.add_argument("--data", required=True, help="dataset directory (from hwysim collect)")

@@ -18,7 +18,7 @@ Figures (medians over repeats after warm-up; this machine is shared and noisy):
                               at least 10 s in a row
   collect_samples_per_s       `hwysim collect` end to end (expert, records, processing, shards), after compile
   dataset_bytes_per_sample    bytes on disk per processed sample
-  raster_images_per_s_per_core   lane-ID images rendered per second on one thread (hwysim.bench_raster)
+  raster_images_per_s_per_core   lane-ID images rendered per second on one thread (hwysim/benchmarks/raster.py)
   expert_*                    the expert's closed-loop quality on the bench track at 5 / 15 / 25 veh/km, evaluation
                               episodes (one lap; --quick: 3000 steps), through the rollout loop and the evaluation
                               metrics (expert.quality): right passes per episode per density
@@ -36,12 +36,12 @@ Figures (medians over repeats after warm-up; this machine is shared and noisy):
                               over 150 environments deciding every step, as `hwysim eval` batches its default
                               protocol (target >= 5,000); `_50_envs`: the same over 50 (eval's batch before)
   eval_episodes_per_min_expert       full expert episodes on the eval track at 15 veh/km per minute
-  rrd_logging_overhead_fraction      share of rollout time spent recording .rrd files (viz.bench), small planner
+  rrd_logging_overhead_fraction      share of rollout time spent recording .rrd files (hwysim/benchmarks/viz.py), small planner
                                      deciding every 0.1 s (`hwysim eval --rrd`, `hwysim record --checkpoint`)
   rrd_logging_overhead_fraction_expert   the same with the expert, the cheapest policy: the worst case
   gym_vector_env_steps_per_s / gym_vector_vehicle_updates_per_s / gym_single_env_steps_per_s
-                              the Gymnasium environments (hwysim.gym.bench; only with the `gym` extra)
-  *_contended, *_contended_fraction, collect_two_shards_*   beside a busy process / two shards (bench_contended.py)
+                              the Gymnasium environments (hwysim/benchmarks/gym.py; only with the `gym` extra)
+  *_contended, *_contended_fraction, collect_two_shards_*   beside a busy process / two shards (hwysim/benchmarks/contended.py)
 """
 from __future__ import annotations
 
@@ -54,12 +54,25 @@ import tempfile
 import time
 from pathlib import Path
 
+import numba
 import numpy as np
 
+from expert.quality import expert_quality
+from expert.rule_based import ExpertPolicy
+from hwysim.benchmarks.contended import measure_contended
+from hwysim.benchmarks.raster import measure_raster_images_per_s
+from hwysim.benchmarks.training import measure_loader_samples_per_s_per_worker, measure_train_samples_per_s
+from hwysim.benchmarks.viz import measure_rrd_logging_overhead
+from hwysim.benchmarks.workloads import collect_config, measure_collect, measure_eval_decisions_per_s, planner_fixture
+from hwysim.observe import Observer
 from hwysim.params import SimParams
-from hwysim.sim import BatchSim
-import numba
+from hwysim.rollout import EpisodeSpec, run_episodes
+from hwysim.sim import DEFAULT_BEHAVIOUR_MIX, BatchSim
+from hwysim.state import DONE_COLLISION, EGO_FAULT_KINDS
 from hwysim.track import load_track
+from hwysim.traffic_stats import CONGESTED_TIME, EpisodeStats, PassCounter
+from planner.policy import ModelPolicy
+from planner.precision import cpu_has_native_bf16
 
 BENCH_ENVS = 256
 BENCH_VEHICLES = 100  # per environment, ego included
@@ -128,8 +141,6 @@ def measure_right_pass_share(track_name: str = "train", n_envs: int = 32, steps:
                              warmup_steps: int = 1000, seed: int = 2) -> dict:
     """traffic_right_pass_share_above_60kmh over `steps` steps after a warm-up (the spawn puts cars side by side
     at their desired speeds; the first seconds sort them out)."""
-    from hwysim.traffic_stats import PassCounter
-
     sim = BatchSim(load_track(track_name), n_envs, max_density_per_km=density)
     sim.reset(np.arange(n_envs), density, seed=seed)
     keep = np.zeros(n_envs, np.int64)
@@ -149,13 +160,6 @@ def measure_risk_and_congestion(track_name: str = "train", n_episodes: int = 150
                                 n_envs: int = 50, seed: int = 0) -> dict:
     """Full expert episodes (rollout loop, expert.rule_based) at each density: collisions not the ego's fault,
     congestion of the ego, Travel Assist interruptions."""
-    from expert.rule_based import ExpertPolicy
-    from hwysim.observe import Observer
-    from hwysim.rollout import EpisodeSpec, run_episodes
-    from hwysim.sim import DEFAULT_BEHAVIOUR_MIX
-    from hwysim.state import DONE_COLLISION, EGO_FAULT_KINDS
-    from hwysim.traffic_stats import CONGESTED_TIME, EpisodeStats
-
     specs = [EpisodeSpec(episode=e, density=d, behaviour_mix=DEFAULT_BEHAVIOUR_MIX)
              for d in densities for e in range(n_episodes)]
     sim = BatchSim(load_track(track_name), min(n_envs, len(specs)), max_density_per_km=max(densities))
@@ -210,76 +214,8 @@ def measure_compile_times() -> dict:
     return {"compile_cold_s": cold, "compile_cached_s": cached}
 
 
-def collect_config(quick: bool) -> dict:
-    """The bench's collection job, quick or full: the quiet and the contended figure (bench_contended) use it."""
-    return dict(episodes=32, steps_per_episode=1000, n_envs=32) if quick else \
-        dict(episodes=128, steps_per_episode=2000, n_envs=64)
-
-
-def measure_collect(track_name: str = "train", episodes: int = 128, steps_per_episode: int = 2000,
-                    n_envs: int = 64) -> dict:
-    """collect_samples_per_s and dataset_bytes_per_sample of a collection into a temporary directory."""
-    from hwysim.dataset.collect import CollectConfig, collect
-    from hwysim.dataset.storage import read_manifest
-
-    with tempfile.TemporaryDirectory(prefix="hwysim-bench-collect-") as tmp:
-        collect(f"{tmp}/warm", CollectConfig(track=track_name, episodes=2, steps_per_episode=300),
-                n_envs=2, progress=False)  # compile outside the timing
-        config = CollectConfig(track=track_name, episodes=episodes, steps_per_episode=steps_per_episode,
-                               episodes_per_shard=max(1, episodes // 4))
-        summary = collect(f"{tmp}/data", config, n_envs=n_envs, progress=False)
-        totals = read_manifest(Path(tmp) / "data")["totals"]
-    return {"collect_samples_per_s": summary["samples_per_s"],
-            "dataset_bytes_per_sample": totals["bytes"] / max(totals["samples"], 1),
-            "collect_samples": summary["samples"]}
-
-
-EVAL_BENCH_ENVS = 150  # `hwysim eval --envs` default: the 3 x 50 episodes of the default protocol in one batch
-
-
-def measure_eval_decisions_per_s(model, normaliser, steps: int, n_envs: int = EVAL_BENCH_ENVS) -> float:
-    """Decisions per second of `model` deciding every step for `n_envs` environments at 15 veh/km on the eval
-    track (median over the steps after two warm-up ones)."""
-    from hwysim.observe import Observer
-    from planner.policy import ModelPolicy
-
-    sim = BatchSim(load_track("eval"), n_envs, max_density_per_km=15.0)
-    sim.reset(np.arange(n_envs), 15.0)
-    observer = Observer(sim)
-    policy = ModelPolicy(model, normaliser, sim, decision_period=sim.params.dt)  # decide every step
-    policy.reset(np.arange(n_envs))
-    timings = []
-    for step in range(steps):
-        obs = observer.observe()
-        t0 = time.perf_counter()
-        cmd_lane, cmd_speed = policy.act(obs)
-        if step >= 2:
-            timings.append(time.perf_counter() - t0)
-        sim.step(cmd_lane, cmd_speed)
-    return n_envs / statistics.median(timings)
-
-
-def planner_fixture(data: Path):
-    """Collect a small dataset into `data`; its normaliser and a fresh small swap_aux model (seeded)."""
-    import torch
-
-    from hwysim.dataset.collect import CollectConfig, collect
-    from hwysim.dataset.reader import Dataset
-    from planner.model import Planner, make_config
-    from planner.normalise import Normaliser
-
-    collect(data, CollectConfig(episodes=4, steps_per_episode=1500, episodes_per_shard=2), n_envs=4, progress=False)
-    ds = Dataset(data)
-    normaliser = Normaliser.fit(ds, np.arange(len(ds)))
-    torch.manual_seed(0)
-    return normaliser, Planner(make_config("swap_aux", "small"))
-
-
 def measure_planner(quick: bool) -> dict:
     """Loader, training and decision throughput of the planner on a small temporary dataset (needs torch)."""
-    from planner.policy import ModelPolicy
-    from planner.train_bench import measure_loader_samples_per_s_per_worker, measure_train_samples_per_s
-
     results = {}
     with tempfile.TemporaryDirectory(prefix="hwysim-bench-planner-") as tmp:
         data = Path(tmp) / "data"
@@ -293,8 +229,6 @@ def measure_planner(quick: bool) -> dict:
             data, "small", batch_size=256, steps=3 if quick else 6, warmup=warmup)
         results["train_samples_per_s_paper_cpu"] = measure_train_samples_per_s(
             data, "paper", batch_size=256, steps=1 if quick else 4, warmup=warmup)
-        from planner.precision import cpu_has_native_bf16
-
         if cpu_has_native_bf16():
             results["train_samples_per_s_small_cpu_bf16"] = measure_train_samples_per_s(
                 data, "small", batch_size=256, steps=3 if quick else 6, warmup=warmup, precision="bf16")
@@ -314,11 +248,6 @@ def measure_planner(quick: bool) -> dict:
 
 def measure_expert_episodes_per_min(n_episodes: int = 50, density: float = 15.0) -> dict:
     """Full expert episodes (one lap or 20,000 steps) on the eval track per minute, after compile."""
-    from expert.rule_based import ExpertPolicy
-    from hwysim.observe import Observer
-    from hwysim.rollout import EpisodeSpec, run_episodes
-    from hwysim.sim import DEFAULT_BEHAVIOUR_MIX
-
     track = load_track("eval")
     specs = [EpisodeSpec(episode=e, density=density, behaviour_mix=DEFAULT_BEHAVIOUR_MIX) for e in range(n_episodes)]
     sim = BatchSim(track, n_episodes, max_density_per_km=density)
@@ -338,9 +267,6 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
     results["sim_env_steps_per_s"] = fused["env_steps_per_s"]
     results["sim_vehicle_updates_per_s_one_step_calls"] = single["updates_per_s"]
     results["vehicles_per_env"] = fused["vehicles_per_env"]
-    from expert.quality import expert_quality
-    from hwysim.bench_raster import measure_raster_images_per_s
-
     if quick:
         results.update(measure_traffic_collisions(track_name, n_envs=16, steps=1000))
         results.update(measure_right_pass_share(track_name, n_envs=16, steps=1500))
@@ -361,21 +287,17 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results.update(measure_expert_episodes_per_min(n_episodes=50))
         results.update(measure_planner(quick=False))
         results["rrd_logging_overhead_fraction_expert"] = _rrd_overhead(repeats=7)
-    try:  # the Gymnasium environments, only with the `gym` extra installed
-        from hwysim.gym.bench import measure_gym
+    try:  # lazy: the Gymnasium environments need the optional `gym` extra; the bench runs without them
+        from hwysim.benchmarks.gym import measure_gym
     except ImportError:
         measure_gym = None
     if measure_gym is not None:
         results.update(measure_gym(quick=quick, track_name=track_name))
-    from hwysim.bench_contended import measure_contended  # last: it starts a busy process beside this one
-
-    results.update(measure_contended(results, quick, track_name))
+    results.update(measure_contended(results, quick, track_name))  # last: it starts a busy process beside this one
     return results
 
 
 def _rrd_overhead(repeats: int, steps: int = 3000, make_policy=None) -> float:
-    from viz.bench import measure_rrd_logging_overhead  # rerun only here
-
     return measure_rrd_logging_overhead(repeats=repeats, steps=steps, make_policy=make_policy)
 
 

@@ -3,7 +3,7 @@
 The same expert rollout (same track, seed, episodes, environments) runs with and without a RerunSink; both
 are timed end to end, the recorded one including `sink.close()` (every .rrd written). After one warm-up of
 each, the runs come in back-to-back pairs (with, without), so that a pair sees one machine state (a shared
-machine's speed drifts by 2-4x over minutes here); the figure is the median over the pairs of
+machine's speed drifts over minutes); the figure is the median over the pairs of
 
     fraction_i = (t_with_i - t_without_i) / t_with_i
 
@@ -19,17 +19,22 @@ with the expert, the cheapest policy (~17 us per environment-step), so the worst
 """
 from __future__ import annotations
 
+import argparse
+import json
 import statistics
 import tempfile
 import time
 
+from expert.rule_based import ExpertPolicy
+from hwysim.observe import Observer
+from hwysim.params import SimParams
+from hwysim.rollout import EpisodeSpec, run_episodes
+from hwysim.sim import DEFAULT_BEHAVIOUR_MIX, BatchSim
+from hwysim.track import load_track
+from viz.recording import RerunSink
+
 
 def _rollout(track, n_envs: int, episodes: int, steps: int, density: float, seed: int, sink, make_policy) -> float:
-    from hwysim.observe import Observer
-    from hwysim.params import SimParams
-    from hwysim.rollout import EpisodeSpec, run_episodes
-    from hwysim.sim import DEFAULT_BEHAVIOUR_MIX, BatchSim
-
     sim = BatchSim(track, n_envs, max_density_per_km=max(density, 1.0), params=SimParams(max_steps=steps))
     specs = [EpisodeSpec(episode=e, density=density, behaviour_mix=DEFAULT_BEHAVIOUR_MIX) for e in range(episodes)]
     t0 = time.perf_counter()
@@ -48,11 +53,8 @@ def measure_rrd_logging_overhead(track_name: str = "eval", episodes: int = 2, st
     make_policy: sim -> policy (default: the expert). details: an optional dict that receives the medians
     (seconds) and the per-run times.
     """
-    from hwysim.track import load_track
-    from viz.recording import RerunSink
-
     if make_policy is None:
-        from expert.rule_based import ExpertPolicy as make_policy
+        make_policy = ExpertPolicy
 
     track = load_track(track_name)
     n_envs = n_envs or min(episodes, 8)
@@ -79,9 +81,6 @@ def measure_rrd_logging_overhead(track_name: str = "eval", episodes: int = 2, st
 
 
 if __name__ == "__main__":
-    import argparse
-    import json
-
     parser = argparse.ArgumentParser(description="rrd logging overhead of `hwysim record`")
     parser.add_argument("--log-every", type=int, default=5)
     parser.add_argument("--episodes", type=int, default=2)

@@ -1,8 +1,8 @@
 """Why a trained planner misses the rules targets: two diagnostics behind the README's ablation analysis.
 
-    python examples/diagnose_planner.py right-passes --checkpoint RUN/best.pt [--density 25] [--episodes 50]
+    python -m planner.diagnostics.diagnose right-passes --checkpoint RUN/best.pt [--density 25] [--episodes 50]
                                         [--seed 0] [--max-steps 20000]
-    python examples/diagnose_planner.py offline --checkpoint RUN/best.pt --data DATA [--val-batches 100]
+    python -m planner.diagnostics.diagnose offline --checkpoint RUN/best.pt --data DATA [--val-batches 100]
 
 right-passes  drives the model on `hwysim eval`'s episodes of one density (the same ids and seed) with the
               rule-based expert deciding beside it on the same states at every step (its decisions are not

@@ -1,4 +1,4 @@
-"""Throughput of the planner's data loader and optimiser steps, for `hwysim bench` (hwysim/bench.py)."""
+"""Throughput of the planner's data loader and optimiser steps, for `hwysim bench` (hwysim/benchmarks/suite.py)."""
 from __future__ import annotations
 
 import time

@@ -1,6 +1,6 @@
 """Parameters and forward FLOPs per sample of every planner variant and preset.
 
-    python -m planner.flops            # Markdown table (the one in the README)
+    python -m hwysim.benchmarks.flops            # Markdown table (the one in the README)
 
 FLOPs are counted by torch.utils.flop_counter.FlopCounterMode on one forward pass of a batch of 8 in eval
 mode, divided by 8: matrix multiplies, convolutions and attention, 2 FLOPs per multiply-add (norms,

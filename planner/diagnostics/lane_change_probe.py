@@ -1,7 +1,7 @@
 """How far step-0 lane-change macro-F1 can go from one frame of the planner's inputs: the probe behind the
 README's analysis of the macro-F1 target.
 
-    python examples/lane_change_probe.py --data DATA [--features raw|lanes|lanes+timer] [--steps 24000]
+    python -m planner.diagnostics.lane_change_probe --data DATA [--features raw|lanes|lanes+timer] [--steps 24000]
                                          [--batch-size 1024] [--train-every 4] [--val-every 2] [--seed 0]
 
 It trains a plain MLP classifier on the step-0 lane-change label of `hwysim train`'s split of DATA (the same
@@ -12,7 +12,7 @@ steps of every training sample: 0.31 / 40.73 / 41.52 / 1.41). The classifier has
 256, GELU) and is trained by Adam (lr 1e-3, cosine decay to 0 over --steps) on batches of --batch-size drawn
 with replacement from every --train-every-th training sample. Four times during training it prints the
 macro-F1 on every --val-every-th validation sample, at the argmax (what the trainer reports) and at
-argmax(log p - t log w) for t = 0.5 and 0.75 (examples/diagnose_planner.py offline's decision sweep).
+argmax(log p - t log w) for t = 0.5 and 0.75 (planner/diagnostics/diagnose.py offline's decision sweep).
 
 Features, all of the current frame (t) only, each standardised on the training samples:
   raw          the planner's 106 object-list features (planner/normalise.py: the ego tuple and the 20 nearest

@@ -1,6 +1,6 @@
 """hwysim's Gymnasium vector env against EnvPool's C++ highway-v0 and highway-env, in one run, same settings.
 
-    python examples/compare_speed.py [--seconds 10] [--json]
+    python -m hwysim.benchmarks.compare_speed [--seconds 10] [--json]
 
 Settings (those of the issue that asked for the comparison): 50 Hz simulation, a decision every 0.1 s (5
 simulation steps per environment step), about 50 vehicles per environment, random discrete actions.
@@ -28,7 +28,7 @@ def _timed(step, seconds: float, per_call: int) -> float:
 
 
 def hwysim_rates(n_envs: int, seconds: float) -> dict:
-    from hwysim.gym.bench import _config
+    from hwysim.benchmarks.gym import _config
     from hwysim.gym import HighwayVectorEnv
 
     envs = HighwayVectorEnv(n_envs, _config("train"))

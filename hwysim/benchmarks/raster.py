@@ -1,6 +1,6 @@
 """Benchmark of the lane-ID image renderer (hwysim.raster), single thread.
 
-    python -m hwysim.bench_raster [--images 4096] [--repeats 7]     (also part of `hwysim bench`)
+    python -m hwysim.benchmarks.raster [--images 4096] [--repeats 7]     (also part of `hwysim bench`)
 
 prints one JSON line {"raster_images_per_s_per_core": ..., ...}. The batch holds realistic scenes: half on the
 `train`, half on the `eval` track, ego at a uniform random s in a random lane (lateral jitter sd 0.3 m, 10 %

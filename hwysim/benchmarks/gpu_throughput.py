@@ -1,11 +1,11 @@
 """The planner's training throughput on a GPU (bf16 autocast, DataLoader workers): one short run for a lent device.
 
-    python examples/gpu_throughput.py [--device cuda] [--preset paper] [--workers 0,4,8] [--steps 300]
+    python -m hwysim.benchmarks.gpu_throughput [--device cuda] [--preset paper] [--workers 0,4,8] [--steps 300]
                                       [--episodes 48] [--steps-per-episode 2000] [--out DIR]
 
 1. Collects an expert dataset into OUT/data (--episodes x --steps-per-episode on the train track; 48 x 2000:
    about 94 k samples).
-2. The optimiser step alone (planner/train_bench.measure_train_samples_per_s, as `hwysim bench` measures it on
+2. The optimiser step alone (hwysim.benchmarks.training.measure_train_samples_per_s, as `hwysim bench` measures it on
    the CPU): swap_aux of --preset, batch 256, fp32 and bf16, median of 10 steps after 5 warm-up steps.
 3. End to end, for each --workers W: `hwysim train`'s training loop (planner/train.train) with --precision bf16,
    batch 256, --steps steps, validated every steps / 3 on 2 batches. Each of the three segments between
@@ -42,7 +42,7 @@ def collect_data(out: Path, episodes: int, steps_per_episode: int) -> int:
 def model_step_rates(data: Path, preset: str, device: str) -> dict:
     """Samples/s of the optimiser step alone, fp32 and bf16 (None where bf16 is not native)."""
     from hwysim.errors import ConfigError
-    from planner.train_bench import measure_train_samples_per_s
+    from hwysim.benchmarks.training import measure_train_samples_per_s
 
     rates = {}
     for precision in ("fp32", "bf16"):

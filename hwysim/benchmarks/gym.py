@@ -8,19 +8,20 @@
 """
 from __future__ import annotations
 
+import json
 import statistics
 import time
 
 import numpy as np
+
+from hwysim.gym import EnvConfig, HighwayEnv, HighwayVectorEnv  # needs the `gym` extra: the suite skips this file without it
+from hwysim.track import load_track
 
 BENCH_GYM_ENVS = 256
 BENCH_GYM_VEHICLES = 50  # per environment, ego included
 
 
 def _config(track_name: str):
-    from hwysim.gym import EnvConfig
-    from hwysim.track import load_track
-
     density = (BENCH_GYM_VEHICLES - 1) / (load_track(track_name).ref_length_m / 1000.0)
     return EnvConfig(track=track_name, density_min=density, density_max=density, decision_period_s=0.1,
                      observation=("ego", "objects"))
@@ -68,6 +69,4 @@ def measure_gym(quick: bool = False, track_name: str = "train") -> dict:
 
 
 if __name__ == "__main__":
-    import json
-
     print(json.dumps(measure_gym()))

@@ -1,6 +1,6 @@
 """How fast this machine runs the image encoder's convolutions in training, one by one: a bound on training speed.
 
-    python -m planner.conv_timing [--preset paper] [--batch 256] [--repeats 3]
+    python -m hwysim.benchmarks.conv_timing [--preset paper] [--batch 256] [--repeats 3]
 
 For each convolution of the preset's image encoder, in the memory layout `hwysim train` gives it on a CPU
 (planner/precision.prepare_model) and with the input shape it sees in a training step (images of 6 x 100 x 50),
@@ -13,7 +13,7 @@ multiply (4096^3) as the machine's practical peak.
 
 FLOPs: 2 per multiply-add; forward = 2 x B x H_out x W_out x C_out x C_in x k_h x k_w, the input gradient and
 the weight gradient as much again each. The forward FLOPs summed over the rows are the encoder's forward FLOPs
-(planner/flops.py counts the same).
+(hwysim/benchmarks/flops.py counts the same).
 """
 from __future__ import annotations
 
@@ -123,7 +123,7 @@ def table(result: dict) -> str:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m planner.conv_timing", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.conv_timing", description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="paper", choices=PRESETS, help="model preset (default: paper)")
     parser.add_argument("--batch", type=int, default=256, help="batch size (default: 256, the training default)")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per convolution (default: 3)")

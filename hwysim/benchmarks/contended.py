@@ -1,4 +1,4 @@
-"""Throughput on a machine that is doing something else too (issue 12), for `hwysim bench`.
+"""Throughput on a machine that is doing something else too, for `hwysim bench`.
 
 Keys (each `_fraction` is the contended figure over the quiet one, measured the same way in the same run):
   collect_samples_per_s_contended (+ _fraction)   `measure_collect` beside one busy single-threaded process
@@ -11,12 +11,13 @@ Keys (each `_fraction` is the contended figure over the quiet one, measured the 
                                        job): samples of both / (last end - first start)
   collect_two_shards_fraction          the two together over the one alone (target >= 0.9 on a quiet machine)
 
-`python -m hwysim.bench_contended [--quick]` prints these keys alone as JSON (measuring the quiet collection
+`python -m hwysim.benchmarks.contended [--quick]` prints these keys alone as JSON (measuring the quiet collection
 figure itself). Steady state: compilation and imports happen before the timed parts, and the competitor runs
 for half a second before them.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -26,6 +27,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from hwysim.benchmarks.training import measure_train_samples_per_s
+from hwysim.benchmarks.workloads import collect_config, measure_collect, measure_eval_decisions_per_s, planner_fixture
 
 BUSY_LOOP = "while True: pass"
 
@@ -101,9 +104,6 @@ def measure_side_by_side(n_processes: int, episodes: int, steps_per_episode: int
 
 def measure_contended(results: dict, quick: bool, track_name: str = "train") -> dict:
     """The contended keys and their fractions; `results` may hold the bench's quiet collect_samples_per_s."""
-    from hwysim.bench import collect_config, measure_collect, measure_eval_decisions_per_s, planner_fixture
-    from planner.train_bench import measure_train_samples_per_s
-
     config = collect_config(quick)
     out = {}
     quiet_collect = results.get("collect_samples_per_s") or measure_collect(track_name, **config)["collect_samples_per_s"]
@@ -134,9 +134,7 @@ def measure_contended(results: dict, quick: bool, track_name: str = "train") -> 
 
 
 def main(argv=None) -> int:
-    import argparse
-
-    parser = argparse.ArgumentParser(prog="python -m hwysim.bench_contended", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.contended", description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args(argv)
     results = {"quick": args.quick, "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
