@@ -1,7 +1,7 @@
 """Closed-loop quality of the expert, through the one rollout loop (hwysim.rollout) and the evaluation metrics.
 
-The expert drives the evaluation protocol's episodes (hwysim.evaluate.evaluation_specs: one lap or the step
-budget) at each density; every figure is a per-episode mean of hwysim.evaluation.MetricsSink's figures:
+The expert drives the evaluation protocol's episodes (hwysim.eval_protocol.evaluation_specs: one lap or the step
+budget) at each density; every figure is a per-episode mean of hwysim.eval_metrics.MetricsSink's figures:
   right passes      vehicles passed on the right above the congestion speed (per density: target <= 0.05)
   keep-right        share of time in the rightmost lane, and the keep-right violation share
   collisions        all, and the ego's fault (target 0)
@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from expert.rule_based import ExpertPolicy
-from hwysim.evaluate import evaluation_specs
-from hwysim.evaluation import MetricsSink
+from hwysim.eval_protocol import evaluation_specs
+from hwysim.eval_metrics import MetricsSink
 from hwysim.observe import Observer
 from hwysim.params import SimParams
 from hwysim.rollout import run_episodes

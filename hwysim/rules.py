@@ -1,4 +1,4 @@
-"""Per-step measures of the highway rules: the one definition behind the evaluation metrics (hwysim.evaluation,
+"""Per-step measures of the highway rules: the one definition behind the evaluation metrics (hwysim.eval_metrics,
 Table 2) and the Gymnasium reward (hwysim.gym.rules_reward).
 
 All in reference arc length s and in the lane under each vehicle's centre (the lane whose centre line is

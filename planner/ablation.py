@@ -37,8 +37,8 @@ ALL_VARIANTS = ("mlp", "transformer", "transformer_aux", "transformer_swap", "sw
 
 
 def reference_policies() -> list[str]:
-    """The built-in policies of `hwysim eval --policy` (hwysim.evaluate.BUILTIN_POLICIES), each a reference row."""
-    from hwysim.evaluate import BUILTIN_POLICIES
+    """The built-in policies of `hwysim eval --policy` (hwysim.eval_protocol.BUILTIN_POLICIES), each a reference row."""
+    from hwysim.eval_protocol import BUILTIN_POLICIES
 
     return list(BUILTIN_POLICIES)
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from helpers import assert_one_line_error, hwysim
-from hwysim.evaluation import MetricsSink, summarise
+from hwysim.eval_metrics import MetricsSink, summarise
 from hwysim.observe import Observer
 from hwysim.params import SimParams
 from hwysim.rollout import EpisodeSpec
@@ -235,7 +235,7 @@ def test_exact_table_row_of_a_scripted_scene(train_track):
     left at once, passes A (an overtake) and then car B in the right lane (never followed: no overtake), and asks
     for a right change while B is alongside: Interrupted, Failed. Episode 1: the ego runs into a stopped car
     (its fault). 2 + 1 traffic vehicles: ratios 1/2 and 0."""
-    from hwysim.evaluation import format_table
+    from hwysim.eval_metrics import format_table
 
     limit = 80 / 3.6
     scenes = [dict(s=[100.0, 150.0, 260.0], lane=[0, 0, 0], v=[20.0, 10.0, 12.0],
@@ -286,7 +286,7 @@ def test_expert_ranks_ahead_of_the_left_camper_at_every_density(eval_track):
     """Table 2's new columns reward keeping right and real overtakes: at 5, 15 and 25 veh/km (3 laps each) the
     expert has fewer keep-right violations and a higher left overtake ratio than the left-lane camper, and
     passes (nearly) nobody on the right."""
-    from hwysim.evaluate import evaluate_policies
+    from hwysim.eval_protocol import evaluate_policies
 
     result = evaluate_policies(eval_track, ["expert", "left-camper"], [5.0, 15.0, 25.0], 3, 0, 20_000, 18,
                                progress=False)
@@ -302,7 +302,7 @@ def test_expert_ranks_ahead_of_the_left_camper_at_every_density(eval_track):
 # ---------------------------------------------------------------- episodes named by what names them
 
 def test_evaluation_episode_ids_depend_on_the_density_value_only():
-    from hwysim.evaluate import evaluation_episode_id, evaluation_specs
+    from hwysim.eval_protocol import evaluation_episode_id, evaluation_specs
 
     alone = [s.episode for s in evaluation_specs([15.0], 4)]
     among = [s.episode for s in evaluation_specs([5.0, 15.0, 25.0], 4) if s.density == 15.0]

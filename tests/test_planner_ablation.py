@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from hwysim.cli import main
-from hwysim.evaluate import BUILTIN_POLICIES
+from hwysim.eval_protocol import BUILTIN_POLICIES
 from planner.ablation_report import bootstrap_interval
 
 TINY = ["--variants", "mlp,transformer", "--seeds", "2", "--samples", "8", "--batch-size", "4", "--val-batches", "1",

@@ -6,7 +6,7 @@ import pytest
 
 from rules_reference import deltas, reference_step
 
-from hwysim.evaluation import MetricsSink
+from hwysim.eval_metrics import MetricsSink
 from hwysim.observe import Observer
 from hwysim.rollout import EpisodeSpec
 from hwysim.rules import N_COUNTS
@@ -17,7 +17,7 @@ SPEC = EpisodeSpec(episode=0, density=25.0, behaviour_mix=(0.3, 0.5, 0.2))
 
 def reference_rules(track, n_envs=4, steps=1500, density=25.0, seed=3, policy_name="expert"):
     """hwysim.rules' counts recomputed in plain Python from the state after every step of a rollout."""
-    from hwysim.evaluate import make_policy
+    from hwysim.eval_protocol import make_policy
 
     sim = BatchSim(track, n_envs, max_density_per_km=density)
     sim.reset(np.arange(n_envs), density, seed=seed)

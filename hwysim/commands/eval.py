@@ -68,7 +68,7 @@ def write_atomic(path: Path, text: str) -> None:
 
 def run(args) -> int:
     from hwysim.errors import ConfigError
-    from hwysim.evaluate import evaluate_policies, parse_policy_names
+    from hwysim.eval_protocol import evaluate_policies, parse_policy_names
     from hwysim.track import load_track
 
     densities = parse_densities(args.densities)

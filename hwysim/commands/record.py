@@ -19,7 +19,7 @@ from pathlib import Path
 
 from hwysim.commands.checks import check_model_inputs, require_at_least
 
-POLICIES = ("expert", "keep-lane", "mobil", "left-camper")  # hwysim.evaluate.BUILTIN_POLICIES
+POLICIES = ("expert", "keep-lane", "mobil", "left-camper")  # hwysim.eval_protocol.BUILTIN_POLICIES
 EVAL_STEPS = 20_000  # default --steps with --episode ID: `hwysim eval`'s default --max-steps
 SIMULATION_DEFAULTS = {"policy": "expert", "track": "eval", "episodes": 1, "density": 15.0, "steps": 3000}
 DEFAULT_LOG_EVERY = 5  # 10 Hz top-down scene: keeps the recording under ~10% of the rollout (hwysim/benchmarks/viz.py); 1 = 50 Hz
@@ -159,7 +159,7 @@ def _simulate(args) -> list:
     from hwysim.rollout import EpisodeSpec, run_episodes
     from hwysim.sim import DEFAULT_BEHAVIOUR_MIX, BatchSim
     from hwysim.track import load_track
-    from hwysim.evaluation import final_state_sha256
+    from hwysim.eval_metrics import final_state_sha256
     from hwysim.rollout import Sink
     from viz.recording import PredictionFeed, RerunSink
 

@@ -33,7 +33,7 @@ LEFT_LEADER_RANGE_M = 100.0
 
 def right_passes(checkpoint: str, density: float, episodes: int, seed: int, max_steps: int = 20_000) -> dict:
     from expert.rule_based import ExpertPolicy
-    from hwysim.evaluate import evaluation_specs, make_policy
+    from hwysim.eval_protocol import evaluation_specs, make_policy
     from hwysim.observe import Observer
     from hwysim.params import SimParams
     from hwysim.rollout import Sink, run_episodes

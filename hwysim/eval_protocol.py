@@ -4,7 +4,7 @@ from __future__ import annotations
 import time
 
 from hwysim.errors import ConfigError
-from hwysim.evaluation import MetricsSink, format_table, summarise
+from hwysim.eval_metrics import MetricsSink, format_table, summarise
 from hwysim.observe import Observer
 from hwysim.params import SimParams
 from hwysim.rollout import EpisodeSpec, Sink, run_episodes
