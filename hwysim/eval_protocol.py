@@ -1,8 +1,12 @@
 """Running the evaluation protocol: every policy on the same episodes of every density."""
 from __future__ import annotations
 
+import json
+import os
 import time
+from pathlib import Path
 
+from hwysim.atomic import remove_stale_temporaries, write_text_atomic
 from hwysim.errors import ConfigError
 from hwysim.eval_metrics import MetricsSink, format_table, summarise
 from hwysim.observe import Observer
@@ -124,3 +128,32 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
                         "--steps MAX_STEPS drives the same episode (final_state_sha256 is printed by --json)"}
     return {"table": format_table(summary),
             "json": {"config": config, "summary": summary, "episodes": rows, "seconds": timings}}
+
+
+def prepare_out(path) -> Path:
+    """The evaluation's --out folder, created and probed for writing; what a killed evaluation left half-written
+    there (.results.json.tmp-<host>-<pid>) is removed."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as error:
+        raise ConfigError(f"--out {path} is not writable ({error.strerror})") from None
+    remove_stale_temporaries(out)
+    return out
+
+
+def evaluate_into(out, track, policies: list[str], densities, episodes: int, seed: int, max_steps: int, n_envs: int,
+                  decision_period: float = 0.1, device: str = "cpu", rrd: int = 0, progress: bool = True) -> dict:
+    """`hwysim eval`: evaluate_policies, then OUT/results.json and OUT/table.md written and the table printed."""
+    out = prepare_out(out)
+    result = evaluate_policies(track, policies, densities, episodes, seed, max_steps, n_envs,
+                               decision_period=decision_period, device=device,
+                               rrd_dir=out / "recordings" if rrd else None, rrd_episodes=rrd, progress=progress)
+    write_text_atomic(out / "results.json", json.dumps(result["json"], indent=1, sort_keys=True))
+    write_text_atomic(out / "table.md", result["table"] + "\n")
+    print(result["table"])
+    print(f"\nper-episode figures: {out / 'results.json'}; table: {out / 'table.md'}")
+    return result

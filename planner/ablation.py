@@ -4,7 +4,8 @@
     hwysim ablation --data DATA --out DIR --print-commands    # per-run commands for a scheduler, nothing run
     hwysim ablation --out DIR                                 # only assemble (every run trained and evaluated)
 
-Layout of DIR (every step is a plain `hwysim` command, run in this process with the argv it prints):
+Layout of DIR (every step is what a plain `hwysim` command does; this driver calls the same functions in this
+process, planner.train.train and hwysim.eval_protocol.evaluate_into, with the settings the printed argv give):
     ablation.json                  the settings (written first; later calls with --out alone read them)
     runs/<variant>-seed<s>/        `hwysim train --max-steps ceil(samples / batch) ...`: checkpoint.pt, best.pt, ...
     runs/<variant>-seed<s>/eval/   `hwysim eval --checkpoint .../best.pt ...`: results.json, table.md
@@ -28,8 +29,16 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import torch
+from tqdm import tqdm
+
+from hwysim import limits
 from hwysim.atomic import remove_stale_temporaries, write_text_atomic
+from hwysim.commands.estimates import check_estimate
 from hwysim.errors import ConfigError
+from hwysim.eval_protocol import BUILTIN_POLICIES, evaluate_into
+from hwysim.track import load_track
+from planner.train import TrainOptions, train
 
 SETTINGS_NAME = "ablation.json"
 TIMING_NAME = "timing.json"
@@ -38,8 +47,6 @@ ALL_VARIANTS = ("mlp", "transformer", "transformer_aux", "transformer_swap", "sw
 
 def reference_policies() -> list[str]:
     """The built-in policies of `hwysim eval --policy` (hwysim.eval_protocol.BUILTIN_POLICIES), each a reference row."""
-    from hwysim.eval_protocol import BUILTIN_POLICIES
-
     return list(BUILTIN_POLICIES)
 
 
@@ -100,6 +107,32 @@ def train_argv(settings: AblationSettings, out: Path, variant: str, seed: int, r
     return argv + (["--resume"] if resume else [])
 
 
+def train_options(settings: AblationSettings, out: Path, variant: str, seed: int, resume: bool = False) -> TrainOptions:
+    """What `hwysim train` builds from train_argv(settings, out, variant, seed, resume); the other options keep
+    the command's defaults."""
+    return TrainOptions(
+        data=settings.data, out=str(out / "runs" / run_name(variant, seed)), model=variant, preset=settings.preset,
+        seed=seed, batch_size=settings.batch_size, lr=float(settings.lr), bezier_weight=float(settings.bezier_weight),
+        max_steps=settings.max_steps, epochs=1_000_000, val_every=settings.validation_every,
+        limit_val_batches=settings.val_batches, workers=settings.workers, speed_target=settings.speed_target,
+        speed_expectile=float(settings.speed_expectile), precision=settings.precision, progress=False,
+        resume="auto" if resume else None)
+
+
+def _train(settings: AblationSettings, out: Path, variant: str, seed: int, resume: bool) -> None:
+    """One run, as `hwysim train` with train_argv runs it (its memory estimate first)."""
+    check_estimate(f"--batch-size {settings.batch_size} with --workers {settings.workers}",
+                   limits.train_bytes(settings.batch_size, settings.workers),
+                   "use a smaller --batch-size or fewer --workers")
+    train(train_options(settings, out, variant, seed, resume))
+
+
+def _evaluate(settings: AblationSettings, folder: Path, policy: str, progress: bool) -> None:
+    """`hwysim eval --policy POLICY --out FOLDER` (or --checkpoint PATH) with the settings' protocol."""
+    evaluate_into(folder, load_track(settings.track), [policy], settings.densities, settings.episodes,
+                  settings.eval_seed, settings.eval_max_steps, settings.eval_envs, progress=progress)
+
+
 def _eval_common(settings: AblationSettings) -> list[str]:
     return ["--episodes", str(settings.episodes), "--densities", ",".join(f"{d:g}" for d in settings.densities),
             "--seed", str(settings.eval_seed), "--envs", str(settings.eval_envs), "--max-steps",
@@ -121,8 +154,6 @@ def run_finished(settings: AblationSettings, run: Path) -> bool:
     """True when run/checkpoint.pt has reached the step budget (and best.pt exists)."""
     if not (run / "checkpoint.pt").is_file() or not (run / "best.pt").is_file():
         return False
-    import torch
-
     try:
         step = int(torch.load(run / "checkpoint.pt", weights_only=True, map_location="cpu")["global_step"])
     except Exception:  # unreadable: train --resume reports it properly
@@ -172,14 +203,6 @@ def load_or_store_settings(out: Path, given: AblationSettings | None) -> Ablatio
 
 
 # ---------------------------------------------------------------------------------------------- running
-def _cli(argv: list[str]) -> None:
-    from hwysim.cli import main
-
-    code = main(argv)
-    if code != 0:
-        raise ConfigError(f"`hwysim {shlex.join(argv)}` failed with exit status {code}")
-
-
 def _timed(timing: dict, key: str, out: Path, fn) -> None:
     t0 = time.perf_counter()
     fn()
@@ -195,8 +218,6 @@ def run_all(settings: AblationSettings, out: Path, progress: bool = True) -> dic
     steps += [("reference", p, None) for p in references]
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=len(steps), unit="step", desc="ablation", dynamic_ncols=True, file=sys.stderr)
     for kind, name, seed in steps:
         if bar is not None:
@@ -207,14 +228,15 @@ def run_all(settings: AblationSettings, out: Path, progress: bool = True) -> dic
                 resume = (run / "checkpoint.pt").is_file()
                 if not resume and run.exists():
                     shutil.rmtree(run)  # killed before its first checkpoint: nothing to keep
-                _timed(timing, f"train/{run.name}", out,
-                       lambda: _cli(train_argv(settings, out, name, seed, resume=resume)))
+                _timed(timing, f"train/{run.name}", out, lambda: _train(settings, out, name, seed, resume))
         elif kind == "eval":
             run = out / "runs" / run_name(name, seed)
             if not eval_finished(run / "eval"):
-                _timed(timing, f"eval/{run.name}", out, lambda: _cli(eval_argv(settings, out, name, seed, progress)))
+                _timed(timing, f"eval/{run.name}", out,
+                       lambda: _evaluate(settings, run / "eval", str(run / "best.pt"), progress))
         elif not eval_finished(out / "reference" / name):
-            _timed(timing, f"reference/{name}", out, lambda: _cli(reference_argv(settings, out, name, progress)))
+            _timed(timing, f"reference/{name}", out,
+                   lambda: _evaluate(settings, out / "reference" / name, name, progress))
         if bar is not None:
             bar.update(1)
     if bar is not None:

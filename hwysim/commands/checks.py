@@ -10,7 +10,7 @@ before anything is read, written or allocated: one line naming the flag, what it
 - paths: --out must be a folder that can be written, or creatable (nothing is created here);
   --checkpoint must be an existing regular file;
 - size estimates: the memory a command would allocate (simulator state, collection buffers, training
-  batches), against limits.memory_limit_bytes().
+  batches), against limits.memory_limit_bytes() (hwysim/commands/estimates.py).
 
 A rule is keyed by argparse dest, so a flag means the same everywhere; COMMAND_RULES holds the exceptions.
 Flags left at None (not given, no default) are skipped.
@@ -22,9 +22,9 @@ import re
 from pathlib import Path
 
 from hwysim import limits
+from hwysim.commands.estimates import DENSITY_MAX, ESTIMATES
 from hwysim.errors import ConfigError
 
-DENSITY_MAX = 60.0  # [veh/km] = hwysim.sim.MAX_DENSITY_PER_KM (not imported: that pulls in numba)
 DT_S = 0.02  # [s] simulator step
 
 
@@ -135,75 +135,6 @@ def check_args(args) -> None:
     estimate = ESTIMATES.get(command)
     if estimate is not None:
         estimate(args)
-
-
-def check_estimate(what: str, estimate_bytes: int, advice: str = "use fewer environments or shorter episodes") -> None:
-    """ConfigError naming `what` (the flags), the estimate and the limit when the estimate is over it."""
-    limit = limits.memory_limit_bytes()
-    if estimate_bytes > limit:
-        raise ConfigError(f"{what} needs about {limits.format_bytes(estimate_bytes)} of memory, over the limit of "
-                          f"{limits.format_bytes(limit)} (80 % of this machine's memory, or "
-                          f"{limits.MEMORY_LIMIT_ENV}); {advice}")
-
-
-def _track_length_m(name) -> float:
-    from hwysim.track import load_track
-
-    return load_track(name).ref_length_m
-
-
-def _estimate_simulate(args) -> None:
-    length = _track_length_m(args.track)
-    check_estimate(f"--envs {args.envs} at --density {args.density:g} on track {args.track}",
-                   limits.sim_bytes(args.envs, args.density, length))
-
-
-def _estimate_collect(args) -> None:
-    length = _track_length_m(args.track)
-    envs = min(args.envs, args.episodes)
-    check_estimate(f"--envs {args.envs} x --steps-per-episode {args.steps_per_episode:,}",
-                   limits.sim_bytes(envs, args.density_max, length)
-                   + limits.collect_bytes(envs, min(args.episodes_per_shard, args.episodes), args.steps_per_episode))
-
-
-def _estimate_eval(args) -> None:
-    n_densities = max(1, len([part for part in str(getattr(args, "densities", "") or "").split(",") if part.strip()]))
-    if args.episodes * n_densities > limits.MAX_EPISODES:
-        raise ConfigError(f"--episodes {args.episodes:,} x {n_densities} densities is {args.episodes * n_densities:,} "
-                          f"episodes, over the documented maximum of {limits.MAX_EPISODES:,}")
-    length = _track_length_m(args.track)
-    check_estimate(f"--envs {args.envs} on track {args.track}", limits.sim_bytes(args.envs, DENSITY_MAX, length))
-
-
-def _estimate_record(args) -> None:
-    if getattr(args, "dataset", None) is not None:
-        return
-    track = getattr(args, "track", None) or "eval"  # record's defaults (commands/record.py)
-    density = getattr(args, "density", None)
-    density = 15.0 if density is None else density
-    steps = getattr(args, "steps", None)
-    if not steps:  # record's defaults: eval's step budget for one evaluation episode (--episode ID), else 3000
-        from hwysim.commands.record import EVAL_STEPS
-
-        steps = EVAL_STEPS if getattr(args, "episode", None) is not None else 3000
-    episodes = getattr(args, "episodes", None) or 1
-    envs = getattr(args, "envs", None) or min(episodes, 8)
-    log_every = getattr(args, "log_every", None) or 5
-    length = _track_length_m(track)
-    check_estimate(f"--envs {envs} x --steps {steps:,} (--log-every {log_every}) on track {track}",
-                   limits.sim_bytes(envs, density, length)
-                   + limits.record_bytes(envs, steps, log_every, density, length),
-                   "use fewer environments, fewer --steps or a larger --log-every")
-
-
-def _estimate_train(args) -> None:
-    batch = args.batch_size or 256
-    check_estimate(f"--batch-size {batch} with --workers {args.workers}", limits.train_bytes(batch, args.workers),
-                   "use a smaller --batch-size or fewer --workers")
-
-
-ESTIMATES = {"simulate": _estimate_simulate, "collect": _estimate_collect, "eval": _estimate_eval,
-             "record": _estimate_record, "train": _estimate_train}
 
 
 # ---------------------------------------------------------------------------------------------- paths

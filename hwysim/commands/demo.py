@@ -72,7 +72,7 @@ def run(args) -> int:
 
     print(f"[3/3] eval: the model and the expert, {settings['eval_episodes']} episode(s) per density on the "
           f"unseen eval track", flush=True)
-    from hwysim.commands.eval import write_atomic
+    from hwysim.atomic import write_text_atomic as write_atomic
     from hwysim.eval_protocol import evaluate_policies
     from hwysim.track import load_track
     import json

@@ -1,11 +1,10 @@
 """`hwysim eval`: closed-loop evaluation on the unseen track, the paper's Table 2 (SPEC section 7)."""
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
 from hwysim.commands.checks import check_model_inputs, require_at_least
+from hwysim.eval_defaults import EVAL_STEPS
 
 
 def register(sub) -> None:
@@ -18,7 +17,7 @@ def register(sub) -> None:
     p.add_argument("--episodes", type=int, default=50, help="episodes per density (default: 50)")
     p.add_argument("--seed", type=int, default=0, help="seed; every policy drives the same episodes (default: 0)")
     p.add_argument("--track", default="eval", help="built-in track name or TOML file (default: eval)")
-    p.add_argument("--max-steps", type=int, default=20_000, help="step budget per episode (default: 20000)")
+    p.add_argument("--max-steps", type=int, default=EVAL_STEPS, help=f"step budget per episode (default: {EVAL_STEPS})")
     p.add_argument("--envs", type=int, default=150,
                    help="parallel environments (default: 150, the default protocol's 3 x 50 episodes in one batch)")
     p.add_argument("--decision-period", type=float, default=0.1, help="model decision period, s (default: 0.1)")
@@ -43,32 +42,9 @@ def parse_densities(text: str) -> list[float]:
     return [check_density(v, "--densities") for v in values]
 
 
-def prepare_out(path: str) -> Path:
-    from hwysim.errors import ConfigError
-
-    out = Path(path)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".write-test-{os.getpid()}"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as error:
-        raise ConfigError(f"--out {path} is not writable ({error.strerror})") from None
-    from hwysim.atomic import remove_stale_temporaries
-
-    remove_stale_temporaries(out)  # what a killed evaluation left (.results.json.tmp-<host>-<pid>)
-    return out
-
-
-def write_atomic(path: Path, text: str) -> None:
-    from hwysim.atomic import write_text_atomic
-
-    write_text_atomic(path, text)
-
-
 def run(args) -> int:
     from hwysim.errors import ConfigError
-    from hwysim.eval_protocol import evaluate_policies, parse_policy_names
+    from hwysim.eval_protocol import evaluate_into, parse_policy_names
     from hwysim.track import load_track
 
     densities = parse_densities(args.densities)
@@ -82,13 +58,7 @@ def run(args) -> int:
         if not Path(name).is_file():
             raise ConfigError(f"--checkpoint {name}: no such file")
     check_model_inputs(args.checkpoint, args.device)  # every input is good before --out is created
-    out = prepare_out(args.out)
-    result = evaluate_policies(track, policies, densities, args.episodes, args.seed, args.max_steps, args.envs,
-                               decision_period=args.decision_period, device=args.device,
-                               rrd_dir=out / "recordings" if args.rrd else None, rrd_episodes=args.rrd,
-                               progress=not args.no_progress)
-    write_atomic(out / "results.json", json.dumps(result["json"], indent=1, sort_keys=True))
-    write_atomic(out / "table.md", result["table"] + "\n")
-    print(result["table"])
-    print(f"\nper-episode figures: {out / 'results.json'}; table: {out / 'table.md'}")
+    evaluate_into(args.out, track, policies, densities, args.episodes, args.seed, args.max_steps, args.envs,
+                  decision_period=args.decision_period, device=args.device, rrd=args.rrd,
+                  progress=not args.no_progress)
     return 0

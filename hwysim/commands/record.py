@@ -18,9 +18,9 @@ import os
 from pathlib import Path
 
 from hwysim.commands.checks import check_model_inputs, require_at_least
+from hwysim.eval_defaults import EVAL_STEPS  # default --steps with --episode ID: eval's --max-steps
 
 POLICIES = ("expert", "keep-lane", "mobil", "left-camper")  # hwysim.eval_protocol.BUILTIN_POLICIES
-EVAL_STEPS = 20_000  # default --steps with --episode ID: `hwysim eval`'s default --max-steps
 SIMULATION_DEFAULTS = {"policy": "expert", "track": "eval", "episodes": 1, "density": 15.0, "steps": 3000}
 DEFAULT_LOG_EVERY = 5  # 10 Hz top-down scene: keeps the recording under ~10% of the rollout (hwysim/benchmarks/viz.py); 1 = 50 Hz
 
