@@ -1,4 +1,4 @@
-"""The rule-based expert of the paper (SPEC section 3), batched over environments.
+"""The rule-based expert of the paper (docs/concepts/expert.md), batched over environments.
 
 It sees only its neighbours: the vehicles in front of and behind the ego in its lane and in the lanes to its
 left and right (and the leaders of all lanes to its left, for the no-passing-on-the-right rule), within the

@@ -1,3 +1,3 @@
-from hwysim.cpu import preload_torch_openmp
+from hwysim.torch_openmp import preload_torch_openmp
 
-preload_torch_openmp()  # before numba's OpenMP layer loads: torch's OpenMP runtime spins only briefly (hwysim/cpu.py)
+preload_torch_openmp()  # before numba's OpenMP layer loads: torch's OpenMP runtime spins only briefly (hwysim/torch_openmp.py)

@@ -1,10 +1,10 @@
-"""How many threads to use, on a machine that may be doing something else too.
+"""How many threads numba uses, on a machine that may be doing something else too.
 
-Measured on the project's 2-core machine (issue 12): numba's OpenMP parallel regions wait for a descheduled
-thread, so beside one busy single-threaded process a collection took 41.4 s instead of 6.4 s. One thread
-took 11.2 s there, but 9.6 s quiet (two threads: 6.4 s). A passive OpenMP wait policy took 11.2 s busy but
-8.6 s quiet (collection opens several small parallel regions per step and pays for waking threads each time).
-So no fixed setting is right for both; the count is chosen by measuring:
+numba's OpenMP parallel regions wait for every thread of the team, so beside a busy process a descheduled
+thread stalls each region: all threads are fastest on a quiet machine and much slower on a busy one, where
+fewer threads win. No fixed count is right for both, so the count is chosen by measuring the work itself
+(the bench keys collect_samples_per_s_contended_fraction and collect_two_shards_fraction of `hwysim bench`
+show the effect; docs/results/performance.md has the figures):
 
 - `thread_cap`: at most the CPUs this process may run on (os.sched_getaffinity), capped by NUMBA_NUM_THREADS and
   OMP_NUM_THREADS where the user set them.
@@ -12,20 +12,9 @@ So no fixed setting is right for both; the count is chosen by measuring:
   real work, keeping the faster. A quiet machine stays at all threads; a busy one drops to one within a fraction
   of a second. Results do not depend on the thread count (every kernel splits independent environments), so the
   count may change at any step. `numba_thread_tuner()` is the one the rollout loop uses.
-- torch is different: its CPU kernels are NOT bit-identical across thread counts (checked: 3 Adam steps of the
-  small model at 1 vs 2 threads give other weights), so training and evaluation keep torch's thread count fixed
-  for a run. What they get instead is a short spin for torch's own OpenMP runtime (`preload_torch_openmp`, run
-  by `import hwysim`): its threads spin TORCH_SPIN_COUNT (3,000) iterations waiting for work, then sleep.
-  libgomp's default (300,000) lets a thread spin through its time slice while its partner is descheduled by
-  another process; passive (0) wakes a sleeping thread for each of the thousands of small parallel regions
-  of a training step. Measured 2026-12-15 (small swap_aux, batch 256, samples/s, quiet / beside one busy
-  process; bf16 then fp32 batch 64): passive 2,450-2,660 / 1,795, 1,075-1,289 / 1,259; spin 3,000
-  2,944-3,201 / 1,545-1,654, 1,887-1,973 / 902-909; 10,000 3,484-3,608 / 1,207-1,225, 2,142-2,212 / 592;
-  the default 3,755 / 217, 2,220 / 154. 3,000 is the largest spin tried that keeps every busy figure above
-  0.4 of its quiet one. (Before, torch waited passively: training beside a busy process took 50.6 s instead
-  of 89.2 s with the default, then with larger per-scalar token tensors where waking cost little.) torch
-  and numba load separate copies of libgomp, each reading GOMP_SPINCOUNT once when it loads, so torch's
-  copy gets the short spin and numba's keeps the default.
+
+torch is not tuned: its CPU kernels are not bit-identical across thread counts, so training and evaluation keep
+torch's count fixed for a run; its OpenMP runtime gets a short spin instead (hwysim/torch_openmp.py).
 
 HWYSIM_ADAPTIVE_THREADS=0 turns the tuner off (numba then keeps its own count, NUMBA_NUM_THREADS or all cores).
 """
@@ -33,10 +22,11 @@ from __future__ import annotations
 
 import os
 import statistics
-import sys
 import time
 from collections import deque
 from typing import Callable, Mapping
+
+import numba
 
 
 def available_cpus() -> int:
@@ -204,8 +194,6 @@ class NumbaThreadTuner(ThreadTuner):
     """ThreadTuner over numba.set_num_threads (the calling thread's count); close() restores the count it found."""
 
     def __init__(self, cap: int, start: int | None = None, **kwargs):
-        import numba
-
         self._restore = numba.get_num_threads()
         if start is None:
             start = _numba_choice if _numba_choice is not None else cap
@@ -218,15 +206,11 @@ class NumbaThreadTuner(ThreadTuner):
 
 
 def numba_thread_cap() -> int:
-    import numba
-
     return min(thread_cap(available_cpus(), os.environ), int(numba.config.NUMBA_NUM_THREADS))
 
 
 def numba_thread_tuner() -> ThreadTuner | FixedThreads:
     """The tuner the rollout loop ticks once per step; FixedThreads when there is nothing to choose."""
-    import numba
-
     current = numba.get_num_threads()
     if not adaptive_enabled(os.environ):
         return FixedThreads(current)  # numba's own count, untouched
@@ -234,41 +218,3 @@ def numba_thread_tuner() -> ThreadTuner | FixedThreads:
     if cap <= 1:  # e.g. an affinity mask of one CPU: numba's default count would still be all cores
         return FixedThreads(1, numba.set_num_threads, restore=current)
     return NumbaThreadTuner(cap)
-
-
-TORCH_SPIN_COUNT = 3000  # GOMP_SPINCOUNT of torch's OpenMP threads (see the module docstring)
-
-
-def preload_torch_openmp(environ=os.environ) -> str | None:
-    """Load torch's OpenMP runtime now, with GOMP_SPINCOUNT=TORCH_SPIN_COUNT, unless the user chose a policy.
-
-    libgomp reads its settings once, when it loads. torch ships its own copy (torch/lib/libgomp.so.1) and numba's
-    OpenMP layer loads the system one (libgomp.so.1.0.0); whichever loads first with the soname libgomp.so.1
-    serves torch too. So this runs at `import hwysim`, before any numba parallel region: torch's copy loads
-    with the short spin, the variable is removed again right after, and numba's copy (loaded later under its own name)
-    and child processes keep the default. Nothing is imported from torch (a few ms, no torch start-up); does
-    nothing when torch is already imported, not installed, or ships no libgomp. Returns the library loaded.
-    """
-    if "torch" in sys.modules or "OMP_WAIT_POLICY" in environ or "GOMP_SPINCOUNT" in environ:
-        return None
-    import ctypes
-    import glob
-    import importlib.util
-
-    try:
-        spec = importlib.util.find_spec("torch")
-    except (ImportError, ValueError):
-        return None
-    if spec is None or not spec.submodule_search_locations:
-        return None
-    libraries = sorted(glob.glob(os.path.join(list(spec.submodule_search_locations)[0], "lib", "libgomp*.so*")))
-    if not libraries:
-        return None
-    environ["GOMP_SPINCOUNT"] = str(TORCH_SPIN_COUNT)
-    try:
-        ctypes.CDLL(libraries[0])
-    except OSError:
-        return None
-    finally:
-        environ.pop("GOMP_SPINCOUNT", None)
-    return libraries[0]

@@ -1,4 +1,4 @@
-"""Closed-loop evaluation metrics (SPEC section 7, the paper's Table 2), as a rollout sink.
+"""Closed-loop evaluation metrics (the paper's Table 2; docs/concepts/evaluation.md), as a rollout sink.
 
 Per episode:
   speed_diff_mps       mean over steps of |v - local limit| [m/s]

@@ -1,4 +1,4 @@
-"""Observations of the ego, batched (SPEC section 2): the ego tuple and the object list.
+"""Observations of the ego, batched (docs/concepts/observations.md): the ego tuple and the object list.
 
 Ego tuple per environment: speed, local speed limit, lane ID, left / right lane available, Travel Assist
 state and direction, and the ego's global pose. Object list: up to N_OBJECTS traffic vehicles whose

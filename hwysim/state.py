@@ -83,7 +83,7 @@ CMD_LEFT = np.int64(1)
 CMD_RIGHT = np.int64(2)
 CMD_NAMES = ("keep", "left", "right")
 
-# Travel Assist states (ego ta_state), SPEC section 1
+# Travel Assist states (ego ta_state), docs/concepts/ego-and-travel-assist.md
 TA_NONE = np.int64(0)
 TA_INSTANTIATED = np.int64(1)
 TA_READY_TO_CHANGE = np.int64(2)

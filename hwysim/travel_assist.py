@@ -1,4 +1,4 @@
-"""The Travel Assist lane-change controller of the ego (SPEC section 1), one environment at a time.
+"""The Travel Assist lane-change controller of the ego (docs/concepts/ego-and-travel-assist.md), one environment at a time.
 
     None --request (lane exists)--> Instantiated --signal ta_signal_time--> Ready-to-change
     Ready-to-change --target lane safe--> Start-movement --lateral motion done--> Success --hold--> None

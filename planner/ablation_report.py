@@ -5,7 +5,7 @@ table.md    the paper's Table 2 layout: one row per variant (all seeds' episodes
             overtake ratio at every density; time to finish also with a 95 % bootstrap interval over seeds
             (10,000 resamples of the per-seed means, seeded); then the rules columns (completion, right
             passes, keep-right violations where `hwysim eval` reports them, collisions with ego fault); then
-            left and right lane changes and Travel Assist failures per episode (SPEC section 7).
+            left and right lane changes and Travel Assist failures per episode (docs/concepts/evaluation.md).
 offline.md  the validation metrics of each run's best.pt record (the validation batches its training used),
             mean ± std over seeds: step-0 and all-step lane-change macro-F1, step-0 recall per class and
             precision of left and right (n/a for runs from before the precision existed), speed MAE,

@@ -3,14 +3,11 @@
 PyTorch's CPU allocator hands every tensor's memory back to malloc when the tensor is freed, and glibc's malloc
 serves a block above its mmap threshold (32 MB at most) with a fresh mmap and unmaps it again on free. A
 training step of the `paper` preset allocates and frees tensors of up to 82 MB every step (the ResNet stem's
-(256, 64, 50, 25) activations and their gradients), so each step faults their pages in again: with the ResNet
-encoder alone (fp32, batch 256), its forward passes took 3-41 k minor page faults each and its backward passes
-20-40 k as glibc ships, none once this has run. Measured on the Sapphire Rapids (2026-12-18,
-`measure_train_samples_per_s`, paper swap_aux, fp32, batch 256, seven pairs of fresh processes alternated):
-94.8 samples/s against 89.7 without it (medians, 1.06x; faster in 6 of the 7 pairs), with a peak RSS of
-2,102 MB against 1,885 MB (medians). The small preset's
-tensors are small: three alternated rounds read 1,731 / 1,978 / 1,856 samples/s with it against 1,780 / 1,607 /
-1,659 without (ranges overlap).
+(256, 64, 50, 25) activations and their gradients), so each step faults their pages in again: tens of
+thousands of minor page faults per forward and backward pass as glibc ships, none once this has run. The paper
+preset trains a few per cent faster with it, for a somewhat higher peak memory (`hwysim bench` key
+train_samples_per_s_paper_cpu; docs/results/performance.md); the small preset's tensors are small and gain
+nothing measurable.
 
 `keep_freed_memory` turns mmap off for malloc (M_MMAP_MAX = 0, so every block comes from the heap) and keeps up
 to 2 GiB of freed memory at the heap's top instead of returning it (M_TRIM_THRESHOLD), so a step reuses the

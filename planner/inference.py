@@ -2,7 +2,7 @@
 
 In eval mode a BatchNorm is an affine map per channel, so conv -> BN equals one conv with scaled weights and
 a bias (torch.nn.utils.fusion.fuse_conv_bn_eval). Folding removes one pass over every feature map per layer
-(measured on the `small` preset at batch 50: 7,300 -> 7,700 decisions/s of the network alone). The outputs
+(a few per cent of a decision; `hwysim bench` key eval_policy_decisions_per_s_small). The outputs
 agree with the unfolded model to float32 rounding (~1e-7), and every rollout of a policy uses the folded
 network, so evaluation and `hwysim record` stay bit-identical to each other.
 """

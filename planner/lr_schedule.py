@@ -6,11 +6,8 @@
                every batch of every epoch. N is fixed when a run starts and kept in its checkpoint
                (train_config["lr_decay_steps"]), so a resumed run follows the uninterrupted run's rates.
 
-Measured (2026-12-15, the published ablation's data and settings, `transformer` seed 0, 1,954 steps of 256 at
-lr 1e-3, bf16): constant against cosine, validation loss 0.440 / 0.433, step-0 macro-F1 0.552 / 0.554, step-0
-speed MAE 0.76 / 0.73 m/s; closed loop (50 episodes per density) 203.1 / 217.1 / 231.0 s against 205.6 /
-218.8 / 231.8 s to finish, right passes 0.08 / 0.10 / 0.12 against 0.04 / 0.06 / 0.16 per episode. No clear
-difference at this budget, so the ablation keeps the constant rate.
+At the ablation's budget the cosine schedule gave no clear difference from the constant rate, offline or in
+closed loop (docs/results/ablation.md), so the ablation keeps the constant rate, the paper's.
 """
 from __future__ import annotations
 

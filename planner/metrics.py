@@ -1,4 +1,4 @@
-"""Offline metrics of the planner (SPEC section 6), accumulated over batches and reducible across DDP ranks.
+"""Offline metrics of the planner (docs/concepts/training.md), accumulated over batches and reducible across DDP ranks.
 
 Lane change (classes 0 keep, 1 left, 2 right, 3 transition; prediction = argmax of the logits). Reported
 twice: over ALL 5 future steps (keys `lc_*`) and at future step 0 only (keys `lc0_*`, the step the closed-loop

@@ -1,4 +1,4 @@
-"""Input and target normalisation of the planner (SPEC section 5: "inputs normalised with documented scales").
+"""Input and target normalisation of the planner (docs/concepts/planner.md): every scale documented here.
 
 One `Normaliser` is fitted on the TRAINING split (never on validation episodes), stored in the checkpoint
 (`to_dict`: plain floats and lists, so `torch.load(weights_only=True)` reads it) and applied by the same
@@ -34,8 +34,9 @@ Lane-ID images, uint8 -> float32 in [0, 1] by a 256-entry lookup table (`IMAGE_L
 """
 from __future__ import annotations
 
-import numba
 import numpy as np
+
+from planner.image_layout import apply_lut, lut_channels_last
 
 N_FRAMES = 6
 N_VEHICLES = 20
@@ -183,14 +184,14 @@ class Normaliser:
         """uint8 lane-ID images of any shape -> float32 in [0, 1] (one pass, about 1 ns per pixel)."""
         src = np.ascontiguousarray(images_uint8, dtype=np.uint8)
         out = np.empty(src.shape, np.float32)
-        _apply_lut(src.reshape(-1), self.lut, out.reshape(-1))
+        apply_lut(src.reshape(-1), self.lut, out.reshape(-1))
         return out
 
     def images_channels_last(self, images_uint8: np.ndarray) -> np.ndarray:
         """(B, T, H, W) uint8 lane-ID images -> (B, H, W, T) float32 in [0, 1], the same values as `images` laid
         out as the image encoder's channels_last input (planner/precision.py) in the same single pass; the
         training loader hands torch the (B, T, H, W) view of it (permute(0, 3, 1, 2)), so no layout copy."""
-        return _lut_channels_last(images_uint8, self.lut)
+        return lut_channels_last(images_uint8, self.lut)
 
     def speed(self, speed_ms):
         return ((np.asarray(speed_ms, np.float32) - self.speed_mean) / self.speed_std).astype(np.float32)
@@ -211,7 +212,7 @@ class Normaliser:
         the values of the float32 result cast to bfloat16 (what bf16 autocast does at the first convolution)
         in one pass, so neither the float32 array, the channels_last copy nor autocast's cast is made.
         """
-        import torch
+        import torch  # lazy: the numpy side (fit, the loader's arrays, to_dict) works without torch
 
         if images.dtype != torch.uint8:
             return images
@@ -226,11 +227,11 @@ class Normaliser:
 
     def _images_bf16_channels_last(self, images):
         """(B, T, H, W) uint8 CPU tensor -> (B, T, H, W) bfloat16 view of a (B, H, W, T) array."""
-        import torch
+        import torch  # lazy, as in images_torch
 
         if self._lut_bf16_bits is None:  # (256,) int16: the bit patterns of torch's float32 -> bf16 rounding
             self._lut_bf16_bits = torch.from_numpy(self.lut).to(torch.bfloat16).view(torch.int16).numpy()
-        out = _lut_channels_last(images.numpy(), self._lut_bf16_bits)  # (B, H, W, T) int16 bf16 bit patterns
+        out = lut_channels_last(images.numpy(), self._lut_bf16_bits)  # (B, H, W, T) int16 bf16 bit patterns
         return torch.from_numpy(out).view(torch.bfloat16).permute(0, 3, 1, 2)  # channels_last strides
 
     def speed_to_ms(self, speed):
@@ -239,7 +240,7 @@ class Normaliser:
 
     def points_to_m(self, points):
         """Normalised points / control points (..., 2) -> metres."""
-        import torch
+        import torch  # lazy, as in images_torch
 
         scale = self.points_scale
         if isinstance(points, torch.Tensor):
@@ -248,53 +249,6 @@ class Normaliser:
 
     def car_network_to_m(self, values):
         return values * self.car_network_std + self.car_network_mean
-
-
-@numba.njit(cache=True, nogil=True)
-def _apply_lut(src, lut, dst):  # (n,) uint8, (256,) float32, (n,) float32
-    for i in range(src.size):
-        dst[i] = lut[src[i]]
-
-
-def _lut_channels_last(images_uint8: np.ndarray, lut: np.ndarray) -> np.ndarray:
-    """(B, T, H, W) uint8 -> (B, H, W, T) lut[pixel] in lut's dtype, in one pass."""
-    src = np.ascontiguousarray(images_uint8, dtype=np.uint8)
-    B, T, H, W = src.shape
-    out = np.empty((B, H, W, T), lut.dtype)
-    _apply_lut_channels_last(src, lut, out)
-    return out
-
-
-@numba.njit(cache=True, nogil=True)
-def _apply_lut_channels_last(src, lut, dst):  # (B, T, H, W) uint8, (256,) float32 or int16, (B, H, W, T) as lut
-    for b in range(src.shape[0]):
-        for r in range(src.shape[2]):
-            for c in range(src.shape[3]):
-                for t in range(src.shape[1]):
-                    dst[b, r, c, t] = lut[src[b, t, r, c]]
-
-
-@numba.njit(cache=True, nogil=True)
-def gather_images(ring, rows, slots, valid, lut, dst):
-    """dst[b, k] = lut[ring[rows[b], slots[b, k]]] where valid[b, k], else lut[0] (the value of an all-zero
-    image, as the training loader gives a frame before the episode start): one pass, gather and LUT fused.
-
-    ring (E, S, H, W) uint8 images; rows (B,) int64; slots (B, K) int64; valid (B, K) bool;
-    lut (256,) float32; dst (B, K, H, W) float32 (what the learned policy's decision gathers: 6 history
-    images per deciding environment, each stored once in the ring). Serial: called between torch's parallel
-    regions, a numba prange region here waited on torch's spinning threads (measured 20x slower).
-    """
-    n_images = slots.shape[0] * slots.shape[1]
-    for i in range(n_images):
-        b, k = i // slots.shape[1], i % slots.shape[1]
-        out = dst[b, k]
-        if not valid[b, k]:
-            out[:] = lut[0]
-            continue
-        src = ring[rows[b], slots[b, k]]
-        for r in range(src.shape[0]):
-            for c in range(src.shape[1]):
-                out[r, c] = lut[src[r, c]]
 
 
 def _mean_std(values: np.ndarray) -> tuple[float, float]:

@@ -1,4 +1,4 @@
-"""The learned planner behind the rollout's policy interface (SPEC section 5, inference).
+"""The learned planner behind the rollout's policy interface (inference; docs/concepts/planner.md).
 
 Every step the policy stores the observation of every environment in a ring buffer of the last 5 s
 (251 steps at 50 Hz). Every `decision_period` seconds (counted from the episode start) it builds, for the
@@ -21,9 +21,10 @@ import torch
 from hwysim.raster import IMAGE_COLS, IMAGE_ROWS, render_lane_images
 from hwysim.state import CMD_KEEP
 from planner.checkpoint import load_planner
+from planner.image_layout import gather_images
 from planner.inference import inference_network
 from planner.losses import bezier_points, bezier_times
-from planner.normalise import OBJECT_COLUMNS, cell_validity, gather_images, object_features
+from planner.normalise import OBJECT_COLUMNS, cell_validity, object_features
 
 N_FRAMES = 6
 FRAME_STEPS = 50  # 1 s at 50 Hz

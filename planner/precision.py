@@ -9,23 +9,17 @@
           so no loss scaling is needed.
 
 The image encoder's weights and its input images are in channels_last memory format, in both precisions
-(oneDNN's convolutions prefer NHWC, above all the small preset's 4x4 patchify stem over 6 input channels).
-Measured on the Sapphire Rapids, samples/s of forward + backward + Adam (swap_aux, batch 256 unless said):
-small fp32, quiet, the layout alternated with the code before it, three rounds each (2026-12-15):
-contiguous 2,376-2,568 (median 2,467), channels_last 2,913-3,228 (median 3,051), 1.24x; the stem's
-convolution + BN + ReLU + the next convolution, forward and backward, 28-29 ms contiguous against 10-11 ms.
-paper fp32, quiet: 104.8 / 113.5 contiguous against 106.1 / 108.9 channels_last (no difference); since then
-the ResNet's last two stages run in NCHW on a CPU, faster than either (ResNet18.use_cpu_layout). Earlier, one
-thread with the other core busy: paper batch 64: bf16 channels_last 77-81, bf16 contiguous 67-72; small bf16
-channels_last 1,331-1,493, contiguous 1,378-1,431. On the GPU the layout is not measured (no GPU here).
-The trainer hands the CPU its images already in channels_last: fp32 as float32 from the loader
+(oneDNN's convolutions prefer NHWC, above all the small preset's 4x4 patchify stem over 6 input channels:
+the small preset trains about a quarter faster in channels_last, `hwysim bench` key
+train_samples_per_s_small_cpu). The paper preset's ResNet runs its last two stages in NCHW on a CPU
+(ResNet18.use_cpu_layout), where oneDNN's NHWC convolutions are slow on small maps. The trainer hands the CPU its images already in channels_last: fp32 as float32 from the loader
 (Normaliser.images_channels_last), bf16 as uint8 turned into bf16 channels_last in the training process
 (Normaliser.images_torch), so neither the layout copy nor autocast's cast happens there. The layout changes
 no value a checkpoint stores (a checkpoint loads into either layout).
 
 bf16 is refused (ConfigError, exit 2) on a CPU without native bf16 instructions (AVX512-BF16 or AMX-BF16):
-there oneDNN would emulate bf16 (conversions around fp32 arithmetic), so it would bring no speed (not measured
-here: this machine has AMX). On CUDA it needs a GPU with bf16 (Ampere or newer).
+there oneDNN would emulate bf16 (conversions around fp32 arithmetic), so it would bring no speed. On CUDA it
+needs a GPU with bf16 (Ampere or newer).
 """
 from __future__ import annotations
 

@@ -97,11 +97,9 @@ class ResNet18(nn.Module):
         """The memory layout oneDNN trains fastest on a CPU (in place; values unchanged): the stem and the first
         two stages in channels_last, the last two (256 and 512 channels on 7 x 4 and 4 x 2 maps for the 100 x 50
         input) in contiguous NCHW, where oneDNN's NHWC convolutions are slow on such small maps (the 512-channel
-        3x3 convolution, forward + backward, batch 256: about 187 ms NCHW against 284 ms NHWC).
-
-        Measured on the Sapphire Rapids (2 threads, fp32, forward + backward + Adam of the encoder alone, batch
-        256, five alternated rounds, medians): channels_last everywhere 99.8 samples/s, this layout 111.6 (1.12x);
-        in bf16 the two are level (189.0 against 187.8)."""
+        3x3 convolution's forward + backward is about a third faster in NCHW there). In fp32 the encoder trains
+        about a tenth faster this way than in channels_last everywhere; in bf16 the two are level (`hwysim bench`
+        keys train_samples_per_s_paper_cpu and train_samples_per_s_paper_cpu_bf16)."""
         self.to(memory_format=torch.channels_last)
         self.contiguous_from_stage = 2
         for stage in self.stages[self.contiguous_from_stage:]:

@@ -1,4 +1,4 @@
-"""`hwysim train`: supervised training of the planner variants (SPEC section 6).
+"""`hwysim train`: supervised training of the planner variants (docs/concepts/training.md).
 
     hwysim train --data DATA --out RUN --model swap_aux [--preset small|paper] [--epochs 10] [--batch-size 256]
                  [--lr 1e-4] [--lr-schedule constant|cosine] [--lr-decay-steps N] [--seed 0] [--workers 0]

@@ -220,7 +220,7 @@ print(sorted(line.split()[-1] for line in open("/proc/self/maps") if "libgomp" i
 
 @pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="reads /proc/self/maps")
 def test_torch_openmp_spins_briefly_and_numba_keeps_the_default():
-    from hwysim.cpu import TORCH_SPIN_COUNT
+    from hwysim.torch_openmp import TORCH_SPIN_COUNT
 
     pytest.importorskip("torch")
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
@@ -236,7 +236,7 @@ def test_torch_openmp_spins_briefly_and_numba_keeps_the_default():
 
 
 def test_a_users_wait_policy_is_left_alone():
-    from hwysim.cpu import preload_torch_openmp
+    from hwysim.torch_openmp import preload_torch_openmp
 
     assert preload_torch_openmp({"OMP_WAIT_POLICY": "ACTIVE"}) is None
     assert preload_torch_openmp({"GOMP_SPINCOUNT": "1000"}) is None

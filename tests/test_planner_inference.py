@@ -7,7 +7,8 @@ import torch
 
 from planner.inference import inference_network
 from planner.model import Planner, make_config
-from planner.normalise import gather_images, image_lut
+from planner.image_layout import gather_images
+from planner.normalise import image_lut
 
 
 def inputs(batch: int, seed: int = 0) -> dict:

@@ -322,9 +322,9 @@ _NOJIT_SCRIPT = """
 import sys
 import numba
 import numpy as np
-from hwysim import raster
+from hwysim import raster_kernels
 from hwysim.raster import render_lane_images
-assert numba.config.DISABLE_JIT and not hasattr(raster._render_one, "signatures")  # plain Python
+assert numba.config.DISABLE_JIT and not hasattr(raster_kernels.render_one, "signatures")  # plain Python
 from hwysim.track import load_track
 args = np.load(sys.argv[1])
 track = load_track(str(args["track"]))

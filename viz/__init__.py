@@ -1,4 +1,4 @@
-"""Rerun recordings of hwysim episodes (SPEC section 8). Nothing here simulates; rerun is imported lazily.
+"""Rerun recordings of hwysim episodes (docs/concepts/recordings.md). Nothing here simulates; rerun is imported lazily.
 
     viz.recording.RerunSink     rollout sink: one .rrd per episode (hwysim.rollout.run_episodes)
     viz.replay                  a collected dataset's episode as a recording, from the stored columns

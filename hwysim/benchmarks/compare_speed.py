@@ -2,7 +2,7 @@
 
     python -m hwysim.benchmarks.compare_speed [--seconds 10] [--json]
 
-Settings (those of the issue that asked for the comparison): 50 Hz simulation, a decision every 0.1 s (5
+Settings (the same for every library): 50 Hz simulation, a decision every 0.1 s (5
 simulation steps per environment step), about 50 vehicles per environment, random discrete actions.
 hwysim: HighwayVectorEnv with 64 and 256 environments (object-list observation); EnvPool: `highway-v0`,
 64 environments on as many threads as numba uses; highway-env: one `highway-v0` (Python). Each library is

@@ -1,6 +1,6 @@
 """`hwysim bench`: the simulator's speed, compile times and traffic health, as one JSON object.
 
-Figures (medians over repeats after warm-up; this machine is shared and noisy):
+Figures (medians over repeats after warm-up, so that a shared, noisy machine moves them less):
   sim_vehicle_updates_per_s   vehicles advanced per second, 256 envs x ~100 vehicles, 3 lanes, lane changes on,
                               20 ms steps, 10 steps per `BatchSim.step` call (n_substeps=10, the ego command held)
   sim_env_steps_per_s         environment-steps per second in the same run

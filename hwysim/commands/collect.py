@@ -24,7 +24,7 @@ def register(sub) -> None:
                    help="steps before a command that carry its label (default: 13: 13.3 labelled samples per "
                         "command over 10,000-step episodes, the paper's 69,119 / 5,147 = 13.4; dataset/process.py)")
     p.add_argument("--label-signalling", action="store_true",
-                   help="also label the steps while the Travel Assist signals the change (SPEC section 4's wording)")
+                   help="also label the steps while the Travel Assist signals the change (the paper's wording, docs/concepts/dataset.md)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")

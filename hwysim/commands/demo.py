@@ -15,12 +15,10 @@ from hwysim.commands.checks import require_at_least
 SETTINGS = {
     # collection: episodes x steps on the train track; training: optimiser steps of `batch` samples (small preset);
     # evaluation: episodes per density on the unseen eval track, step budget, recordings per policy/density.
-    # The default's model drives about as fast as the expert (2026-12-18, 10 episodes per density on the eval
-    # track, seed 0, time to finish 207.5 / 224.4 / 236.8 s at 5 / 15 / 25 veh/km against the expert's 219.2 /
-    # 226.7 / 243.4). Before, with 24 episodes and 400 steps of 64, it took 252.5 / 247.7 / 258.9 s: too few
-    # distinct episodes (with 96 episodes and the old 400 steps of 64: 234.4 / 233.7 / 243.2 s). Collecting 96
-    # episodes takes about 5 s; training 400 steps of 256 about 60 s. 4 evaluation episodes per density (2
-    # before) cost 2 s more as one wave of 24 environments, and scatter less.
+    # The default is the smallest run whose model drives about as fast as the expert on the eval track (time to
+    # finish per density; the demo's table prints both rows): fewer episodes give too few distinct scenes to learn
+    # from, fewer or smaller steps an undertrained model. 4 evaluation episodes per density run as one wave of
+    # environments and scatter less than 2. Figures: docs/results/performance.md.
     "default": dict(episodes=96, steps_per_episode=3000, train_steps=400, batch=256, eval_episodes=4,
                     eval_max_steps=20_000, rrd=1),
     "quick": dict(episodes=4, steps_per_episode=800, train_steps=4, batch=64, eval_episodes=1, eval_max_steps=600,

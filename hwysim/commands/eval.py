@@ -1,4 +1,4 @@
-"""`hwysim eval`: closed-loop evaluation on the unseen track, the paper's Table 2 (SPEC section 7)."""
+"""`hwysim eval`: closed-loop evaluation on the unseen track, the paper's Table 2 (docs/concepts/evaluation.md)."""
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,4 +1,4 @@
-"""Expert rollouts -> raw per-step records -> processed samples -> shards (SPEC section 4).
+"""Expert rollouts -> raw per-step records -> processed samples -> shards (docs/concepts/dataset.md; storage: docs/reference/formats.md).
 
 Episodes are cut into work units of `episodes_per_shard`; unit u becomes shard u, written atomically, so a
 killed run loses at most the units in progress and `--resume` redoes exactly those. Machines split the work

@@ -1,4 +1,4 @@
-"""Processing of one recorded episode into training samples (SPEC section 4), plain numpy.
+"""Processing of one recorded episode into training samples (docs/concepts/dataset.md), plain numpy.
 
     raw steps t = 0 .. T-1 (the observation at t, the expert's command at t, then the simulator step)
     collision episodes: the last PRE_COLLISION_STEPS (5 s) before the collision are dropped
@@ -14,8 +14,8 @@ Augmentation window. The paper turns 5,147 raw commands into 69,119 labelled sam
 default, augment_steps = AUGMENT_STEPS = 13 without the signalling steps, labels the command's step and the
 13 before it (0.26 s): 14 per command, fewer for a command at the episode start (the expert often commands
 at step 0) or in the dropped tail, so 13.3 per command over 32 episodes of the paper's 10,000 steps.
-SPEC section 4's wording (about 20 steps before the command plus the 1 s of signalling) is augment_steps =
-20, label_signalling = True: 70.5 per command over the same episodes. Both are `hwysim collect` flags (--augment-steps,
+The paper's wording (about 20 steps before the command plus the 1 s of signalling; docs/concepts/dataset.md)
+is augment_steps = 20, label_signalling = True: 70.5 per command over the same episodes. Both are `hwysim collect` flags (--augment-steps,
 --label-signalling) and are stored in the dataset's manifest.
 """
 from __future__ import annotations

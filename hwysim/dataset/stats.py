@@ -1,4 +1,4 @@
-"""The paper's Table 1 rows for a collected dataset (SPEC section 4, `hwysim stats`)."""
+"""The paper's Table 1 rows for a collected dataset (`hwysim stats`; docs/concepts/dataset.md)."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,7 +6,7 @@ import numpy as np
 from hwysim.dataset.reader import Dataset
 from hwysim.dataset.schema import LABEL_LEFT, LABEL_RIGHT, LABEL_TRANSITION
 
-PAPER_TABLE1 = {  # the OSHA dataset of the paper (its Table 1 and SPEC section 4), quoted exactly
+PAPER_TABLE1 = {  # the OSHA dataset of the paper (its Table 1; docs/concepts/dataset.md), quoted exactly
     "samples_raw": 8_970_692, "samples_processed": 8_206_442, "episodes": 900, "episodes_processed": 834,
     "samples_per_episode_raw": 10_000, "samples_per_episode_processed": 9_839,
     "lane_change_commands_raw": 5_147, "lane_change_commands_processed": 69_119,
