@@ -67,7 +67,8 @@ def main(argv=None) -> dict:
     collisions = sum(r["collision"] for r in rows)
     print(f"{len(rows)} expert episodes of {args.steps} steps at {args.density:g} veh/km on {track.name}: "
           f"mean ego speed {speeds_kmh.mean():.1f} km/h, {collisions} collisions")
-    return {"track": track.name, "episodes": len(rows), "mean_speed_kmh": float(speeds_kmh.mean()), "collisions": int(collisions), "error": error}
+    return {"track": track.name, "episodes": len(rows), "mean_speed_kmh": float(speeds_kmh.mean()),
+            "collisions": int(collisions), "error": error}
 
 
 if __name__ == "__main__":

@@ -2,8 +2,12 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
+from hwysim.commands import (
+    ablation, bench, checks, collect, demo, eval as eval_command, record, simulate, stats, track, train, view,
+)
 from hwysim.errors import ConfigError
 
 
@@ -15,10 +19,6 @@ class OneLineParser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from hwysim.commands import (
-        ablation, bench, collect, demo, eval as eval_command, record, simulate, stats, track, train, view,
-    )
-
     parser = OneLineParser(prog="hwysim", description="Fast vectorised highway traffic simulator and learned "
                                                       "tactical planner (the SwapTransformer pipeline).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
@@ -33,11 +33,10 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
-    from hwysim.commands.checks import check_args
-    from hwysim.track import TrackError
+    from hwysim.track import TrackError  # lazy: hwysim.track loads numba, which `hwysim --help` must not
 
     try:
-        check_args(args)  # every flag, path and size estimate, before the command reads or writes anything
+        checks.check_args(args)  # every flag, path and size estimate, before the command reads or writes anything
         return int(args.run(args) or 0)
     except (ConfigError, TrackError) as error:
         print(f"hwysim {args.command}: error: {error}", file=sys.stderr)
@@ -47,8 +46,6 @@ def main(argv=None) -> int:
               f"use fewer environments or shorter episodes)", file=sys.stderr)
         return 1
     except BrokenPipeError:  # the reader of stdout went away (`hwysim stats DIR | head`): stop quietly
-        import os
-
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
         return 141
     except OSError as error:  # disk full, a folder removed under us, ...: the environment, not the input

@@ -6,6 +6,10 @@ import os
 import time
 from pathlib import Path
 
+from tqdm import tqdm
+
+from expert.reference import ReferencePolicy
+from expert.rule_based import ExpertPolicy
 from hwysim.atomic import remove_stale_temporaries, write_text_atomic
 from hwysim.errors import ConfigError
 from hwysim.eval_metrics import MetricsSink, format_table, summarise
@@ -57,12 +61,8 @@ def parse_policy_names(values: list[str]) -> list[str]:
 def make_policy(name: str, sim, decision_period: float, device: str):
     """(policy, label): a built-in policy (BUILTIN_POLICIES), or a model loaded from a checkpoint file."""
     if name == POLICY_EXPERT:
-        from expert.rule_based import ExpertPolicy
-
         return ExpertPolicy(sim), POLICY_EXPERT
     if name in BUILTIN_POLICIES:
-        from expert.reference import ReferencePolicy
-
         return ReferencePolicy(sim, name), name
     from planner.policy import ModelPolicy  # torch only when a model is evaluated
 
@@ -91,8 +91,6 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
     timings = {}
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=len(specs) * len(policies), unit="episode", desc="eval", dynamic_ncols=True)
     for name in policies:
         sim = BatchSim(track, min(n_envs, len(specs)), max_density_per_km=max(max(densities), 1.0), params=params)
@@ -101,7 +99,7 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
         sinks: list[Sink] = [metrics]
         recorder = None
         if rrd_dir is not None and rrd_episodes > 0:
-            from viz.recording import PredictionFeed, RerunSink
+            from viz.recording import PredictionFeed, RerunSink  # lazy: rerun (the viz extra) only with --rrd
 
             recorded = [s.episode for k in range(len(densities))
                         for s in specs[k * episodes:k * episodes + rrd_episodes]]

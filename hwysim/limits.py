@@ -66,7 +66,7 @@ def sim_bytes(n_envs: int, max_density_per_km: float, ref_length_m: float) -> in
 def collect_bytes(n_envs: int, episodes_per_shard: int, steps_per_episode: int) -> int:
     """[B] estimated memory of a collection's buffers: the raw (E, steps) columns of every environment plus
     the processed samples of the work units in progress (about one unit per batch of environments)."""
-    from hwysim.dataset.schema import bytes_per_sample
+    from hwysim.dataset.schema import bytes_per_sample  # lazy: numpy, which `hwysim --help` needs not
 
     episodes_held = int(n_envs) + int(episodes_per_shard)
     return episodes_held * int(steps_per_episode) * bytes_per_sample()

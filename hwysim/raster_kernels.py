@@ -1,5 +1,7 @@
 """The lane-ID image renderer's numba kernels and the track's piece table (hwysim/raster.py is the interface).
 
+(One file: the piece and candidate table columns below are shared by every kernel; numba compiles them together.)
+
 How it is fast (5000 pixels per image; ~150k images/s on one core here, see hwysim/benchmarks/raster.py).
 Per image, the ego's distance to every "piece" of the reference line is computed once (pieces = the track's
 straights, and its arcs cut into pieces of at most 180 deg); only pieces within ``dmin + 2 * COVER_RADIUS_M``

@@ -1,5 +1,7 @@
 """Tracks: closed one-way multi-lane loops built from straights and circular arcs.
 
+(One file: the TOML format below and its validation are one contract, kept beside the Track they build.)
+
 Conventions (SI units inside; km/h only in TOML, as ``limit_kmh``):
     * The reference line is the centre of lane 0. Lane 0 is the RIGHTMOST lane, lane n_lanes-1 the
       leftmost (right-hand traffic). Lane k's centre is at lateral offset d = k * lane_width [m]; d is

@@ -92,7 +92,7 @@ def write_curves_png(path: Path, runs: list[dict]) -> bool:
 
 def write_curves_rrd(path: Path, runs: list[dict]) -> bool:
     try:
-        import rerun as rr
+        import rerun as rr  # lazy: rerun is optional (the viz extra)
     except ImportError:
         return False
     tmp = path.with_name(temp_name(path.name))

@@ -18,12 +18,15 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from hwysim.atomic import write_text_atomic
 from planner.ablation import TIMING_NAME, reference_policies, run_name, runs_of
+from planner.ablation_plots import write_curves_png, write_curves_rrd
 
 MAIN_METRICS = (("speed_diff_mps", "Speed diff (m/s)", 2), ("time_to_finish_s", "Time to finish (s)", 1),
                 ("left_overtake_ratio", "Left overtake ratio", 3))
@@ -65,8 +68,6 @@ def _episodes(path: Path) -> list[dict]:
 
 
 def _checkpoint(path: Path) -> dict:
-    import torch
-
     return torch.load(path, weights_only=True, map_location="cpu")
 
 
@@ -190,10 +191,6 @@ def _write_text(path: Path, text: str) -> None:
 
 def write_reports(settings, out: Path) -> dict:
     """Write table.md, offline.md, results.json, curves.png and curves.rrd; returns {"png": bool, "rrd": bool}."""
-    from dataclasses import asdict
-
-    from planner.ablation_plots import write_curves_png, write_curves_rrd
-
     data = collect(settings, out)
     _write_text(out / "table.md", table_md(data, settings))
     _write_text(out / "offline.md", offline_md(data))

@@ -36,6 +36,8 @@ import torch
 
 from hwysim.atomic import temp_name
 from hwysim.errors import ConfigError
+from planner.model import ModelConfig, Planner
+from planner.normalise import Normaliser
 
 CHECKPOINT_KIND = "hwysim-planner-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -147,9 +149,6 @@ def set_rng_state(state: dict) -> None:
 # ---------------------------------------------------------------------------------------------- inference
 def load_planner(path, map_location="cpu"):
     """(model in eval mode, Normaliser, checkpoint dict) for inference from a training checkpoint."""
-    from planner.model import ModelConfig, Planner
-    from planner.normalise import Normaliser
-
     data = load_checkpoint(path, map_location=map_location)
     try:
         config = ModelConfig.from_dict(data["model_config"])

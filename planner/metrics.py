@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.distributed as dist
 
 from planner.losses import bezier_points, bezier_times
 
@@ -85,8 +86,6 @@ class MetricAccumulator:
 
     def all_reduce(self) -> None:
         """Sum the state over the DDP ranks (no-op without an initialised process group)."""
-        import torch.distributed as dist
-
         if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
             state = self.state.cuda() if dist.get_backend() == "nccl" else self.state.clone()
             dist.all_reduce(state)

@@ -1,5 +1,7 @@
 """The planner network: SwapTransformer (Shamsoshoara et al., arXiv 2401.01425) and its four baselines.
 
+(One file: the five variants are one model whose parts switch by name; split, the switches would be spread out.)
+
 One model definition, `Planner`, covers the five variants by name (`ModelConfig.variant`):
 
     mlp               flattened object history + image vector -> MLP                  (no attention)

@@ -30,7 +30,7 @@ def write_metrics_jsonl(path: Path, history: list[dict]) -> None:
 def write_rerun(path: Path, curves: dict, history: list[dict], recording_id: str) -> bool:
     """Training curves as Rerun scalars; False (and no file) when rerun-sdk is not installed."""
     try:
-        import rerun as rr
+        import rerun as rr  # lazy: rerun is optional (the viz extra); without it no training.rrd
     except ImportError:
         return False
     tmp = path.with_name(temp_name(path.name))

@@ -254,7 +254,8 @@ def train_loop(opts, out, dataset, track, split, normaliser, counts, weights, co
     if is_main and opts.rerun and rerun_written is False:
         print("train: rerun-sdk is not installed; no training.rrd written (pip install rerun-sdk)")
     return {"out": str(out), "epochs_done": epoch, "global_step": global_step, "history": history, "best": best,
-            "parameters": n_params, "class_weights": [float(w) for w in weights], "class_counts": [int(c) for c in counts],
+            "parameters": n_params, "class_weights": [float(w) for w in weights],
+            "class_counts": [int(c) for c in counts],
             "seconds": time.perf_counter() - t_start, "samples": samples_seen * world}
 
 

@@ -23,7 +23,7 @@ SERIES_WINDOW_S = 30.0  # time-series views show the last 30 s before the time c
 def default_blueprint(play_state: str | None = None):
     """The layout above. play_state "following" opens at the end of the recording (used for screenshots);
     None leaves the viewer's default (it plays from the start)."""
-    import rerun.blueprint as rrb
+    import rerun.blueprint as rrb  # lazy: rerun is optional (the viz extra)
 
     window = rrb.VisibleTimeRange(TIMELINE, start=rrb.TimeRangeBoundary.cursor_relative(seconds=-SERIES_WINDOW_S),
                                   end=rrb.TimeRangeBoundary.cursor_relative(seconds=5.0))

@@ -71,7 +71,7 @@ def road_geometry(track) -> dict:
 
 def road_entities(track, root: str = "scene/world/road") -> list:
     """(entity, archetype) pairs of the static road, to log with static=True."""
-    import rerun as rr
+    import rerun as rr  # lazy: rerun is optional (the viz extra)
 
     g = road_geometry(track)
     out = [(f"{root}/surface", rr.LineStrips2D(g["surface"], radii=g["surface_half_width"],

@@ -1,5 +1,7 @@
 """Write one EpisodeTrace as one .rrd file, column-wise (`send_columns`), with the default blueprint inside.
 
+(One file: it is the recording layout below, entity by entity; each entity's writer sits beside its line.)
+
 Recording layout (entity paths; "static" = logged once, "T/S/I" = the trace's rates, see viz.trace):
 
     /info                               TextDocument, static: episode, track, policy, seed, density, end
@@ -55,7 +57,7 @@ def write_episode_rrd(path, track, trace: EpisodeTrace, recording_id: str | None
     same episode apart (the viewer merges recordings that share an id)."""
     import uuid
 
-    import rerun as rr
+    import rerun as rr  # lazy: rerun is optional (the viz extra)
 
     from viz.blueprint import default_blueprint
 
@@ -87,7 +89,7 @@ def _times(trace: EpisodeTrace, rows=None) -> list:
 
 
 def _step_times(trace: EpisodeTrace, steps) -> list:
-    import rerun as rr
+    import rerun as rr  # lazy: rerun is optional (the viz extra)
 
     steps = np.asarray(steps, np.int64)
     dt_ns = int(round(float(trace.dt) * 1e9))  # integer nanoseconds: step x 0.02 s exactly
@@ -147,7 +149,7 @@ def _static_entities(track) -> list:
 
 
 def _build_static_entities(track) -> list:
-    import rerun as rr
+    import rerun as rr  # lazy: rerun is optional (the viz extra)
 
     from viz.road import road_entities
 
@@ -186,7 +188,7 @@ def _build_static_entities(track) -> list:
 
 
 def _log_static(rec, track, trace: EpisodeTrace) -> None:
-    import rerun as rr
+    import rerun as rr  # lazy: rerun is optional (the viz extra)
 
     for entity, archetype in _static_entities(track):
         rec.log(entity, archetype, static=True)
@@ -216,7 +218,7 @@ def _info_markdown(track, trace: EpisodeTrace) -> str:
 
 # ---------------------------------------------------------------------------------------------- scene
 def _log_scene(rec, trace: EpisodeTrace) -> None:
-    import rerun as rr
+    import rerun as rr  # lazy: rerun is optional (the viz extra)
 
     rows = np.asarray(trace.scene_rows, np.int64)
     n_scene = rows.shape[0]
@@ -323,7 +325,7 @@ def _log_scene(rec, trace: EpisodeTrace) -> None:
 # ---------------------------------------------------------------------------------------------- lane image
 def _log_lane_images(rec, track, trace: EpisodeTrace) -> None:
     import pyarrow as pa
-    import rerun as rr
+    import rerun as rr  # lazy: rerun is optional (the viz extra)
 
     from hwysim.raster import IMAGE_COLS, IMAGE_ROWS, render_lane_images
 
@@ -352,7 +354,7 @@ def _log_lane_images(rec, track, trace: EpisodeTrace) -> None:
 
 # ---------------------------------------------------------------------------------------------- series
 def _log_series(rec, trace: EpisodeTrace) -> None:
-    import rerun as rr
+    import rerun as rr  # lazy: rerun is optional (the viz extra)
 
     times = _times(trace)
     ones = np.ones(len(trace))
@@ -431,7 +433,7 @@ def event_entries(trace: EpisodeTrace) -> list[tuple[int, str, str]]:
 
 
 def _log_events(rec, trace: EpisodeTrace) -> None:
-    import rerun as rr
+    import rerun as rr  # lazy: rerun is optional (the viz extra)
 
     entries = event_entries(trace)
     if not entries:

@@ -15,6 +15,7 @@ import argparse
 import json
 import time
 
+import numba
 import numpy as np
 
 
@@ -28,7 +29,7 @@ def _timed(step, seconds: float, per_call: int) -> float:
 
 
 def hwysim_rates(n_envs: int, seconds: float) -> dict:
-    from hwysim.benchmarks.gym import _config
+    from hwysim.benchmarks.gym import _config  # lazy: the gym extra, only when hwysim is measured
     from hwysim.gym import HighwayVectorEnv
 
     envs = HighwayVectorEnv(n_envs, _config("train"))
@@ -40,7 +41,7 @@ def hwysim_rates(n_envs: int, seconds: float) -> dict:
 
 
 def envpool_rates(n_envs: int, threads: int, seconds: float) -> dict:
-    import envpool
+    import envpool  # lazy: measured only where it imports (its own environment)
 
     env = envpool.make("highway-v0", env_type="gymnasium", num_envs=n_envs, num_threads=threads,
                        simulation_frequency=50, policy_frequency=10, vehicles_count=50, duration=10_000,
@@ -52,7 +53,7 @@ def envpool_rates(n_envs: int, threads: int, seconds: float) -> dict:
 
 
 def highway_env_rates(seconds: float) -> dict:
-    import gymnasium
+    import gymnasium  # lazy: measured only where highway-env imports
     import highway_env  # noqa: F401  registers highway-v0
 
     env = gymnasium.make("highway-v0", config={"simulation_frequency": 50, "policy_frequency": 10,
@@ -75,8 +76,6 @@ def main(argv=None) -> dict:
     p.add_argument("--seconds", type=float, default=10.0, help="timed seconds per measurement")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    import numba
-
     threads = int(numba.config.NUMBA_NUM_THREADS)
     runs = {"hwysim_64_envs": lambda: hwysim_rates(64, args.seconds),
             "hwysim_256_envs": lambda: hwysim_rates(256, args.seconds),

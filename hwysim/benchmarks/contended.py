@@ -106,7 +106,8 @@ def measure_contended(results: dict, quick: bool, track_name: str = "train") -> 
     """The contended keys and their fractions; `results` may hold the bench's quiet collect_samples_per_s."""
     config = collect_config(quick)
     out = {}
-    quiet_collect = results.get("collect_samples_per_s") or measure_collect(track_name, **config)["collect_samples_per_s"]
+    quiet_collect = (results.get("collect_samples_per_s")
+                     or measure_collect(track_name, **config)["collect_samples_per_s"])
     with busy_competitor():
         out["collect_samples_per_s_contended"] = measure_collect(track_name, **config)["collect_samples_per_s"]
     out["collect_samples_per_s_contended_fraction"] = out["collect_samples_per_s_contended"] / quiet_collect

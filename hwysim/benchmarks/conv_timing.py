@@ -123,7 +123,8 @@ def table(result: dict) -> str:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.conv_timing", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.conv_timing",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="paper", choices=PRESETS, help="model preset (default: paper)")
     parser.add_argument("--batch", type=int, default=256, help="batch size (default: 256, the training default)")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per convolution (default: 3)")

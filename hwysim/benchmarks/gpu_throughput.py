@@ -27,13 +27,19 @@ from pathlib import Path
 import numpy as np
 
 import hwysim  # noqa: F401  (first: hwysim's OpenMP set-up before torch, as the CLI does)
+import torch
+
+from hwysim.atomic import write_text_atomic
+from hwysim.benchmarks.training import measure_train_samples_per_s
+from hwysim.dataset.collect import CollectConfig, collect
+from hwysim.errors import ConfigError
+from planner.precision import check_precision
+from planner.train import TrainOptions, train
 
 BATCH = 256
 
 
 def collect_data(out: Path, episodes: int, steps_per_episode: int) -> int:
-    from hwysim.dataset.collect import CollectConfig, collect
-
     summary = collect(out, CollectConfig(track="train", episodes=episodes, steps_per_episode=steps_per_episode,
                                          episodes_per_shard=max(1, episodes // 4)), n_envs=episodes, progress=False)
     return int(summary["samples"])
@@ -41,9 +47,6 @@ def collect_data(out: Path, episodes: int, steps_per_episode: int) -> int:
 
 def model_step_rates(data: Path, preset: str, device: str) -> dict:
     """Samples/s of the optimiser step alone, fp32 and bf16 (None where bf16 is not native)."""
-    from hwysim.errors import ConfigError
-    from hwysim.benchmarks.training import measure_train_samples_per_s
-
     rates = {}
     for precision in ("fp32", "bf16"):
         try:
@@ -58,8 +61,6 @@ def model_step_rates(data: Path, preset: str, device: str) -> dict:
 def end_to_end_rate(data: Path, out: Path, preset: str, device: str, workers: int, steps: int,
                     precision: str) -> dict:
     """`hwysim train`'s loop with `workers` loader processes: samples/s of each segment between validations."""
-    from planner.train import TrainOptions, train
-
     segment = max(1, steps // 3)
     shutil.rmtree(out, ignore_errors=True)  # this script's own run folder from an earlier call
     started = time.perf_counter()
@@ -89,8 +90,6 @@ def main(argv=None) -> dict:
         parser.error(f"--workers must be comma-separated whole numbers, got {args.workers!r}")
     if any(w < 0 for w in workers) or args.steps < 3 or args.episodes < 2 or args.steps_per_episode < 700:
         parser.error("--workers must be >= 0, --steps >= 3, --episodes >= 2 and --steps-per-episode >= 700")
-    import torch
-
     if args.device == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda, but torch sees no CUDA device (use --device cpu)")
     out = Path(args.out)
@@ -98,10 +97,6 @@ def main(argv=None) -> dict:
     if not (data / "manifest.json").is_file():
         collect_data(data, args.episodes, args.steps_per_episode)
     precision = "bf16"
-    from hwysim.atomic import write_text_atomic
-    from hwysim.errors import ConfigError
-    from planner.precision import check_precision
-
     try:
         check_precision(precision, torch.device(args.device))
     except ConfigError:

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from hwysim.gym import EnvConfig, HighwayEnv, HighwayVectorEnv  # needs the `gym` extra: the suite skips this file without it
+from hwysim.gym import EnvConfig, HighwayEnv, HighwayVectorEnv  # the `gym` extra: the suite skips this without it
 from hwysim.track import load_track
 
 BENCH_GYM_ENVS = 256

@@ -36,12 +36,12 @@ Figures (medians over repeats after warm-up, so that a shared, noisy machine mov
                               over 150 environments deciding every step, as `hwysim eval` batches its default
                               protocol (target >= 5,000); `_50_envs`: the same over 50 (eval's batch before)
   eval_episodes_per_min_expert       full expert episodes on the eval track at 15 veh/km per minute
-  rrd_logging_overhead_fraction      share of rollout time spent recording .rrd files (hwysim/benchmarks/viz.py), small planner
+  rrd_logging_overhead_fraction      share of rollout time spent recording .rrd files (benchmarks/viz.py), small planner
                                      deciding every 0.1 s (`hwysim eval --rrd`, `hwysim record --checkpoint`)
   rrd_logging_overhead_fraction_expert   the same with the expert, the cheapest policy: the worst case
   gym_vector_env_steps_per_s / gym_vector_vehicle_updates_per_s / gym_single_env_steps_per_s
                               the Gymnasium environments (hwysim/benchmarks/gym.py; only with the `gym` extra)
-  *_contended, *_contended_fraction, collect_two_shards_*   beside a busy process / two shards (hwysim/benchmarks/contended.py)
+  *_contended, *_contended_fraction, collect_two_shards_*   beside a busy process / two shards (contended.py)
 """
 from __future__ import annotations
 

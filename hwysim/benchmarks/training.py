@@ -6,6 +6,7 @@ import time
 import numpy as np
 import torch
 
+from hwysim.track import load_track
 from planner.cpu_memory import keep_freed_memory
 from planner.data import EpochBatchSampler, PlannerData, make_loader, make_per_sample_loader, split_episodes
 from planner.losses import planner_loss
@@ -19,8 +20,6 @@ __all__ = ["measure_loader_samples_per_s_per_worker", "measure_train_samples_per
 
 def _bench_data(data_dir, image_dtype: str = "float32") -> PlannerData:
     dataset = open_dataset(data_dir)
-    from hwysim.track import load_track
-
     split = split_episodes(dataset, 0.0)
     normaliser = Normaliser.fit(dataset, split.train_rows, max_rows=20_000)
     return PlannerData(dataset, split.train_rows, normaliser, load_track(dataset.config.get("track", "train")),

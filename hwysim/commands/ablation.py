@@ -4,7 +4,12 @@ torch is imported only inside run(), so `hwysim --help` never loads it.
 """
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 from hwysim.commands.checks import require_at_least
+from hwysim.commands.eval import parse_densities
+from hwysim.errors import ConfigError
 
 VARIANTS = ("mlp", "transformer", "transformer_aux", "transformer_swap", "swap_aux")  # = planner.model.VARIANTS
 
@@ -53,8 +58,6 @@ def register(sub) -> None:
 
 
 def _variants(text: str) -> list[str]:
-    from hwysim.errors import ConfigError
-
     if text.strip() == "all":
         return list(VARIANTS)
     names = [part.strip() for part in text.split(",") if part.strip()]
@@ -68,22 +71,16 @@ def _variants(text: str) -> list[str]:
 
 
 def run(args) -> int:
-    import importlib.util
-    from pathlib import Path
-
-    from hwysim.commands.eval import parse_densities
-    from hwysim.errors import ConfigError
-
     if importlib.util.find_spec("torch") is None:
         raise ConfigError("hwysim ablation needs torch: pip install -e '.[planner]'")
     require_at_least(args, 1, "seeds", "samples", "batch_size", "val_every", "val_batches", "episodes",
                      "eval_envs", "eval_max_steps")
     require_at_least(args, 0, "workers", "eval_seed")
-    from planner.train import check_loss_settings
+    from planner.train import check_loss_settings  # lazy: torch loads only when the command runs
 
     check_loss_settings(args.lr, args.bezier_weight, args.speed_expectile)
-    from planner.ablation import AblationSettings, commands, load_or_store_settings, missing_steps, run_all
-    from planner.ablation_report import write_reports
+    from planner.ablation import AblationSettings, commands, load_or_store_settings, missing_steps, run_all  # lazy
+    from planner.ablation_report import write_reports  # lazy, as above
 
     out = Path(args.out)
     given = None

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+from hwysim.dataset.schema import AUGMENT_STEPS
+
 
 def register(sub) -> None:
     p = sub.add_parser("collect", help="collect an imitation dataset with the rule-based expert")
@@ -18,13 +20,12 @@ def register(sub) -> None:
     p.add_argument("--episodes-per-shard", type=int, default=16, help="episodes per shard (default: 16)")
     p.add_argument("--shard-index", type=int, default=0, help="this machine's index (default: 0)")
     p.add_argument("--num-shards", type=int, default=1, help="machines sharing the work (default: 1)")
-    from hwysim.dataset.schema import AUGMENT_STEPS
-
     p.add_argument("--augment-steps", type=int, default=AUGMENT_STEPS,
                    help="steps before a command that carry its label (default: 13: 13.3 labelled samples per "
                         "command over 10,000-step episodes, the paper's 69,119 / 5,147 = 13.4; dataset/process.py)")
     p.add_argument("--label-signalling", action="store_true",
-                   help="also label the steps while the Travel Assist signals the change (the paper's wording, docs/concepts/dataset.md)")
+                   help="also label the steps while the Travel Assist signals the change (the paper's wording; "
+                        "docs/concepts/dataset.md)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -32,7 +33,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from hwysim.dataset.collect import CollectConfig, collect
+    from hwysim.dataset.collect import CollectConfig, collect  # lazy: numba loads only when the command runs
 
     config = CollectConfig(track=args.track, episodes=args.episodes, steps_per_episode=args.steps_per_episode,
                            seed=args.seed, density_min=args.density_min, density_max=args.density_max,

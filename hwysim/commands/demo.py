@@ -6,11 +6,14 @@ recordings/*.rrd).
 """
 from __future__ import annotations
 
+import json
 import shutil
 import time
 from pathlib import Path
 
+from hwysim.atomic import is_effectively_empty, write_text_atomic
 from hwysim.commands.checks import require_at_least
+from hwysim.errors import ConfigError
 
 SETTINGS = {
     # collection: episodes x steps on the train track; training: optimiser steps of `batch` samples (small preset);
@@ -36,12 +39,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from hwysim.errors import ConfigError
-
     settings = SETTINGS["quick" if args.quick else "default"]
     out = Path(args.out)
-    from hwysim.atomic import is_effectively_empty
-
     if out.exists() and not is_effectively_empty(out):
         if not args.overwrite:
             raise ConfigError(f"--out {out} exists and is not empty; pass --overwrite or choose another --out")
@@ -51,7 +50,7 @@ def run(args) -> int:
 
     print(f"[1/3] collect: {settings['episodes']} expert episodes x {settings['steps_per_episode']} steps "
           f"on the train track", flush=True)
-    from hwysim.dataset.collect import CollectConfig, collect
+    from hwysim.dataset.collect import CollectConfig, collect  # lazy: numba, torch and rerun load only now
 
     config = CollectConfig(track="train", episodes=settings["episodes"],
                            steps_per_episode=settings["steps_per_episode"], seed=args.seed,
@@ -61,7 +60,7 @@ def run(args) -> int:
 
     print(f"[2/3] train: the small SwapTransformer (swap_aux), {settings['train_steps']} steps of batch "
           f"{settings['batch']}", flush=True)
-    from planner.train import TrainOptions, train
+    from planner.train import TrainOptions, train  # lazy, as above
 
     train(TrainOptions(data=str(out / "data"), out=str(out / "run"), model="swap_aux", preset="small",
                        epochs=1000, batch_size=settings["batch"], lr=1e-3, seed=args.seed,
@@ -70,10 +69,8 @@ def run(args) -> int:
 
     print(f"[3/3] eval: the model and the expert, {settings['eval_episodes']} episode(s) per density on the "
           f"unseen eval track", flush=True)
-    from hwysim.atomic import write_text_atomic as write_atomic
-    from hwysim.eval_protocol import evaluate_policies
+    from hwysim.eval_protocol import evaluate_policies  # lazy, as above
     from hwysim.track import load_track
-    import json
 
     eval_dir = out / "eval"
     eval_dir.mkdir(parents=True, exist_ok=True)
@@ -81,8 +78,8 @@ def run(args) -> int:
                                settings["eval_episodes"], args.seed, settings["eval_max_steps"],
                                n_envs=2 * 3 * settings["eval_episodes"],  # 2 policies x 3 densities: one wave
                                rrd_dir=eval_dir / "recordings", rrd_episodes=settings["rrd"])
-    write_atomic(eval_dir / "results.json", json.dumps(result["json"], indent=1, sort_keys=True))
-    write_atomic(eval_dir / "table.md", result["table"] + "\n")
+    write_text_atomic(eval_dir / "results.json", json.dumps(result["json"], indent=1, sort_keys=True))
+    write_text_atomic(eval_dir / "table.md", result["table"] + "\n")
     print()
     print(result["table"])
     recordings = sorted((eval_dir / "recordings").rglob("*.rrd"))

@@ -4,6 +4,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from hwysim.commands.checks import check_model_inputs, require_at_least
+from hwysim.errors import ConfigError
 from hwysim.eval_defaults import EVAL_STEPS
 
 
@@ -30,8 +31,7 @@ def register(sub) -> None:
 
 
 def parse_densities(text: str) -> list[float]:
-    from hwysim.errors import ConfigError
-    from hwysim.sim import check_density
+    from hwysim.sim import check_density  # lazy: hwysim.sim loads numba; `hwysim --help` must not
 
     try:
         values = [float(part) for part in text.split(",") if part.strip()]
@@ -43,8 +43,7 @@ def parse_densities(text: str) -> list[float]:
 
 
 def run(args) -> int:
-    from hwysim.errors import ConfigError
-    from hwysim.eval_protocol import evaluate_into, parse_policy_names
+    from hwysim.eval_protocol import evaluate_into, parse_policy_names  # lazy: numba (and torch for a model)
     from hwysim.track import load_track
 
     densities = parse_densities(args.densities)

@@ -17,12 +17,14 @@ import json
 import os
 from pathlib import Path
 
+from hwysim.atomic import remove_stale_temporaries
 from hwysim.commands.checks import check_model_inputs, require_at_least
+from hwysim.errors import ConfigError
 from hwysim.eval_defaults import EVAL_STEPS  # default --steps with --episode ID: eval's --max-steps
 
 POLICIES = ("expert", "keep-lane", "mobil", "left-camper")  # hwysim.eval_protocol.BUILTIN_POLICIES
 SIMULATION_DEFAULTS = {"policy": "expert", "track": "eval", "episodes": 1, "density": 15.0, "steps": 3000}
-DEFAULT_LOG_EVERY = 5  # 10 Hz top-down scene: keeps the recording under ~10% of the rollout (hwysim/benchmarks/viz.py); 1 = 50 Hz
+DEFAULT_LOG_EVERY = 5  # 10 Hz top-down scene: the recording stays under ~10% of the rollout (benchmarks/viz.py); 1 = 50 Hz
 
 
 def register(sub) -> None:
@@ -61,22 +63,18 @@ def build_policy(args, sim):
         return ModelPolicy.from_checkpoint(args.checkpoint, sim, decision_period=args.decision_period,
                                            device=args.device)
     if args.policy == "expert":
-        from expert.rule_based import ExpertPolicy
+        from expert.rule_based import ExpertPolicy  # lazy: numba only when the command runs
 
         return ExpertPolicy(sim)
     if args.policy in POLICIES:
-        from expert.reference import ReferencePolicy
+        from expert.reference import ReferencePolicy  # lazy: numba only when the command runs
 
         return ReferencePolicy(sim, args.policy)
-    from hwysim.errors import ConfigError
-
     raise ConfigError(f"--policy {args.policy!r} is not available; policies: {', '.join(POLICIES)}")
 
 
 def check_out_dir(out) -> Path:
     """The --out folder, created; ConfigError when it cannot be written."""
-    from hwysim.errors import ConfigError
-
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out} exists and is not a folder")
@@ -92,15 +90,12 @@ def check_out_dir(out) -> Path:
         probe.unlink()
     except OSError as error:
         raise ConfigError(f"--out {out} is not writable ({error.strerror or error.__class__.__name__})") from None
-    from hwysim.atomic import remove_stale_temporaries
-
     remove_stale_temporaries(out)  # .rrd files a killed run left half-written
     return out
 
 
 def _validate(args) -> None:
-    from hwysim.errors import ConfigError
-    from hwysim.sim import check_density
+    from hwysim.sim import check_density  # lazy: numba only when the command runs
 
     simulation_flags = {"--policy": args.policy, "--checkpoint": args.checkpoint, "--track": args.track,
                         "--episodes": args.episodes, "--density": args.density, "--steps": args.steps}
@@ -154,13 +149,13 @@ def run(args) -> int:
 
 
 def _simulate(args) -> list:
+    # lazy: numba and rerun load only when the command runs (`hwysim --help` stays light)
+    from hwysim.eval_metrics import final_state_sha256
     from hwysim.observe import Observer
     from hwysim.params import SimParams
-    from hwysim.rollout import EpisodeSpec, run_episodes
+    from hwysim.rollout import EpisodeSpec, Sink, run_episodes
     from hwysim.sim import DEFAULT_BEHAVIOUR_MIX, BatchSim
     from hwysim.track import load_track
-    from hwysim.eval_metrics import final_state_sha256
-    from hwysim.rollout import Sink
     from viz.recording import PredictionFeed, RerunSink
 
     class Fingerprints(Sink):
@@ -190,6 +185,7 @@ def _simulate(args) -> list:
 
 
 def _replay(args) -> list:
+    # lazy: numba and rerun load only when the command runs
     from hwysim.dataset.reader import Dataset
     from hwysim.track import load_track
     from viz.replay import dataset_episode_trace

@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 
 from hwysim.commands.checks import require_at_least
+from hwysim.errors import ConfigError
 
 
 def register(sub) -> None:
@@ -19,9 +20,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    import numpy as np
+    import numpy as np  # lazy: numpy and numba load only when the command runs (`hwysim --help` stays light)
 
-    from hwysim.errors import ConfigError
     from hwysim.geometry import speed_limit_at
     from hwysim.params import SimParams
     from hwysim.sim import BatchSim, check_density

@@ -13,7 +13,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from hwysim.dataset.reader import Dataset
+    from hwysim.dataset.reader import Dataset  # lazy: numba loads only when the command runs
     from hwysim.dataset.stats import dataset_stats, format_table
 
     stats = dataset_stats(Dataset(args.dir, verify=args.verify))

@@ -9,7 +9,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from hwysim.track import load_track
+    from hwysim.track import load_track  # lazy: numba loads only when the command runs
 
     print(load_track(args.track).summary())
     return 0

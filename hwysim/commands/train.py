@@ -5,6 +5,10 @@ Under DDP: python -m torch.distributed.run --nproc_per_node N -m hwysim.cli trai
 """
 from __future__ import annotations
 
+import importlib.util
+
+from hwysim.errors import ConfigError
+
 VARIANTS = ("mlp", "transformer", "transformer_aux", "transformer_swap", "swap_aux")  # = planner.model.VARIANTS
 PRESETS = ("paper", "small")  # = planner.model.PRESETS
 PRECISIONS = ("fp32", "bf16")  # = planner.precision.PRECISIONS
@@ -66,13 +70,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from hwysim.errors import ConfigError
-
-    import importlib.util
-
     if importlib.util.find_spec("torch") is None:
         raise ConfigError("hwysim train needs torch: pip install -e '.[planner]'")
-    from planner.train import TrainOptions, train
+    from planner.train import TrainOptions, train  # lazy: torch loads only when the command runs
 
     options = TrainOptions(
         data=args.data, out=args.out, model=args.model, preset=args.preset, epochs=args.epochs,

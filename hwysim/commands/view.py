@@ -6,7 +6,11 @@ instead of starting a viewer that cannot open a window.
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
+from pathlib import Path
+
+from hwysim.errors import ConfigError
 
 RRD_MAGIC = b"RRF2"  # first bytes of a .rrd file written by rerun 0.41
 
@@ -24,11 +28,6 @@ def has_display() -> bool:
 
 
 def run(args) -> int:
-    import subprocess
-    from pathlib import Path
-
-    from hwysim.errors import ConfigError
-
     path = Path(args.file)
     if not path.is_file():
         raise ConfigError(f"{path}: no such file")

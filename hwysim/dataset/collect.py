@@ -1,4 +1,5 @@
-"""Expert rollouts -> raw per-step records -> processed samples -> shards (docs/concepts/dataset.md; storage: docs/reference/formats.md).
+"""Expert rollouts -> raw per-step records -> processed samples -> shards (docs/concepts/dataset.md; the storage:
+docs/reference/formats.md).
 
 Episodes are cut into work units of `episodes_per_shard`; unit u becomes shard u, written atomically, so a
 killed run loses at most the units in progress and `--resume` redoes exactly those. Machines split the work
@@ -12,6 +13,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from hwysim.dataset.integrity import check_shard
 from hwysim.dataset.process import process_episode
@@ -251,6 +253,4 @@ def _write_unit(out: Path, unit: int, episodes: list) -> None:
 def _progress_bar(enabled: bool, total: int):
     if not enabled:
         return None
-    from tqdm import tqdm
-
     return tqdm(total=total, unit="episode", desc="collect", dynamic_ncols=True)

@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from hwysim.dataset.process import kept_steps
 from hwysim.dataset.schema import COLUMNS, EPISODE_COLUMNS, LABEL_NAMES, SCHEMA_VERSION
 from hwysim.dataset.storage import SHARDS, DatasetError, read_shard_meta
+from hwysim.state import CMD_LEFT, CMD_RIGHT, DONE_COLLISION
 
 
 def _npy_header(path):
@@ -118,9 +120,6 @@ def check_episode_table(ds) -> None:
 
 def check_contents(ds) -> None:
     """The per-episode figures that `hwysim stats` prints agree with the samples (see the module docstring)."""
-    from hwysim.dataset.process import kept_steps
-    from hwysim.state import CMD_LEFT, CMD_RIGHT, DONE_COLLISION
-
     ep = ds.episodes
     low, high = ds.config.get("density_min", 0.0), ds.config.get("density_max", 60.0)
     for k, name in enumerate(ds.shard_names):

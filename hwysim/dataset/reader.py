@@ -119,7 +119,7 @@ class Dataset:
     def images(self, rows, track, out=None) -> np.ndarray:
         """(B, 6, 100, 50) uint8 lane-ID images of the 6 history frames, rendered from the stored poses and
         object lists (frames before the episode start are all zero)."""
-        from hwysim.raster import IMAGE_COLS, IMAGE_ROWS, render_lane_images
+        from hwysim.raster import IMAGE_COLS, IMAGE_ROWS, render_lane_images  # lazy: numba only for images
 
         history, valid = self.history_rows(rows)
         flat = history.ravel()

@@ -94,7 +94,7 @@ class HighwayCore:
         self.obs = None  # the simulator's Observation after the last reset / step
         self.recorder = None
         if render_mode == "rerun":
-            from viz.recording import RerunSink
+            from viz.recording import RerunSink  # lazy: rerun (the viz extra) only when recording
 
             self.recorder = RerunSink(config.rerun_dir, log_every=RRD_LOG_EVERY,
                                       max_episodes=config.rerun_max_episodes, meta={"policy": "gym"})

@@ -24,6 +24,22 @@ import argparse
 import numpy as np
 
 import hwysim  # noqa: F401  (first: hwysim's OpenMP set-up before torch, as the CLI does)
+import torch
+
+from expert.rule_based import ExpertPolicy
+from hwysim.eval_protocol import evaluation_specs, make_policy
+from hwysim.observe import Observer
+from hwysim.params import SimParams
+from hwysim.rollout import Sink, run_episodes
+from hwysim.rules import C_RIGHT_PASSES, RuleCounter
+from hwysim.sim import BatchSim
+from hwysim.state import CMD_LEFT, CMD_RIGHT, EGO, F_V
+from hwysim.track import load_track
+from planner.checkpoint import load_planner
+from planner.data import EpochBatchSampler, PlannerData, make_loader, split_episodes
+from planner.metrics import CLASS_NAMES, classification_metrics
+from planner.precision import forward
+from planner.train import VAL_ORDER_SEED, _to_device, open_dataset, training_image_dtype
 
 HISTORY_STEPS = 250  # 5 s at 50 Hz before a right pass
 CAP_BELOW_LIMIT_MPS = 1.0
@@ -32,16 +48,6 @@ LEFT_LEADER_RANGE_M = 100.0
 
 
 def right_passes(checkpoint: str, density: float, episodes: int, seed: int, max_steps: int = 20_000) -> dict:
-    from expert.rule_based import ExpertPolicy
-    from hwysim.eval_protocol import evaluation_specs, make_policy
-    from hwysim.observe import Observer
-    from hwysim.params import SimParams
-    from hwysim.rollout import Sink, run_episodes
-    from hwysim.rules import C_RIGHT_PASSES, RuleCounter
-    from hwysim.sim import BatchSim
-    from hwysim.state import EGO, F_V
-    from hwysim.track import load_track
-
     specs = evaluation_specs([density], episodes)
     sim = BatchSim(load_track("eval"), len(specs), max_density_per_km=max(density, 1.0),
                    params=SimParams(max_steps=max_steps))
@@ -104,17 +110,6 @@ def _next_command_steps(dataset, rows: np.ndarray, command: int) -> np.ndarray:
 
 
 def offline(checkpoint: str, data: str, val_batches: int) -> dict:
-    import torch
-
-    from hwysim.params import SimParams
-    from hwysim.state import CMD_LEFT, CMD_RIGHT
-    from hwysim.track import load_track
-    from planner.checkpoint import load_planner
-    from planner.data import EpochBatchSampler, PlannerData, make_loader, split_episodes
-    from planner.metrics import CLASS_NAMES, classification_metrics
-    from planner.precision import forward
-    from planner.train import VAL_ORDER_SEED, _to_device, open_dataset, training_image_dtype
-
     model, normaliser, ck = load_planner(checkpoint)
     settings = ck["train_config"]
     precision = settings.get("precision", "fp32")

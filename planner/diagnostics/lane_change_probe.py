@@ -37,6 +37,14 @@ import time
 import numpy as np
 
 import hwysim  # noqa: F401  (first: hwysim's OpenMP set-up before torch, as the CLI does)
+import torch
+
+from expert.rule_based import ExpertParams
+from hwysim.errors import ConfigError
+from planner.data import split_episodes
+from planner.metrics import classification_metrics
+from planner.normalise import OBJECT_COLUMNS, lane_change_status, object_features
+from planner.train import open_dataset
 
 RELATIVE_LANES = (-1, 0, 1, 2)  # right, own, left, second left
 ABSENT_DISTANCE_M = 100.0  # the object list's range
@@ -84,7 +92,6 @@ def steps_since_previous_command(episode, step, command, rows) -> np.ndarray:
 
 def history_status(dataset, rows) -> np.ndarray:
     """(n, 5) float32 Travel Assist status at t-1 ... t-5 s (0 where that frame is before the episode start)."""
-    from planner.normalise import lane_change_status
 
     episode = dataset.column("episode")
     out = np.zeros((rows.size, HISTORY_FRAMES), np.float32)
@@ -98,7 +105,6 @@ def history_status(dataset, rows) -> np.ndarray:
 
 def probe_features(dataset, rows, features: str) -> np.ndarray:
     """(n, F) float32 inputs of the probe for dataset rows (module docstring)."""
-    from planner.normalise import OBJECT_COLUMNS, lane_change_status, object_features
 
     columns = {name: dataset.take(name, rows) for name in OBJECT_COLUMNS}
     parts = [history_status(dataset, rows)]
@@ -119,11 +125,6 @@ def probe_features(dataset, rows, features: str) -> np.ndarray:
 
 def probe(data: str, features: str = "lanes", steps: int = 24_000, batch_size: int = 1024, train_every: int = 4,
           val_every: int = 2, seed: int = 0, reports: int = 4) -> dict:
-    import torch
-
-    from planner.data import split_episodes
-    from planner.metrics import classification_metrics
-    from planner.train import open_dataset
 
     torch.set_num_threads(2)
     torch.manual_seed(seed)
@@ -180,8 +181,6 @@ def probe(data: str, features: str = "lanes", steps: int = 24_000, batch_size: i
 def cooldown_bound_share(data: str) -> dict:
     """Share of the expert's commands (after a first one in the episode) issued within 5 steps after its
     10 s wait between changes ran out: their timing is the expert's hidden timer's."""
-    from expert.rule_based import ExpertParams
-    from planner.train import open_dataset
 
     dataset = open_dataset(data)
     episode, step, command = dataset.column("episode"), dataset.column("step"), dataset.column("command")
@@ -207,7 +206,6 @@ def main(argv=None) -> dict:
     for name in ("steps", "batch_size", "train_every", "val_every"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    from hwysim.errors import ConfigError
 
     try:
         share = cooldown_bound_share(args.data)
