@@ -28,13 +28,13 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 import torch
 from tqdm import tqdm
 
-from hwysim import limits
 from hwysim.atomic import remove_stale_temporaries, write_text_atomic
-from hwysim.commands.estimates import check_estimate
+from hwysim.commands.estimates import ESTIMATES
 from hwysim.errors import ConfigError
 from hwysim.eval_protocol import BUILTIN_POLICIES, evaluate_into
 from hwysim.track import load_track
@@ -121,14 +121,16 @@ def train_options(settings: AblationSettings, out: Path, variant: str, seed: int
 
 def _train(settings: AblationSettings, out: Path, variant: str, seed: int, resume: bool) -> None:
     """One run, as `hwysim train` with train_argv runs it (its memory estimate first)."""
-    check_estimate(f"--batch-size {settings.batch_size} with --workers {settings.workers}",
-                   limits.train_bytes(settings.batch_size, settings.workers),
-                   "use a smaller --batch-size or fewer --workers")
+    ESTIMATES["train"](SimpleNamespace(batch_size=settings.batch_size, workers=settings.workers))
     train(train_options(settings, out, variant, seed, resume))
 
 
 def _evaluate(settings: AblationSettings, folder: Path, policy: str, progress: bool) -> None:
-    """`hwysim eval --policy POLICY --out FOLDER` (or --checkpoint PATH) with the settings' protocol."""
+    """`hwysim eval --policy POLICY --out FOLDER` (or --checkpoint PATH) with the settings' protocol (its episode
+    count and memory estimate first)."""
+    densities = ",".join(f"{d:g}" for d in settings.densities)
+    ESTIMATES["eval"](SimpleNamespace(episodes=settings.episodes, densities=densities, track=settings.track,
+                                      envs=settings.eval_envs))
     evaluate_into(folder, load_track(settings.track), [policy], settings.densities, settings.episodes,
                   settings.eval_seed, settings.eval_max_steps, settings.eval_envs, progress=progress)
 

@@ -72,7 +72,7 @@ def highway_env_rates(seconds: float) -> dict:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.compare_speed", description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=10.0, help="timed seconds per measurement")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)

@@ -135,7 +135,8 @@ def measure_contended(results: dict, quick: bool, track_name: str = "train") -> 
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.contended", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.contended",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args(argv)
     results = {"quick": args.quick, "cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")

@@ -75,7 +75,8 @@ def end_to_end_rate(data: Path, out: Path, preset: str, device: str, workers: in
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.gpu_throughput",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda", choices=("cuda", "cpu"), help="device (default: cuda)")
     parser.add_argument("--preset", default="paper", choices=("paper", "small"), help="model preset (default: paper)")
     parser.add_argument("--workers", default="0,4,8", help="comma-separated DataLoader worker counts (default: 0,4,8)")

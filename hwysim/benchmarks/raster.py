@@ -83,7 +83,7 @@ def measure_raster_images_per_s(n_images: int = 4096, repeats: int = 7, seed: in
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.raster", description=__doc__.splitlines()[0])
     parser.add_argument("--images", type=int, default=4096)
     parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args(argv)

@@ -81,7 +81,8 @@ def measure_rrd_logging_overhead(track_name: str = "eval", episodes: int = 2, st
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description="rrd logging overhead of `hwysim record`")
+    parser = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.viz",
+                                     description="rrd logging overhead of `hwysim record`")
     parser.add_argument("--log-every", type=int, default=5)
     parser.add_argument("--episodes", type=int, default=2)
     parser.add_argument("--steps", type=int, default=3000)

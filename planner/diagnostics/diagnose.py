@@ -184,7 +184,7 @@ def offline(checkpoint: str, data: str, val_batches: int) -> dict:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m planner.diagnostics.diagnose", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="what", required=True)
     p = sub.add_parser("right-passes", help="closed loop, with the expert deciding beside the model")
     p.add_argument("--checkpoint", required=True)

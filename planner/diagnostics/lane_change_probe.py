@@ -194,7 +194,8 @@ def cooldown_bound_share(data: str) -> dict:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m planner.diagnostics.lane_change_probe",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--data", required=True)
     parser.add_argument("--features", choices=("raw", "lanes", "lanes+timer"), default="lanes")
     parser.add_argument("--steps", type=int, default=24_000)
@@ -210,7 +211,7 @@ def main(argv=None) -> dict:
     try:
         share = cooldown_bound_share(args.data)
     except ConfigError as error:  # no such dataset, a damaged one: one line, exit 2, as the CLI does
-        parser.exit(2, f"lane_change_probe.py: error: {error}\n")
+        parser.exit(2, f"{parser.prog}: error: {error}\n")
     print(f"{args.data}: {share['commands']:,} commands; of the {share['with_previous']:,} after a first one, "
           f"{share['cooldown_bound']:,} ({share['cooldown_bound'] / max(share['with_previous'], 1):.0%}) within 5 "
           f"steps of the expert's 10 s wait running out ({share['left_bound']:,} of the {share['left']:,} left "
