@@ -1,4 +1,4 @@
-"""Offline metrics of the planner (SPEC section 6), accumulated over batches and reducible across DDP ranks.
+"""Offline metrics of the planner (docs/concepts/training.md), accumulated over batches and reducible across DDP ranks.
 
 Lane change (classes 0 keep, 1 left, 2 right, 3 transition; prediction = argmax of the logits). Reported
 twice: over ALL 5 future steps (keys `lc_*`) and at future step 0 only (keys `lc0_*`, the step the closed-loop
@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.distributed as dist
 
 from planner.losses import bezier_points, bezier_times
 
@@ -85,8 +86,6 @@ class MetricAccumulator:
 
     def all_reduce(self) -> None:
         """Sum the state over the DDP ranks (no-op without an initialised process group)."""
-        import torch.distributed as dist
-
         if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
             state = self.state.cuda() if dist.get_backend() == "nccl" else self.state.clone()
             dist.all_reduce(state)

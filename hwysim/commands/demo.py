@@ -6,21 +6,22 @@ recordings/*.rrd).
 """
 from __future__ import annotations
 
+import json
 import shutil
 import time
 from pathlib import Path
 
+from hwysim.atomic import is_effectively_empty, write_text_atomic
 from hwysim.commands.checks import require_at_least
+from hwysim.errors import ConfigError
 
 SETTINGS = {
     # collection: episodes x steps on the train track; training: optimiser steps of `batch` samples (small preset);
     # evaluation: episodes per density on the unseen eval track, step budget, recordings per policy/density.
-    # The default's model drives about as fast as the expert (2026-12-18, 10 episodes per density on the eval
-    # track, seed 0, time to finish 207.5 / 224.4 / 236.8 s at 5 / 15 / 25 veh/km against the expert's 219.2 /
-    # 226.7 / 243.4). Before, with 24 episodes and 400 steps of 64, it took 252.5 / 247.7 / 258.9 s: too few
-    # distinct episodes (with 96 episodes and the old 400 steps of 64: 234.4 / 233.7 / 243.2 s). Collecting 96
-    # episodes takes about 5 s; training 400 steps of 256 about 60 s. 4 evaluation episodes per density (2
-    # before) cost 2 s more as one wave of 24 environments, and scatter less.
+    # The default is the smallest run whose model drives about as fast as the expert on the eval track (time to
+    # finish per density; the demo's table prints both rows): fewer episodes give too few distinct scenes to learn
+    # from, fewer or smaller steps an undertrained model. 4 evaluation episodes per density run as one wave of
+    # environments and scatter less than 2. Figures: docs/results/performance.md.
     "default": dict(episodes=96, steps_per_episode=3000, train_steps=400, batch=256, eval_episodes=4,
                     eval_max_steps=20_000, rrd=1),
     "quick": dict(episodes=4, steps_per_episode=800, train_steps=4, batch=64, eval_episodes=1, eval_max_steps=600,
@@ -38,12 +39,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from hwysim.errors import ConfigError
-
     settings = SETTINGS["quick" if args.quick else "default"]
     out = Path(args.out)
-    from hwysim.atomic import is_effectively_empty
-
     if out.exists() and not is_effectively_empty(out):
         if not args.overwrite:
             raise ConfigError(f"--out {out} exists and is not empty; pass --overwrite or choose another --out")
@@ -53,7 +50,7 @@ def run(args) -> int:
 
     print(f"[1/3] collect: {settings['episodes']} expert episodes x {settings['steps_per_episode']} steps "
           f"on the train track", flush=True)
-    from hwysim.dataset.collect import CollectConfig, collect
+    from hwysim.dataset.collect import CollectConfig, collect  # lazy: numba, torch and rerun load only now
 
     config = CollectConfig(track="train", episodes=settings["episodes"],
                            steps_per_episode=settings["steps_per_episode"], seed=args.seed,
@@ -63,7 +60,7 @@ def run(args) -> int:
 
     print(f"[2/3] train: the small SwapTransformer (swap_aux), {settings['train_steps']} steps of batch "
           f"{settings['batch']}", flush=True)
-    from planner.train import TrainOptions, train
+    from planner.train import TrainOptions, train  # lazy, as above
 
     train(TrainOptions(data=str(out / "data"), out=str(out / "run"), model="swap_aux", preset="small",
                        epochs=1000, batch_size=settings["batch"], lr=1e-3, seed=args.seed,
@@ -72,10 +69,8 @@ def run(args) -> int:
 
     print(f"[3/3] eval: the model and the expert, {settings['eval_episodes']} episode(s) per density on the "
           f"unseen eval track", flush=True)
-    from hwysim.commands.eval import write_atomic
-    from hwysim.evaluate import evaluate_policies
+    from hwysim.eval_protocol import evaluate_policies  # lazy, as above
     from hwysim.track import load_track
-    import json
 
     eval_dir = out / "eval"
     eval_dir.mkdir(parents=True, exist_ok=True)
@@ -83,8 +78,8 @@ def run(args) -> int:
                                settings["eval_episodes"], args.seed, settings["eval_max_steps"],
                                n_envs=2 * 3 * settings["eval_episodes"],  # 2 policies x 3 densities: one wave
                                rrd_dir=eval_dir / "recordings", rrd_episodes=settings["rrd"])
-    write_atomic(eval_dir / "results.json", json.dumps(result["json"], indent=1, sort_keys=True))
-    write_atomic(eval_dir / "table.md", result["table"] + "\n")
+    write_text_atomic(eval_dir / "results.json", json.dumps(result["json"], indent=1, sort_keys=True))
+    write_text_atomic(eval_dir / "table.md", result["table"] + "\n")
     print()
     print(result["table"])
     recordings = sorted((eval_dir / "recordings").rglob("*.rrd"))

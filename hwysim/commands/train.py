@@ -5,6 +5,10 @@ Under DDP: python -m torch.distributed.run --nproc_per_node N -m hwysim.cli trai
 """
 from __future__ import annotations
 
+import importlib.util
+
+from hwysim.errors import ConfigError
+
 VARIANTS = ("mlp", "transformer", "transformer_aux", "transformer_swap", "swap_aux")  # = planner.model.VARIANTS
 PRESETS = ("paper", "small")  # = planner.model.PRESETS
 PRECISIONS = ("fp32", "bf16")  # = planner.precision.PRECISIONS
@@ -14,7 +18,7 @@ def register(sub) -> None:
     p = sub.add_parser(
         "train", help="train the SwapTransformer or a baseline on a dataset (needs torch)",
         description="Train one planner variant. Parameters and forward FLOPs per sample of every variant and "
-                    "preset: python -m planner.flops (the table is in the README, section The planner).",
+                    "preset: python -m hwysim.benchmarks.flops (the table is in the README, section The planner).",
         epilog="Writes RUN/checkpoint.pt (latest), RUN/best.pt (best validation score: step-0 macro-F1 - 0.1 x "
                "step-0 speed MAE in m/s), RUN/metrics.jsonl and RUN/training.rrd.")
     p.add_argument("--data", required=True, help="dataset directory (from hwysim collect)")
@@ -66,13 +70,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from hwysim.errors import ConfigError
-
-    import importlib.util
-
     if importlib.util.find_spec("torch") is None:
         raise ConfigError("hwysim train needs torch: pip install -e '.[planner]'")
-    from planner.train import TrainOptions, train
+    from planner.train import TrainOptions, train  # lazy: torch loads only when the command runs
 
     options = TrainOptions(
         data=args.data, out=args.out, model=args.model, preset=args.preset, epochs=args.epochs,

@@ -1,7 +1,7 @@
 """How far step-0 lane-change macro-F1 can go from one frame of the planner's inputs: the probe behind the
 README's analysis of the macro-F1 target.
 
-    python examples/lane_change_probe.py --data DATA [--features raw|lanes|lanes+timer] [--steps 24000]
+    python -m planner.diagnostics.lane_change_probe --data DATA [--features raw|lanes|lanes+timer] [--steps 24000]
                                          [--batch-size 1024] [--train-every 4] [--val-every 2] [--seed 0]
 
 It trains a plain MLP classifier on the step-0 lane-change label of `hwysim train`'s split of DATA (the same
@@ -12,7 +12,7 @@ steps of every training sample: 0.31 / 40.73 / 41.52 / 1.41). The classifier has
 256, GELU) and is trained by Adam (lr 1e-3, cosine decay to 0 over --steps) on batches of --batch-size drawn
 with replacement from every --train-every-th training sample. Four times during training it prints the
 macro-F1 on every --val-every-th validation sample, at the argmax (what the trainer reports) and at
-argmax(log p - t log w) for t = 0.5 and 0.75 (examples/diagnose_planner.py offline's decision sweep).
+argmax(log p - t log w) for t = 0.5 and 0.75 (planner/diagnostics/diagnose.py offline's decision sweep).
 
 Features, all of the current frame (t) only, each standardised on the training samples:
   raw          the planner's 106 object-list features (planner/normalise.py: the ego tuple and the 20 nearest
@@ -37,6 +37,14 @@ import time
 import numpy as np
 
 import hwysim  # noqa: F401  (first: hwysim's OpenMP set-up before torch, as the CLI does)
+import torch
+
+from expert.rule_based import ExpertParams
+from hwysim.errors import ConfigError
+from planner.data import split_episodes
+from planner.metrics import classification_metrics
+from planner.normalise import OBJECT_COLUMNS, lane_change_status, object_features
+from planner.train import open_dataset
 
 RELATIVE_LANES = (-1, 0, 1, 2)  # right, own, left, second left
 ABSENT_DISTANCE_M = 100.0  # the object list's range
@@ -84,7 +92,6 @@ def steps_since_previous_command(episode, step, command, rows) -> np.ndarray:
 
 def history_status(dataset, rows) -> np.ndarray:
     """(n, 5) float32 Travel Assist status at t-1 ... t-5 s (0 where that frame is before the episode start)."""
-    from planner.normalise import lane_change_status
 
     episode = dataset.column("episode")
     out = np.zeros((rows.size, HISTORY_FRAMES), np.float32)
@@ -98,7 +105,6 @@ def history_status(dataset, rows) -> np.ndarray:
 
 def probe_features(dataset, rows, features: str) -> np.ndarray:
     """(n, F) float32 inputs of the probe for dataset rows (module docstring)."""
-    from planner.normalise import OBJECT_COLUMNS, lane_change_status, object_features
 
     columns = {name: dataset.take(name, rows) for name in OBJECT_COLUMNS}
     parts = [history_status(dataset, rows)]
@@ -119,11 +125,6 @@ def probe_features(dataset, rows, features: str) -> np.ndarray:
 
 def probe(data: str, features: str = "lanes", steps: int = 24_000, batch_size: int = 1024, train_every: int = 4,
           val_every: int = 2, seed: int = 0, reports: int = 4) -> dict:
-    import torch
-
-    from planner.data import split_episodes
-    from planner.metrics import classification_metrics
-    from planner.train import open_dataset
 
     torch.set_num_threads(2)
     torch.manual_seed(seed)
@@ -180,8 +181,6 @@ def probe(data: str, features: str = "lanes", steps: int = 24_000, batch_size: i
 def cooldown_bound_share(data: str) -> dict:
     """Share of the expert's commands (after a first one in the episode) issued within 5 steps after its
     10 s wait between changes ran out: their timing is the expert's hidden timer's."""
-    from expert.rule_based import ExpertParams
-    from planner.train import open_dataset
 
     dataset = open_dataset(data)
     episode, step, command = dataset.column("episode"), dataset.column("step"), dataset.column("command")
@@ -195,7 +194,8 @@ def cooldown_bound_share(data: str) -> dict:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m planner.diagnostics.lane_change_probe",
+                                     description=__doc__.splitlines()[0])
     parser.add_argument("--data", required=True)
     parser.add_argument("--features", choices=("raw", "lanes", "lanes+timer"), default="lanes")
     parser.add_argument("--steps", type=int, default=24_000)
@@ -207,12 +207,11 @@ def main(argv=None) -> dict:
     for name in ("steps", "batch_size", "train_every", "val_every"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    from hwysim.errors import ConfigError
 
     try:
         share = cooldown_bound_share(args.data)
     except ConfigError as error:  # no such dataset, a damaged one: one line, exit 2, as the CLI does
-        parser.exit(2, f"lane_change_probe.py: error: {error}\n")
+        parser.exit(2, f"{parser.prog}: error: {error}\n")
     print(f"{args.data}: {share['commands']:,} commands; of the {share['with_previous']:,} after a first one, "
           f"{share['cooldown_bound']:,} ({share['cooldown_bound'] / max(share['with_previous'], 1):.0%}) within 5 "
           f"steps of the expert's 10 s wait running out ({share['left_bound']:,} of the {share['left']:,} left "

@@ -1,10 +1,18 @@
 """Running the evaluation protocol: every policy on the same episodes of every density."""
 from __future__ import annotations
 
+import json
+import os
 import time
+from pathlib import Path
 
+from tqdm import tqdm
+
+from expert.reference import ReferencePolicy
+from expert.rule_based import ExpertPolicy
+from hwysim.atomic import remove_stale_temporaries, write_text_atomic
 from hwysim.errors import ConfigError
-from hwysim.evaluation import MetricsSink, format_table, summarise
+from hwysim.eval_metrics import MetricsSink, format_table, summarise
 from hwysim.observe import Observer
 from hwysim.params import SimParams
 from hwysim.rollout import EpisodeSpec, Sink, run_episodes
@@ -53,12 +61,8 @@ def parse_policy_names(values: list[str]) -> list[str]:
 def make_policy(name: str, sim, decision_period: float, device: str):
     """(policy, label): a built-in policy (BUILTIN_POLICIES), or a model loaded from a checkpoint file."""
     if name == POLICY_EXPERT:
-        from expert.rule_based import ExpertPolicy
-
         return ExpertPolicy(sim), POLICY_EXPERT
     if name in BUILTIN_POLICIES:
-        from expert.reference import ReferencePolicy
-
         return ReferencePolicy(sim, name), name
     from planner.policy import ModelPolicy  # torch only when a model is evaluated
 
@@ -87,8 +91,6 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
     timings = {}
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=len(specs) * len(policies), unit="episode", desc="eval", dynamic_ncols=True)
     for name in policies:
         sim = BatchSim(track, min(n_envs, len(specs)), max_density_per_km=max(max(densities), 1.0), params=params)
@@ -97,7 +99,7 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
         sinks: list[Sink] = [metrics]
         recorder = None
         if rrd_dir is not None and rrd_episodes > 0:
-            from viz.recording import PredictionFeed, RerunSink
+            from viz.recording import PredictionFeed, RerunSink  # lazy: rerun (the viz extra) only with --rrd
 
             recorded = [s.episode for k in range(len(densities))
                         for s in specs[k * episodes:k * episodes + rrd_episodes]]
@@ -124,3 +126,32 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
                         "--steps MAX_STEPS drives the same episode (final_state_sha256 is printed by --json)"}
     return {"table": format_table(summary),
             "json": {"config": config, "summary": summary, "episodes": rows, "seconds": timings}}
+
+
+def prepare_out(path) -> Path:
+    """The evaluation's --out folder, created and probed for writing; what a killed evaluation left half-written
+    there (.results.json.tmp-<host>-<pid>) is removed."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as error:
+        raise ConfigError(f"--out {path} is not writable ({error.strerror})") from None
+    remove_stale_temporaries(out)
+    return out
+
+
+def evaluate_into(out, track, policies: list[str], densities, episodes: int, seed: int, max_steps: int, n_envs: int,
+                  decision_period: float = 0.1, device: str = "cpu", rrd: int = 0, progress: bool = True) -> dict:
+    """`hwysim eval`: evaluate_policies, then OUT/results.json and OUT/table.md written and the table printed."""
+    out = prepare_out(out)
+    result = evaluate_policies(track, policies, densities, episodes, seed, max_steps, n_envs,
+                               decision_period=decision_period, device=device,
+                               rrd_dir=out / "recordings" if rrd else None, rrd_episodes=rrd, progress=progress)
+    write_text_atomic(out / "results.json", json.dumps(result["json"], indent=1, sort_keys=True))
+    write_text_atomic(out / "table.md", result["table"] + "\n")
+    print(result["table"])
+    print(f"\nper-episode figures: {out / 'results.json'}; table: {out / 'table.md'}")
+    return result

@@ -1,8 +1,8 @@
 """hwysim's Gymnasium vector env against EnvPool's C++ highway-v0 and highway-env, in one run, same settings.
 
-    python examples/compare_speed.py [--seconds 10] [--json]
+    python -m hwysim.benchmarks.compare_speed [--seconds 10] [--json]
 
-Settings (those of the issue that asked for the comparison): 50 Hz simulation, a decision every 0.1 s (5
+Settings (the same for every library): 50 Hz simulation, a decision every 0.1 s (5
 simulation steps per environment step), about 50 vehicles per environment, random discrete actions.
 hwysim: HighwayVectorEnv with 64 and 256 environments (object-list observation); EnvPool: `highway-v0`,
 64 environments on as many threads as numba uses; highway-env: one `highway-v0` (Python). Each library is
@@ -15,6 +15,7 @@ import argparse
 import json
 import time
 
+import numba
 import numpy as np
 
 
@@ -28,7 +29,7 @@ def _timed(step, seconds: float, per_call: int) -> float:
 
 
 def hwysim_rates(n_envs: int, seconds: float) -> dict:
-    from hwysim.gym.bench import _config
+    from hwysim.benchmarks.gym import _config  # lazy: the gym extra, only when hwysim is measured
     from hwysim.gym import HighwayVectorEnv
 
     envs = HighwayVectorEnv(n_envs, _config("train"))
@@ -40,7 +41,7 @@ def hwysim_rates(n_envs: int, seconds: float) -> dict:
 
 
 def envpool_rates(n_envs: int, threads: int, seconds: float) -> dict:
-    import envpool
+    import envpool  # lazy: measured only where it imports (its own environment)
 
     env = envpool.make("highway-v0", env_type="gymnasium", num_envs=n_envs, num_threads=threads,
                        simulation_frequency=50, policy_frequency=10, vehicles_count=50, duration=10_000,
@@ -52,7 +53,7 @@ def envpool_rates(n_envs: int, threads: int, seconds: float) -> dict:
 
 
 def highway_env_rates(seconds: float) -> dict:
-    import gymnasium
+    import gymnasium  # lazy: measured only where highway-env imports
     import highway_env  # noqa: F401  registers highway-v0
 
     env = gymnasium.make("highway-v0", config={"simulation_frequency": 50, "policy_frequency": 10,
@@ -71,12 +72,10 @@ def highway_env_rates(seconds: float) -> dict:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.compare_speed", description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=10.0, help="timed seconds per measurement")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    import numba
-
     threads = int(numba.config.NUMBA_NUM_THREADS)
     runs = {"hwysim_64_envs": lambda: hwysim_rates(64, args.seconds),
             "hwysim_256_envs": lambda: hwysim_rates(256, args.seconds),

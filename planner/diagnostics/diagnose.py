@@ -1,8 +1,8 @@
 """Why a trained planner misses the rules targets: two diagnostics behind the README's ablation analysis.
 
-    python examples/diagnose_planner.py right-passes --checkpoint RUN/best.pt [--density 25] [--episodes 50]
+    python -m planner.diagnostics.diagnose right-passes --checkpoint RUN/best.pt [--density 25] [--episodes 50]
                                         [--seed 0] [--max-steps 20000]
-    python examples/diagnose_planner.py offline --checkpoint RUN/best.pt --data DATA [--val-batches 100]
+    python -m planner.diagnostics.diagnose offline --checkpoint RUN/best.pt --data DATA [--val-batches 100]
 
 right-passes  drives the model on `hwysim eval`'s episodes of one density (the same ids and seed) with the
               rule-based expert deciding beside it on the same states at every step (its decisions are not
@@ -24,6 +24,22 @@ import argparse
 import numpy as np
 
 import hwysim  # noqa: F401  (first: hwysim's OpenMP set-up before torch, as the CLI does)
+import torch
+
+from expert.rule_based import ExpertPolicy
+from hwysim.eval_protocol import evaluation_specs, make_policy
+from hwysim.observe import Observer
+from hwysim.params import SimParams
+from hwysim.rollout import Sink, run_episodes
+from hwysim.rules import C_RIGHT_PASSES, RuleCounter
+from hwysim.sim import BatchSim
+from hwysim.state import CMD_LEFT, CMD_RIGHT, EGO, F_V
+from hwysim.track import load_track
+from planner.checkpoint import load_planner
+from planner.data import EpochBatchSampler, PlannerData, make_loader, split_episodes
+from planner.metrics import CLASS_NAMES, classification_metrics
+from planner.precision import forward
+from planner.train import VAL_ORDER_SEED, _to_device, open_dataset, training_image_dtype
 
 HISTORY_STEPS = 250  # 5 s at 50 Hz before a right pass
 CAP_BELOW_LIMIT_MPS = 1.0
@@ -32,16 +48,6 @@ LEFT_LEADER_RANGE_M = 100.0
 
 
 def right_passes(checkpoint: str, density: float, episodes: int, seed: int, max_steps: int = 20_000) -> dict:
-    from expert.rule_based import ExpertPolicy
-    from hwysim.evaluate import evaluation_specs, make_policy
-    from hwysim.observe import Observer
-    from hwysim.params import SimParams
-    from hwysim.rollout import Sink, run_episodes
-    from hwysim.rules import C_RIGHT_PASSES, RuleCounter
-    from hwysim.sim import BatchSim
-    from hwysim.state import EGO, F_V
-    from hwysim.track import load_track
-
     specs = evaluation_specs([density], episodes)
     sim = BatchSim(load_track("eval"), len(specs), max_density_per_km=max(density, 1.0),
                    params=SimParams(max_steps=max_steps))
@@ -104,17 +110,6 @@ def _next_command_steps(dataset, rows: np.ndarray, command: int) -> np.ndarray:
 
 
 def offline(checkpoint: str, data: str, val_batches: int) -> dict:
-    import torch
-
-    from hwysim.params import SimParams
-    from hwysim.state import CMD_LEFT, CMD_RIGHT
-    from hwysim.track import load_track
-    from planner.checkpoint import load_planner
-    from planner.data import EpochBatchSampler, PlannerData, make_loader, split_episodes
-    from planner.metrics import CLASS_NAMES, classification_metrics
-    from planner.precision import forward
-    from planner.train import VAL_ORDER_SEED, _to_device, open_dataset, training_image_dtype
-
     model, normaliser, ck = load_planner(checkpoint)
     settings = ck["train_config"]
     precision = settings.get("precision", "fp32")
@@ -189,7 +184,7 @@ def offline(checkpoint: str, data: str, val_batches: int) -> dict:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m planner.diagnostics.diagnose", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="what", required=True)
     p = sub.add_parser("right-passes", help="closed loop, with the expert deciding beside the model")
     p.add_argument("--checkpoint", required=True)
