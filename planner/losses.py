@@ -34,7 +34,7 @@ from planner.model import uses_aux
 
 __all__ = [
     "uses_aux", "bezier_times", "bezier_weights", "bezier_points", "lane_change_loss", "speed_loss",
-    "bezier_loss", "car_network_loss", "car_network_mask", "inverse_frequency_weights", "planner_loss",
+    "bezier_loss", "car_network_loss", "car_network_mask", "inverse_frequency_weights", "CLASS_WEIGHTINGS", "class_weights_for", "planner_loss",
 ]
 
 BEZIER_K = 5  # K in w_i = exp(1 / (K - i)) - 1, i = 0..n-1: K = n = 5 points (bezier_weights' default)
@@ -137,6 +137,27 @@ def inverse_frequency_weights(counts) -> torch.Tensor:
     C = counts.numel()
     weights = torch.where(counts > 0, counts.sum() / (C * counts.clamp(min=1)), torch.zeros_like(counts))
     return weights.float()
+
+
+CLASS_WEIGHTINGS = ("none", "inverse-frequency", "sqrt")  # hwysim train --class-weights
+
+
+def class_weights_for(counts, weighting: str) -> torch.Tensor:
+    """(C,) float32 cross-entropy class weights of a weighting choice, from per-class sample counts (C,):
+
+        none               1 for every class: the plain mean cross-entropy, the paper's (its code's
+                           unweighted nn.CrossEntropyLoss)
+        inverse-frequency  n_total / (C n_c) (inverse_frequency_weights): every class weighs the same in total
+        sqrt               sqrt(n_total / (C n_c)): half way, on a log scale, between the two
+    A class without samples gets weight 0 under inverse-frequency and sqrt (it never occurs as a target).
+    """
+    if weighting == "none":
+        return torch.ones(torch.as_tensor(counts).numel(), dtype=torch.float32)
+    if weighting == "inverse-frequency":
+        return inverse_frequency_weights(counts)
+    if weighting == "sqrt":
+        return inverse_frequency_weights(counts).double().sqrt().float()
+    raise ValueError(f"unknown class weighting {weighting!r}; allowed: {', '.join(CLASS_WEIGHTINGS)}")
 
 
 def planner_loss(outputs: dict, targets: dict, variant: str, class_weights: torch.Tensor | None = None,

@@ -12,9 +12,11 @@ What a run does
        (readable, same variant, same dataset schema and dataset, compatible settings), and that RUN does not
        already hold another run. Any problem: one error line, exit 2, RUN untouched.
     2. Splits the dataset by EPISODE (planner/data.py: a fixed hash of the episode ids; --val-fraction),
-       fits the normalisation on the training split (planner/normalise.py) and the inverse-frequency class
-       weights of the cross-entropy from the training split's future_label counts over all 5 steps
-       (w_c = n / (C n_c), planner/losses.py); prints the parameter count and the class weights.
+       fits the normalisation on the training split (planner/normalise.py) and the class weights of the
+       cross-entropy from the training split's future_label counts over all 5 steps (--class-weights: none, the
+       paper's plain mean; inverse-frequency, the default, w_c = n / (C n_c); sqrt, its square root;
+       losses.class_weights_for; stored in the checkpoint's train_config and every metrics.jsonl record);
+       prints the parameter count and the class weights.
     3. Trains with Adam (the paper's: lr 1e-4, betas (0.5, 0.999), batch 256 per process by default; the rate
        constant, the paper's, or with --lr-schedule cosine falling from --lr to 0 over --lr-decay-steps, by
        default --max-steps or every batch of --epochs, fixed when the run starts): loss =
@@ -79,7 +81,7 @@ from planner.checkpoint import (CheckpointError, check_resume, dataset_identity,
 from planner.cpu_memory import keep_freed_memory
 from planner.data import INPUT_KEYS, TARGET_KEYS, EpochBatchSampler, PlannerData, class_counts, make_loader
 from planner.data import SPEED_TARGETS, split_episodes
-from planner.losses import inverse_frequency_weights, planner_loss
+from planner.losses import CLASS_WEIGHTINGS, class_weights_for, planner_loss
 from planner.lr_schedule import LR_SCHEDULES, lr_decay_steps, scheduled_lr
 from planner.metrics import CLASS_NAMES, MetricAccumulator, selection_score
 from planner.model import PRESETS, VARIANTS, ModelConfig, Planner, make_config, uses_aux
@@ -95,7 +97,8 @@ METRICS_NAME = "metrics.jsonl"
 RERUN_NAME = "training.rrd"
 RUN_FILES = (CHECKPOINT_NAME, BEST_NAME, METRICS_NAME, RERUN_NAME)
 DEFAULTS = {"preset": "small", "batch_size": 256, "lr": 1e-4, "seed": 0, "val_fraction": 0.1, "bezier_weight": 1.0,
-            "speed_target": "set", "precision": "fp32", "lr_schedule": "constant", "speed_expectile": 0.5}
+            "speed_target": "set", "precision": "fp32", "lr_schedule": "constant", "speed_expectile": 0.5,
+            "class_weights": "inverse-frequency"}  # a checkpoint without a key was trained with this default
 # dataset columns the trainer reads (checked up front)
 NEEDED_COLUMNS = tuple(OBJECT_COLUMNS) + ("ego_x", "ego_y", "ego_heading", "future_xy", "future_speed",
                                           "future_label", "set_speed")
@@ -117,6 +120,8 @@ class TrainOptions:
     speed_target: str | None = None  # None: "set", or the checkpoint's
     bezier_weight: float | None = None  # None: 1 (the paper's), or the checkpoint's
     speed_expectile: float | None = None  # in (0, 1) (losses.speed_loss); None: 0.5 (the MSE), or the checkpoint's
+    class_weights: str | None = None  # CLASS_WEIGHTINGS (losses.class_weights_for); None: "inverse-frequency",
+    # or the checkpoint's
     precision: str | None = None  # "fp32" or "bf16" (planner/precision.py); None: "fp32", or the checkpoint's
     lr_schedule: str | None = None  # "constant" or "cosine" (scheduled_lr); None: "constant", or the checkpoint's
     lr_decay_steps: int | None = None  # the cosine's length; None: --max-steps, else every batch of --epochs;
@@ -138,6 +143,8 @@ class TrainOptions:
             raise ConfigError(f"unknown --preset {self.preset!r}; allowed: {', '.join(PRESETS)}")
         if self.speed_target is not None and self.speed_target not in SPEED_TARGETS:
             raise ConfigError(f"unknown --speed-target {self.speed_target!r}; allowed: {', '.join(SPEED_TARGETS)}")
+        if self.class_weights is not None and self.class_weights not in CLASS_WEIGHTINGS:
+            raise ConfigError(f"unknown --class-weights {self.class_weights!r}; allowed: {', '.join(CLASS_WEIGHTINGS)}")
         if self.precision is not None and self.precision not in PRECISIONS:
             raise ConfigError(f"unknown --precision {self.precision!r}; allowed: {', '.join(PRECISIONS)}")
         if self.lr_schedule is not None and self.lr_schedule not in LR_SCHEDULES:
@@ -336,7 +343,7 @@ def train(opts: TrainOptions) -> dict:
     else:
         normaliser = Normaliser.fit(dataset, split.train_rows)
         counts = class_counts(dataset, split.train_rows)
-        weights = inverse_frequency_weights(counts)
+        weights = class_weights_for(counts, str(settings["class_weights"]))
         config = make_config(opts.model, preset)
     if not torch.all(torch.isfinite(weights)):
         raise ConfigError("class weights are not finite")
@@ -444,7 +451,8 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
         print(f"data: {dataset.root}: train {n_train_ep} episode(s) / {len(train_data):,} samples, validation "
               f"{n_val_ep} episode(s) / {len(val_data):,} samples (split by episode)")
         shown = ", ".join(f"{name} {float(w):.3f} (n={int(c):,})" for name, w, c in zip(CLASS_NAMES, weights, counts))
-        print(f"class weights (inverse frequency of the training split's future labels, 5 steps): {shown}")
+        print(f"class weights ({settings['class_weights']}, from the training split's future labels, 5 steps): "
+              f"{shown}")
         if checkpoint is not None:
             source = out / CHECKPOINT_NAME if opts.resume == "auto" else opts.resume
             print(f"resume: epoch {epoch + 1}, batch {batch_in_epoch}, step {global_step} from {source}")
@@ -522,6 +530,7 @@ def _train_loop(opts, out, dataset, track, split, normaliser, counts, weights, c
             metrics = evaluate(model, val_data, val_sampler, normaliser, variant, class_weights, device, opts.workers,
                                bezier_weight, precision, speed_expectile)
             record.update({f"val_{k}": v for k, v in metrics.items()})
+        record["class_weights"] = str(settings["class_weights"])
         score = selection_score(record)
         record["val_score"] = score
         is_best = score is None or best["score"] is None or score > best["score"]

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from planner.losses import (BEZIER_K, bezier_loss, bezier_points, bezier_times, bezier_weights, car_network_loss,
-                            car_network_mask, inverse_frequency_weights, lane_change_loss, planner_loss,
+                            car_network_mask, class_weights_for, inverse_frequency_weights, lane_change_loss, planner_loss,
                             speed_loss, uses_aux)
 from planner.model import VARIANTS, Planner, make_config
 
@@ -178,6 +178,23 @@ def test_speed_expectile_fits_below_the_mean_where_a_cap_may_hold():
 def test_inverse_frequency_weights():
     weights = inverse_frequency_weights([70, 10, 20, 0])
     assert torch.allclose(weights, torch.tensor([100 / (4 * 70), 100 / (4 * 10), 100 / (4 * 20), 0.0]))
+
+
+def test_class_weights_for_each_choice():
+    counts = [70, 10, 20, 0]  # n = 100, C = 4
+    inverse = torch.tensor([100 / 280, 100 / 40, 100 / 80, 0.0])
+    assert torch.equal(class_weights_for(counts, "none"), torch.ones(4))
+    assert torch.allclose(class_weights_for(counts, "inverse-frequency"), inverse)
+    assert torch.allclose(class_weights_for(counts, "sqrt"), inverse.sqrt())
+    assert class_weights_for(counts, "sqrt")[1] == pytest.approx(2.5 ** 0.5)
+    with pytest.raises(ValueError, match="unknown class weighting"):
+        class_weights_for(counts, "log")
+
+
+def test_unit_class_weights_are_the_plain_cross_entropy():
+    logits, labels = torch.randn(6, 5, 4, generator=torch.Generator().manual_seed(3)), torch.randint(0, 4, (6, 5))
+    assert torch.allclose(lane_change_loss(logits, labels, class_weights_for([1, 1, 1, 1], "none")),
+                          lane_change_loss(logits, labels), rtol=0, atol=1e-7)
 
 
 def random_targets(B, seed=0):

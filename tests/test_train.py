@@ -131,6 +131,26 @@ def test_val_every_validates_mid_epoch_without_changing_training(runs, data_dir,
         assert torch.equal(full["model_state"][key], run["model_state"][key]), key
 
 
+def test_class_weighting_is_stored_logged_and_kept_on_resume(runs, data_dir, tmp_path):
+    from planner.losses import class_weights_for
+
+    default = load_checkpoint(runs[0] / "checkpoint.pt")
+    assert default["train_config"]["class_weights"] == "inverse-frequency"
+    out = tmp_path / "sqrt"
+    assert train_cli("--data", data_dir, "--out", out, "--model", "mlp", "--class-weights", "sqrt", *COMMON,
+                     "--max-steps", "1") == 0
+    assert train_cli("--data", data_dir, "--out", out, "--model", "mlp", *COMMON, "--resume") == 0
+    run = load_checkpoint(out / "checkpoint.pt")
+    assert run["train_config"]["class_weights"] == "sqrt" and run["global_step"] == 4
+    assert torch.equal(run["class_weights"], class_weights_for(run["class_counts"], "sqrt"))
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert len(records) >= 2 and all(r["class_weights"] == "sqrt" for r in records)
+    unweighted = tmp_path / "none"
+    assert train_cli("--data", data_dir, "--out", unweighted, "--model", "mlp", "--class-weights", "none", *COMMON,
+                     "--max-steps", "1") == 0
+    assert torch.equal(load_checkpoint(unweighted / "checkpoint.pt")["class_weights"], torch.ones(4))
+
+
 def test_set_speed_targets_follow_the_expert_set_speed(data_dir, tmp_path):
     import numpy as np
 
@@ -228,6 +248,11 @@ CASES = {
     "resume with another speed expectile": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux",
                                                              "--resume", "--speed-expectile", "0.3"],
                                             "--speed-expectile 0.5"),
+    "unknown class weighting": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux", "--class-weights",
+                                                 "log"], "invalid choice"),
+    "resume with another class weighting": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux",
+                                                             "--resume", "--class-weights", "none"],
+                                            "--class-weights inverse-frequency"),
     "unknown speed target": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux", "--speed-target",
                                               "limit"], "invalid choice"),
 }

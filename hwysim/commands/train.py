@@ -8,6 +8,7 @@ from __future__ import annotations
 VARIANTS = ("mlp", "transformer", "transformer_aux", "transformer_swap", "swap_aux")  # = planner.model.VARIANTS
 PRESETS = ("paper", "small")  # = planner.model.PRESETS
 PRECISIONS = ("fp32", "bf16")  # = planner.precision.PRECISIONS
+CLASS_WEIGHTINGS = ("none", "inverse-frequency", "sqrt")  # = planner.losses.CLASS_WEIGHTINGS
 
 
 def register(sub) -> None:
@@ -49,6 +50,10 @@ def register(sub) -> None:
                    help="asymmetry of the speed loss, in (0, 1): a speed above the target weighs 2 (1 - TAU), "
                         "one below 2 TAU; 0.5 is the MSE, the paper's; below 0.5 the set speed errs low where "
                         "the model is unsure (default: 0.5; on --resume the checkpoint's)")
+    p.add_argument("--class-weights", choices=CLASS_WEIGHTINGS, default=None,
+                   help="weights of the lane-change cross-entropy: none (the paper's unweighted loss), "
+                        "inverse-frequency (n / (C n_c) from the training split's labels) or sqrt (its square "
+                        "root) (default: inverse-frequency; on --resume the checkpoint's)")
     p.add_argument("--precision", choices=PRECISIONS, default=None,
                    help="fp32, or bf16: forward pass under bf16 autocast (attention and the loss in fp32), "
                         "weights and Adam in fp32; needs a CPU with AVX512-BF16/AMX or a bf16 GPU (default: "
@@ -80,7 +85,7 @@ def run(args) -> int:
         seed=args.seed, workers=args.workers, max_steps=args.max_steps,
         val_fraction=args.val_fraction, resume=args.resume, device=args.device, val_every=args.val_every,
         speed_target=args.speed_target, bezier_weight=args.bezier_weight, precision=args.precision,
-        speed_expectile=args.speed_expectile,
+        speed_expectile=args.speed_expectile, class_weights=args.class_weights,
         limit_train_batches=args.limit_train_batches, limit_val_batches=args.limit_val_batches,
         log_every=args.log_every, progress=not args.no_progress, verify=args.verify, rerun=not args.no_rerun)
     train(options)
