@@ -50,8 +50,9 @@ def parse_policy_names(values: list[str]) -> list[str]:
     return names
 
 
-def make_policy(name: str, sim, decision_period: float, device: str):
-    """(policy, label): a built-in policy (BUILTIN_POLICIES), or a model loaded from a checkpoint file."""
+def make_policy(name: str, sim, decision_period: float, device: str, decision=None):
+    """(policy, label): a built-in policy (BUILTIN_POLICIES), or a model loaded from a checkpoint file (with the
+    decision layer's planner.decision.DecisionSettings; None: the plain argmax)."""
     if name == POLICY_EXPERT:
         from expert.rule_based import ExpertPolicy
 
@@ -62,8 +63,18 @@ def make_policy(name: str, sim, decision_period: float, device: str):
         return ReferencePolicy(sim, name), name
     from planner.policy import ModelPolicy  # torch only when a model is evaluated
 
-    policy = ModelPolicy.from_checkpoint(name, sim, decision_period=decision_period, device=device)
+    policy = ModelPolicy.from_checkpoint(name, sim, decision_period=decision_period, device=device,
+                                         decision=decision)
     return policy, policy.label
+
+
+def _decision_dict(decision) -> dict:
+    """The decision layer's settings as stored in results.json (the defaults when none was given)."""
+    if decision is None:
+        from planner.decision import DecisionSettings
+
+        decision = DecisionSettings()
+    return decision.to_dict()
 
 
 def _file_label(label: str) -> str:
@@ -80,7 +91,9 @@ class _Progress(Sink):
 
 def evaluate_policies(track, policies: list[str], densities, episodes: int, seed: int, max_steps: int,
                       n_envs: int, decision_period: float = 0.1, device: str = "cpu", rrd_dir=None,
-                      rrd_episodes: int = 0, progress: bool = True) -> dict:
+                      rrd_episodes: int = 0, progress: bool = True, decision=None) -> dict:
+    """Every policy on the same episodes; decision: the models' planner.decision.DecisionSettings (None: the
+    plain argmax), stored in the config."""
     specs = evaluation_specs(densities, episodes)
     params = SimParams(max_steps=max_steps)
     rows: list[dict] = []
@@ -92,7 +105,7 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
         bar = tqdm(total=len(specs) * len(policies), unit="episode", desc="eval", dynamic_ncols=True)
     for name in policies:
         sim = BatchSim(track, min(n_envs, len(specs)), max_density_per_km=max(max(densities), 1.0), params=params)
-        policy, label = make_policy(name, sim, decision_period, device)
+        policy, label = make_policy(name, sim, decision_period, device, decision)
         metrics = MetricsSink(sim, label)
         sinks: list[Sink] = [metrics]
         recorder = None
@@ -119,6 +132,7 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
     summary = summarise(rows)
     config = {"track": track.name, "densities": list(densities), "episodes_per_density": episodes, "seed": seed,
               "max_steps": max_steps, "policies": policies, "decision_period_s": decision_period,
+              "decision": _decision_dict(decision),
               "episode_ids": {f"{d:g}": [s.episode for s in specs if s.density == float(d)] for d in densities},
               "replay": "hwysim record --policy POLICY --track TRACK --density D --episode ID --seed SEED "
                         "--steps MAX_STEPS drives the same episode (final_state_sha256 is printed by --json)"}

@@ -6,7 +6,8 @@ environments due, the same inputs the model was trained on: the object-list hist
 ... t-5 s, newest first, zero and masked before the episode start) and the 6 lane-ID images rendered from
 the stored poses and object lists (each image is rendered once, as the newest frame of its decision, and
 reused for the 5 later decisions that see it); then:
-    lane command = argmax of the lane-change logits at future step 0 (transition -> keep), sent once per
+    lane command = the decision layer's request from the lane-change logits at future step 0
+                   (planner/decision.py; by default their argmax, transition -> keep), sent once per
                    decision (keep in between, so a busy Travel Assist is not flooded with requests)
     set speed    = predicted speed at future step 0 in m/s, clamped to >= 0, held until the next decision
     last_future_xy = the 5 future points of the predicted Bezier curve [m, ego frame] (for recordings)
@@ -21,6 +22,7 @@ import torch
 from hwysim.raster import IMAGE_COLS, IMAGE_ROWS, render_lane_images
 from hwysim.state import CMD_KEEP
 from planner.checkpoint import load_planner
+from planner.decision import DecisionLayer, DecisionSettings
 from planner.inference import inference_network
 from planner.losses import bezier_points, bezier_times
 from planner.normalise import OBJECT_COLUMNS, cell_validity, gather_images, object_features
@@ -29,12 +31,11 @@ N_FRAMES = 6
 FRAME_STEPS = 50  # 1 s at 50 Hz
 RING = (N_FRAMES - 1) * FRAME_STEPS + 1  # steps of history kept
 POSE_COLUMNS = ("ego_x", "ego_y", "ego_heading")
-LABEL_TO_COMMAND = np.array([0, 1, 2, 0])  # keep, left, right, transition -> keep
 
 
 class ModelPolicy:
     def __init__(self, model, normaliser, sim, decision_period: float = 0.1, device: str = "cpu",
-                 label: str = "model"):
+                 label: str = "model", decision: DecisionSettings | None = None, class_counts=None):
         self.model = model.to(device)
         self.network = inference_network(self.model)  # BatchNorms folded into their convolutions
         self.normaliser = normaliser
@@ -43,6 +44,8 @@ class ModelPolicy:
         self.label = label
         self.decision_steps = max(1, int(round(decision_period / sim.params.dt)))
         e = sim.n_envs
+        # between the logits and the request; class_counts: the training labels' (4,) counts (its prior)
+        self.decision = DecisionLayer(e, decision, class_counts, sim.params.dt)
         self.ring = {}
         self.steps_seen = np.zeros(e, np.int64)
         self.cmd_lane = np.zeros(e, np.int64)
@@ -54,16 +57,19 @@ class ModelPolicy:
         self.image_ring = None
 
     @classmethod
-    def from_checkpoint(cls, path, sim, decision_period: float = 0.1, device: str = "cpu") -> "ModelPolicy":
+    def from_checkpoint(cls, path, sim, decision_period: float = 0.1, device: str = "cpu",
+                        decision: DecisionSettings | None = None) -> "ModelPolicy":
         model, normaliser, data = load_planner(path, map_location=device)
         variant = data["model_config"].get("variant", "model")
-        return cls(model, normaliser, sim, decision_period, device, label=f"{variant} ({Path(path).stem})")
+        return cls(model, normaliser, sim, decision_period, device, label=f"{variant} ({Path(path).stem})",
+                   decision=decision, class_counts=data.get("class_counts"))
 
     def reset(self, env_ids) -> None:
         self.steps_seen[env_ids] = 0
         self.cmd_lane[env_ids] = CMD_KEEP
         self.cmd_speed[env_ids] = self.sim.ego.cmd_speed[env_ids]
         self.last_future_xy[env_ids] = 0.0
+        self.decision.reset(env_ids)
 
     def _store(self, obs) -> None:
         e = self.sim.n_envs
@@ -81,8 +87,10 @@ class ModelPolicy:
         running = self.sim.episodes.done == 0
         due = np.flatnonzero(running & (self.steps_seen % self.decision_steps == 0))
         self.cmd_lane[:] = CMD_KEEP
+        live = np.flatnonzero(running)
+        self.decision.observe(live, obs.ta_state[live], self.steps_seen[live])
         if due.size:
-            self._decide(due)
+            self._decide(due, obs)
         self.steps_seen[running] += 1
         return self.cmd_lane, self.cmd_speed
 
@@ -118,7 +126,7 @@ class ModelPolicy:
                       self.normaliser.lut, images)
         return images
 
-    def _decide(self, envs: np.ndarray) -> None:
+    def _decide(self, envs: np.ndarray, obs) -> None:
         t = self.steps_seen[envs]  # (B,) steps since the episode start
         back = FRAME_STEPS * np.arange(N_FRAMES)  # (6,)
         frame_valid = t[:, None] - back[None, :] >= 0  # (B, 6)
@@ -134,8 +142,9 @@ class ModelPolicy:
             "images": torch.from_numpy(images).to(self.device),
         }
         out = self.network(**batch)
-        label = out["lane_change"][:, 0, :].argmax(dim=-1).cpu().numpy()  # (B,)
-        self.cmd_lane[envs] = LABEL_TO_COMMAND[label]
+        logits = out["lane_change"][:, 0, :].cpu().numpy()  # (B, 4) step 0
+        self.cmd_lane[envs] = self.decision.decide(envs, logits, t, obs.left_available[envs],
+                                                   obs.right_available[envs])
         speed = self.normaliser.speed_to_ms(out["speed"][:, 0]).cpu().numpy()
         self.cmd_speed[envs] = np.maximum(speed, 0.0)
         points = bezier_points(self.normaliser.points_to_m(out["bezier"]), self._times)  # (B, 5, 2) [m]

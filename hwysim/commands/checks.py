@@ -111,6 +111,12 @@ RULES = {
     "density_min": Float(0.0, DENSITY_MAX, "vehicles/km"),
     "density_max": Float(0.0, DENSITY_MAX, "vehicles/km"),
     "decision_period": Float(DT_S, 10.0, "s (one 20 ms step to 10 s)"),
+    "decision_bias_left": Float(-50.0, 50.0),  # hwysim/commands/decision_flags.py
+    "decision_bias_right": Float(-50.0, 50.0),
+    "decision_prior_tau": Float(-10.0, 10.0),
+    "decision_hold": Int(1, 1000),
+    "decision_threshold": Float(0.0, 1.0),
+    "decision_cooldown": Float(0.0, 600.0, "s"),
     "cut_in_share": Float(0.0, 1.0),
     "lr": Float(0.0, 10.0, low_open=True),
     "val_fraction": Float(0.0, 1.0, high_open=True),

@@ -6,6 +6,7 @@ import os
 from pathlib import Path
 
 from hwysim.commands.checks import check_model_inputs, require_at_least
+from hwysim.commands.decision_flags import add_decision_flags, decision_settings
 
 
 def register(sub) -> None:
@@ -22,6 +23,7 @@ def register(sub) -> None:
     p.add_argument("--envs", type=int, default=150,
                    help="parallel environments (default: 150, the default protocol's 3 x 50 episodes in one batch)")
     p.add_argument("--decision-period", type=float, default=0.1, help="model decision period, s (default: 0.1)")
+    add_decision_flags(p)
     p.add_argument("--device", default="cpu", help="torch device for models (default: cpu)")
     p.add_argument("--out", default="eval-results", help="directory for table.md and results.json")
     p.add_argument("--rrd", type=int, default=0, metavar="N",
@@ -85,6 +87,7 @@ def run(args) -> int:
     out = prepare_out(args.out)
     result = evaluate_policies(track, policies, densities, args.episodes, args.seed, args.max_steps, args.envs,
                                decision_period=args.decision_period, device=args.device,
+                               decision=decision_settings(args),
                                rrd_dir=out / "recordings" if args.rrd else None, rrd_episodes=args.rrd,
                                progress=not args.no_progress)
     write_atomic(out / "results.json", json.dumps(result["json"], indent=1, sort_keys=True))

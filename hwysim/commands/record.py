@@ -18,6 +18,7 @@ import os
 from pathlib import Path
 
 from hwysim.commands.checks import check_model_inputs, require_at_least
+from hwysim.commands.decision_flags import add_decision_flags, decision_settings
 
 POLICIES = ("expert", "keep-lane", "mobil", "left-camper")  # hwysim.evaluate.BUILTIN_POLICIES
 EVAL_STEPS = 20_000  # default --steps with --episode ID: `hwysim eval`'s default --max-steps
@@ -31,6 +32,7 @@ def register(sub) -> None:
     p.add_argument("--policy", choices=POLICIES, default=None, help="policy to drive the ego (default: expert)")
     p.add_argument("--checkpoint", default=None, help="a trained model (from hwysim train) to drive the ego instead")
     p.add_argument("--decision-period", type=float, default=0.1, help="model decision period, s (default: 0.1)")
+    add_decision_flags(p)
     p.add_argument("--device", default="cpu", help="torch device for a model (default: cpu)")
     p.add_argument("--track", default=None, help="built-in track name or TOML file (default: eval)")
     p.add_argument("--episodes", type=int, default=None, help="episodes to record (default: 1)")
@@ -59,7 +61,7 @@ def build_policy(args, sim):
         from planner.policy import ModelPolicy  # torch only when a model drives
 
         return ModelPolicy.from_checkpoint(args.checkpoint, sim, decision_period=args.decision_period,
-                                           device=args.device)
+                                           device=args.device, decision=decision_settings(args))
     if args.policy == "expert":
         from expert.rule_based import ExpertPolicy
 
@@ -144,7 +146,10 @@ def run(args) -> int:
     else:
         written = _simulate(args)
     if args.json:
-        print(json.dumps({"files": [str(p) for p in written], "episodes": getattr(args, "episode_summaries", [])}))
+        result = {"files": [str(p) for p in written], "episodes": getattr(args, "episode_summaries", [])}
+        if args.checkpoint is not None:
+            result["decision"] = decision_settings(args).to_dict()
+        print(json.dumps(result))
     else:
         for path in written:
             print(f"record: wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
@@ -176,7 +181,9 @@ def _simulate(args) -> list:
     specs = [EpisodeSpec(episode=args.first_episode + k, density=args.density, behaviour_mix=DEFAULT_BEHAVIOUR_MIX)
              for k in range(args.episodes)]
     sink = RerunSink(out, log_every=args.log_every, max_episodes=args.episodes,
-                     meta={"policy": args.checkpoint or args.policy, "seed": args.seed, "track": track.name})
+                     meta={"policy": args.checkpoint or args.policy, "seed": args.seed, "track": track.name,
+                           **({"decision": json.dumps(decision_settings(args).to_dict(), sort_keys=True)}
+                              if args.checkpoint is not None else {})})
     policy = build_policy(args, sim)
     sinks = [PredictionFeed(policy, sink), sink] if hasattr(policy, "last_future_xy") else [sink]
     summaries: list[dict] = []

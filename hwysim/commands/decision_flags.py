@@ -1,0 +1,35 @@
+"""The decision-layer flags shared by `hwysim eval`, `hwysim record` and `hwysim collect --policy`.
+
+They set planner.decision.DecisionSettings (what each part does is documented there); the defaults are the
+plain argmax of the step-0 lane-change logits. The values are range-checked in checks.py (RULES) like every
+flag, and stored with the results that used them.
+"""
+from __future__ import annotations
+
+FLAGS = {  # dest: (DecisionSettings field, type, default, help)
+    "decision_bias_left": ("bias_left", float, 0.0, "added to the model's left logit before the vote (default: 0)"),
+    "decision_bias_right": ("bias_right", float, 0.0, "added to the right logit before the vote (default: 0)"),
+    "decision_prior_tau": ("prior_tau", float, 0.0,
+                           "logit adjustment: subtract TAU x log(training label prior) from the logits (default: 0)"),
+    "decision_hold": ("hold", int, 1, "a change is requested only after K consecutive decisions vote for it; with "
+                                      "--decision-threshold, the window of the mean probability (default: 1)"),
+    "decision_threshold": ("threshold", float, 0.0,
+                           "vote left/right when its probability averaged over the last --decision-hold decisions "
+                           "reaches P, instead of the argmax (default: 0 = argmax)"),
+    "decision_cooldown": ("cooldown_s", float, 0.0, "no change request for S seconds after the Travel Assist "
+                                                    "refused or aborted one (default: 0)"),
+}
+METAVARS = {"decision_hold": "K", "decision_threshold": "P", "decision_cooldown": "S", "decision_prior_tau": "TAU"}
+
+
+def add_decision_flags(p) -> None:
+    for dest, (_, kind, default, text) in FLAGS.items():
+        p.add_argument("--" + dest.replace("_", "-"), dest=dest, type=kind, default=default,
+                       metavar=METAVARS.get(dest, "B"), help=text)
+
+
+def decision_settings(args):
+    """The DecisionSettings of the parsed flags (numpy only: no torch is imported)."""
+    from planner.decision import DecisionSettings
+
+    return DecisionSettings(**{field: getattr(args, dest) for dest, (field, *_) in FLAGS.items()})

@@ -1,0 +1,178 @@
+"""The decision layer (planner/decision.py): hand-made logit sequences, and once through the real rollout."""
+
+import numpy as np
+import pytest
+import torch
+
+from hwysim.state import CMD_KEEP, CMD_LEFT, CMD_RIGHT, TA_FAILED, TA_NONE
+from planner.decision import LABEL_TO_COMMAND, DecisionLayer, DecisionSettings, logit_offset
+
+K, L, R = int(CMD_KEEP), int(CMD_LEFT), int(CMD_RIGHT)
+KEEP_LOGITS, LEFT_LOGITS, RIGHT_LOGITS = [3.0, 0.0, 0.0, 0.0], [0.0, 3.0, 0.0, 0.0], [0.0, 0.0, 3.0, 0.0]
+
+
+def run(layer, sequence, env=0, start_step=0, every=5, available=True):
+    """Feed one environment a list of step-0 logits, one decision every `every` steps; returns the requests."""
+    requests = []
+    for k, logits in enumerate(sequence):
+        step = np.array([start_step + k * every])
+        flag = np.array([available])
+        requests.append(int(layer.decide(np.array([env]), np.array([logits], np.float32), step, flag, flag)[0]))
+    return requests
+
+
+def test_defaults_are_the_plain_argmax_bit_for_bit():
+    rng = np.random.default_rng(0)
+    logits = np.round(rng.normal(size=(500, 3, 4)), 1).astype(np.float32)  # rounded: ties occur
+    layer = DecisionLayer(3)
+    assert layer.settings.is_plain_argmax and layer.offset is None
+    for k, batch in enumerate(logits):
+        envs, steps = np.arange(3), np.full(3, 5 * k)
+        layer.observe(envs, np.full(3, TA_FAILED), steps)  # no cool-down by default
+        got = layer.decide(envs, batch, steps, np.zeros(3, bool), np.zeros(3, bool))
+        want = LABEL_TO_COMMAND[torch.from_numpy(batch).argmax(dim=-1).numpy()]
+        assert np.array_equal(got, want)
+
+
+def test_a_bias_flips_the_argmax():
+    logits = [2.0, 1.5, -5.0, 0.0]  # keep by 0.5
+    assert run(DecisionLayer(1), [logits]) == [K]
+    assert run(DecisionLayer(1, DecisionSettings(bias_left=0.6)), [logits]) == [L]
+    assert run(DecisionLayer(1, DecisionSettings(bias_left=0.4)), [logits]) == [K]
+    assert run(DecisionLayer(1, DecisionSettings(bias_right=7.1)), [logits]) == [R]
+
+
+def test_the_prior_adjustment_subtracts_tau_log_prior():
+    counts = [900, 50, 50, 0]  # prior 0.9, 0.05, 0.05; the empty class borrows the smallest count
+    offset = logit_offset(DecisionSettings(prior_tau=1.0), counts)
+    assert np.allclose(offset, -np.log([0.9, 0.05, 0.05, 0.05]))
+    counts = [900, 50, 30, 20]  # offsets 0.105, 2.996, 3.507, 3.912
+    logits = [2.0, -0.5, -1.5, -5.0]  # keep wins by 2.5; adjusted: 2.105, 2.496, 2.007, -1.088
+    assert run(DecisionLayer(1, DecisionSettings(prior_tau=1.0), counts), [logits]) == [L]
+    assert run(DecisionLayer(1, DecisionSettings(prior_tau=0.5), counts), [logits]) == [K]  # 2.053 vs 0.998
+    assert run(DecisionLayer(1, DecisionSettings(prior_tau=-1.0), counts), [[0.0, 2.0, 0.0, 0.0]]) == [K]
+    with pytest.raises(ValueError, match="class counts"):
+        DecisionLayer(1, DecisionSettings(prior_tau=1.0))
+
+
+def test_hysteresis_needs_k_consecutive_votes_and_restarts_after_a_request():
+    layer = DecisionLayer(1, DecisionSettings(hold=3))
+    votes = [LEFT_LOGITS, LEFT_LOGITS, KEEP_LOGITS, LEFT_LOGITS, LEFT_LOGITS, LEFT_LOGITS,  # request at the 6th
+             LEFT_LOGITS, LEFT_LOGITS, RIGHT_LOGITS, RIGHT_LOGITS, RIGHT_LOGITS, LEFT_LOGITS]
+    assert run(layer, votes) == [K, K, K, K, K, L, K, K, K, K, R, K]
+    # a transition vote counts as keep and breaks the run
+    layer = DecisionLayer(1, DecisionSettings(hold=2))
+    assert run(layer, [LEFT_LOGITS, [0, 0, 0, 5.0], LEFT_LOGITS, LEFT_LOGITS]) == [K, K, K, L]
+
+
+def test_windowed_mean_probability_threshold():
+    # p(left) = 0.7, 0.2, 0.9, 0.9 over a window of 2: means -, 0.45, 0.55, (restart) -, ...
+    def logits(p_left):
+        return [np.log(1.0 - p_left), np.log(p_left), -50.0, -50.0]
+
+    layer = DecisionLayer(1, DecisionSettings(hold=2, threshold=0.5))
+    assert run(layer, [logits(0.7), logits(0.2), logits(0.9), logits(0.9), logits(0.9)]) == [K, K, L, K, L]
+    # with a window of 1, p(left) 0.35 passes a threshold of 0.3 though keep is the argmax
+    layer = DecisionLayer(1, DecisionSettings(hold=1, threshold=0.3))
+    assert run(layer, [logits(0.35), logits(0.25)]) == [L, K]
+
+
+def test_cool_down_after_a_failed_change_and_after_a_refused_request():
+    settings = DecisionSettings(cooldown_s=1.0)  # 50 steps at dt 0.02 s
+    layer = DecisionLayer(2, settings, dt=0.02)
+    envs = np.array([0, 1])
+    layer.observe(envs, np.array([TA_FAILED, TA_NONE]), np.array([100, 100]))
+    assert run(layer, [LEFT_LOGITS] * 3, env=0, start_step=120, every=15) == [K, K, L]  # 120, 135: blocked; 150
+    assert run(layer, [LEFT_LOGITS], env=1, start_step=120) == [L]  # the other environment is not blocked
+    # a request toward a missing lane is sent (the Travel Assist refuses it) and starts the cool-down
+    assert run(layer, [RIGHT_LOGITS] * 2, env=1, start_step=200, every=49, available=False) == [R, K]
+    assert run(layer, [RIGHT_LOGITS], env=1, start_step=250) == [R]
+    layer.observe(envs, np.array([TA_FAILED, TA_FAILED]), np.array([300, 300]))
+    layer.reset(np.array([0]))  # a new episode forgets it
+    assert run(layer, [LEFT_LOGITS], env=0, start_step=0) == [L]
+    assert run(layer, [LEFT_LOGITS], env=1, start_step=310) == [K]
+
+
+def test_bad_settings_are_refused():
+    for settings, fragment in ((DecisionSettings(hold=0), "hold"), (DecisionSettings(threshold=1.5), "threshold"),
+                               (DecisionSettings(cooldown_s=-1.0), "cool-down"),
+                               (DecisionSettings(bias_left=float("nan")), "bias_left")):
+        with pytest.raises(ValueError, match=fragment):
+            DecisionLayer(1, settings)
+
+
+# ---------------------------------------------------------------------------------------------- closed loop
+def drive(track, normaliser, decision, steps=300, n_envs=2):
+    from hwysim.observe import Observer
+    from hwysim.sim import BatchSim
+    from hwysim.state import EV_LC_REFUSED
+    from planner.model import Planner, make_config
+    from planner.policy import ModelPolicy
+
+    torch.manual_seed(0)
+    model = Planner(make_config("mlp", "small"))
+    sim = BatchSim(track, n_envs, max_density_per_km=15.0)
+    sim.reset(np.arange(n_envs), np.full(n_envs, 10.0), seed=4)
+    policy = ModelPolicy(model, normaliser, sim, decision_period=0.1, decision=decision)
+    policy.reset(np.arange(n_envs))
+    seen = []  # (logits, requests) of every decision
+    original = policy.decision.decide
+
+    def spy(envs, logits, *rest):
+        requests = original(envs, logits, *rest)
+        seen.append((logits.copy(), requests.copy()))
+        return requests
+
+    policy.decision.decide = spy
+    observer = Observer(sim)
+    commands, refused = [], []
+    for _ in range(steps):
+        cmd_lane, cmd_speed = policy.act(observer.observe())
+        commands.append(cmd_lane.copy())
+        sim.step(cmd_lane, cmd_speed)
+        refused.append((sim.episodes.events & EV_LC_REFUSED) != 0)
+    return np.array(commands), np.array(refused), seen
+
+
+@pytest.fixture(scope="module")
+def normaliser(planner_tiny_dataset):
+    from hwysim.dataset.reader import Dataset
+    from planner.normalise import Normaliser
+
+    ds = Dataset(planner_tiny_dataset)
+    return Normaliser.fit(ds, np.arange(len(ds)))
+
+
+def test_in_the_rollout_defaults_are_the_argmax_and_a_cool_down_spaces_refused_requests(eval_track, normaliser):
+    _, _, seen = drive(eval_track, normaliser, None, steps=60)
+    assert len(seen) == 12
+    for logits, requests in seen:
+        assert np.array_equal(requests, LABEL_TO_COMMAND[torch.from_numpy(logits).argmax(-1).numpy()])
+    # a huge right bias: every decision votes right, and in the rightmost lane the request is refused
+    commands, _, _ = drive(eval_track, normaliser, DecisionSettings(bias_right=100.0), steps=400)
+    spaced, refused, _ = drive(eval_track, normaliser, DecisionSettings(bias_right=100.0, cooldown_s=2.0), steps=400)
+    assert (commands == R).sum() > (spaced == R).sum() > 0
+    assert refused.any()
+    for env in range(spaced.shape[1]):
+        sent = np.flatnonzero(spaced[:, env] == R)
+        for first, second in zip(sent[:-1], sent[1:]):
+            if refused[first, env]:
+                assert second - first >= 100  # 2 s at 50 Hz
+
+
+def test_eval_stores_the_decision_settings_and_refuses_bad_ones(planner_tiny_checkpoint, tmp_path):
+    import json
+
+    from helpers import assert_one_line_error, hwysim
+    from hwysim.cli import main
+
+    out = tmp_path / "eval"
+    assert main(["eval", "--checkpoint", str(planner_tiny_checkpoint), "--episodes", "1", "--densities", "15",
+                 "--max-steps", "200", "--out", str(out), "--no-progress", "--decision-hold", "3",
+                 "--decision-cooldown", "2.5", "--decision-bias-left", "-1"]) == 0
+    config = json.loads((out / "results.json").read_text())["config"]
+    assert config["decision"] == {**DecisionSettings().to_dict(), "hold": 3, "cooldown_s": 2.5, "bias_left": -1.0}
+    for flag, value in (("--decision-hold", "0"), ("--decision-threshold", "1.5"), ("--decision-cooldown", "nan")):
+        assert_one_line_error(hwysim("eval", "--checkpoint", str(planner_tiny_checkpoint), flag, value,
+                                     "--out", str(tmp_path / "never"), "--no-progress"), flag)
+    assert not (tmp_path / "never").exists()
