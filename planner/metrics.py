@@ -14,7 +14,9 @@ Regression, in SI units (the normaliser is inverted first):
                       times t_i = i / 5 vs future_xy [m]: mean Euclidean distance over the 5 points (ADE) and
                       at the last point, +2.5 s (FDE)
     car_network_mae   mean |d_pred - d| [m] over the masked (both nodes exist) entries of the 21 x 21 matrix
-Also the mean validation loss pieces (`loss_*`, with the training class weights) when given.
+Also the mean validation loss pieces (`loss_*`, with the training class weights) when given, and with
+`events=(dataset, rows)` the lane-change event metrics of planner/event_metrics.py (`event_*`) once the rows
+seen are exactly `rows` (None otherwise: a subset cuts the runs of predictions into pieces).
 """
 from __future__ import annotations
 
@@ -31,7 +33,7 @@ class MetricAccumulator:
     """Sums over batches in one float64 vector (so DDP ranks can all_reduce it), then `compute()`."""
 
     def __init__(self, normaliser, n_classes: int = 4, loss_keys=("lane_change", "speed", "bezier", "car_network",
-                                                                    "total")):
+                                                                    "total"), events=None):
         self.normaliser = normaliser
         self.C = n_classes
         self.loss_keys = tuple(loss_keys)
@@ -39,6 +41,9 @@ class MetricAccumulator:
         self.scalars = ("speed_abs", "speed_n", "speed0_abs", "speed0_n", "ade_sum", "fde_sum", "points_n",
                         "cn_abs", "cn_n", "loss_n")
         self.loss_seen: set[str] = set()
+        self.events = events  # (hwysim Dataset, (n,) rows) or None
+        self.event_rows: list = []  # (B,) rows and (B,) step-0 predicted classes of every update
+        self.event_classes: list = []
         self.state = torch.zeros(2 * n_classes * n_classes + len(self.scalars) + len(self.loss_keys),
                                  dtype=torch.float64)
 
@@ -46,14 +51,18 @@ class MetricAccumulator:
         return 2 * self.C * self.C + self.scalars.index(name)
 
     @torch.no_grad()
-    def update(self, outputs: dict, targets: dict, losses: dict | None = None) -> None:
-        """outputs: the model's dict; targets: the loader's batch (normalised targets, on any device)."""
+    def update(self, outputs: dict, targets: dict, losses: dict | None = None, rows=None) -> None:
+        """outputs: the model's dict; targets: the loader's batch (normalised targets, on any device); rows: the
+        batch's dataset rows (B,) (for the event metrics)."""
         C, norm = self.C, self.normaliser
         add = torch.zeros_like(self.state)
         pred = outputs["lane_change"].argmax(-1).cpu()  # (B, 5)
         true = targets["lane_change"].cpu().long()  # (B, 5)
         conf = torch.bincount((true * C + pred).reshape(-1), minlength=C * C)[: C * C].double()
         conf0 = torch.bincount(true[:, 0] * C + pred[:, 0], minlength=C * C)[: C * C].double()
+        if self.events is not None and rows is not None:
+            self.event_rows.append(torch.as_tensor(rows).cpu().numpy())
+            self.event_classes.append(pred[:, 0].numpy())
         add[: C * C] = conf
         add[C * C: 2 * C * C] = conf0
         speed_err = (norm.speed_to_ms(outputs["speed"].double()) - norm.speed_to_ms(targets["speed"].double())).abs()
@@ -115,7 +124,21 @@ class MetricAccumulator:
                 if key in self.loss_seen:
                     out[f"loss_{key}"] = float(s[base + k]) / n
         out["samples"] = int(float(s[self._slot("points_n")]))
+        if self.events is not None:
+            out.update(self._event_metrics())
         return out
+
+    def _event_metrics(self) -> dict:
+        import numpy as np
+
+        from planner.decision import LABEL_TO_COMMAND
+        from planner.event_metrics import EVENT_KEYS, offline_event_metrics
+
+        dataset, wanted = self.events
+        rows = np.concatenate(self.event_rows) if self.event_rows else np.zeros(0, np.int64)
+        if rows.size == 0 or not np.array_equal(np.sort(rows), np.sort(np.asarray(wanted))):
+            return {key: None for key in EVENT_KEYS}
+        return offline_event_metrics(dataset, rows, LABEL_TO_COMMAND[np.concatenate(self.event_classes)])
 
 
 def classification_metrics(confusion: torch.Tensor, prefix: str = "lc") -> dict:

@@ -287,13 +287,13 @@ def evaluate(module: Planner, data: PlannerData, sampler: EpochBatchSampler, nor
     """Validation metrics of the unwrapped model on this rank's share of `data`, all-reduced over ranks."""
     was_training = module.training
     module.eval()
-    accumulator = MetricAccumulator(normaliser, loss_keys=_loss_keys(variant))
+    accumulator = MetricAccumulator(normaliser, loss_keys=_loss_keys(variant), events=(data.dataset, data.rows))
     for batch in make_loader(data, sampler, workers=workers, pin_memory=device.type == "cuda"):
         inputs, targets = _to_device(batch, device, normaliser, precision)
         outputs = forward(module, inputs, precision, device)
         losses = planner_loss(outputs, targets, variant, class_weights, normaliser.points_scale, bezier_weight,
                               speed_expectile)
-        accumulator.update(outputs, targets, {k: float(v) for k, v in losses.items()})
+        accumulator.update(outputs, targets, {k: float(v) for k, v in losses.items()}, rows=batch["row"])
     accumulator.all_reduce()
     module.train(was_training)
     return accumulator.compute()
@@ -598,7 +598,8 @@ def _summary_line(record: dict, out: Path) -> str:
     if record.get("train_loss_total") is not None:
         parts.append(f"train loss {record['train_loss_total']:.4f}")
     for key, label, fmt in (("val_loss_total", "val loss", ".4f"), ("val_lc_accuracy", "val acc", ".3f"),
-                            ("val_lc_macro_f1", "macro-F1", ".3f"), ("val_speed_mae", "speed MAE", ".2f"),
+                            ("val_lc_macro_f1", "macro-F1", ".3f"), ("val_event_both_f1", "event F1", ".3f"),
+                            ("val_speed_mae", "speed MAE", ".2f"),
                             ("val_ade", "ADE", ".2f"), ("val_fde", "FDE", ".2f")):
         if isinstance(record.get(key), (int, float)):
             parts.append(f"{label} {record[key]:{fmt}}")

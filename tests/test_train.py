@@ -151,6 +151,32 @@ def test_class_weighting_is_stored_logged_and_kept_on_resume(runs, data_dir, tmp
     assert torch.equal(load_checkpoint(unweighted / "checkpoint.pt")["class_weights"], torch.ones(4))
 
 
+def test_validation_reports_event_metrics_over_whole_episodes_only(data_dir, tmp_path):
+    import numpy as np
+
+    from hwysim.dataset.reader import Dataset
+    from planner.event_metrics import EVENT_KEYS
+
+    out = tmp_path / "events"
+    assert train_cli("--data", data_dir, "--out", out, "--model", "mlp", "--batch-size", "64", "--max-steps", "1",
+                     "--val-fraction", "0.25", "--no-progress", "--no-rerun") == 0
+    record = load_checkpoint(out / "checkpoint.pt")["history"][-1]
+    assert all(f"val_{key}" in record for key in EVENT_KEYS)
+    ds = Dataset(data_dir)
+    val_rows = split_episodes(ds, 0.25).val_rows
+    commands = ds.take("command", val_rows)
+    assert record["val_event_both_expert"] == int(np.count_nonzero(commands)) > 0
+    assert record["val_event_both_predicted"] >= 0
+    partial = load_checkpoint(runs_dir_of(data_dir, tmp_path) / "checkpoint.pt")["history"][-1]
+    assert partial["val_event_both_expert"] is None  # --limit-val-batches: a subset of the samples
+
+
+def runs_dir_of(data_dir, tmp_path):
+    out = tmp_path / "limited"
+    assert train_cli("--data", data_dir, "--out", out, "--model", "mlp", *COMMON, "--max-steps", "1") == 0
+    return out
+
+
 def test_set_speed_targets_follow_the_expert_set_speed(data_dir, tmp_path):
     import numpy as np
 

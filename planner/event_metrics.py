@@ -1,0 +1,53 @@
+"""Offline lane-change event metrics of the planner on a set of dataset rows (the validation split).
+
+A user sees signals, not per-step labels, so beside step-0 macro-F1 the validation reports events
+(hwysim/lane_change_events.py has the matching rule: same direction, within +-1 s, each expert command
+matched at most once):
+    expert events     the dataset's `command` column: the steps where the expert sent left / right (one step
+                      per command)
+    predicted events  per episode in time order, the onsets of runs of the same change prediction (step-0
+                      argmax, transition -> keep) on consecutive steps: a run of 13 "left" samples before the
+                      expert's command is one call, as the Travel Assist would take it (a request is sent once)
+Keys: event_<left|right|both>_<precision|recall|f1|hits|predicted|expert>.
+
+The events need whole episodes in time order: with --limit-val-batches (a random subset of the validation
+samples) or under DDP (each rank sees a share) the runs are cut into pieces, so the trainer reports them only
+when one process validated every validation sample (None otherwise).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from hwysim.lane_change_events import DIRECTIONS, TOLERANCE_S, add_episode, empty_counts, event_scores, onsets
+from hwysim.state import CMD_LEFT, CMD_RIGHT
+
+DT_S = 0.02  # [s] one dataset sample = one simulator step
+EVENT_KEYS = tuple(f"event_{d}_{m}" for d in DIRECTIONS + ("both",)
+                   for m in ("precision", "recall", "f1", "hits", "predicted", "expert"))
+COMMANDS = {"left": int(CMD_LEFT), "right": int(CMD_RIGHT)}
+
+
+def event_counts(episodes: np.ndarray, steps: np.ndarray, predicted: np.ndarray, expert: np.ndarray,
+                 tolerance_s: float = TOLERANCE_S) -> dict:
+    """Matched event counts (lane_change_events.empty_counts layout) of samples (n,) each: episode id, step
+    in the episode, predicted CMD_* and expert CMD_*, in any order (sorted here by episode, then step)."""
+    order = np.lexsort((steps, episodes))
+    episodes, steps = np.asarray(episodes)[order], np.asarray(steps, np.int64)[order]
+    predicted, expert = np.asarray(predicted)[order], np.asarray(expert)[order]
+    counts = empty_counts()
+    bounds = np.flatnonzero(np.diff(episodes)) + 1
+    for part in np.split(np.arange(episodes.size), bounds):
+        if part.size == 0:
+            continue
+        s = steps[part]
+        add_episode(counts, {d: onsets(s, predicted[part], c) for d, c in COMMANDS.items()},
+                    {d: s[expert[part] == c] for d, c in COMMANDS.items()}, tolerance_s / DT_S)
+    return counts
+
+
+def offline_event_metrics(dataset, rows: np.ndarray, predicted: np.ndarray) -> dict:
+    """EVENT_KEYS of predicted CMD_* (n,) at dataset rows (n,) against the dataset's expert commands."""
+    rows = np.asarray(rows, np.int64)
+    counts = event_counts(dataset.take("episode", rows), dataset.take("step", rows), np.asarray(predicted),
+                          dataset.take("command", rows).astype(np.int64))
+    return {f"event_{key}": value for key, value in event_scores(counts).items()}
