@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import time
 
+from hwysim.agreement import ExpertAgreementSink, agreement_summary
 from hwysim.errors import ConfigError
 from hwysim.evaluation import MetricsSink, format_table, summarise
 from hwysim.observe import Observer
@@ -108,6 +109,9 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
         policy, label = make_policy(name, sim, decision_period, device, decision)
         metrics = MetricsSink(sim, label)
         sinks: list[Sink] = [metrics]
+        agreement = None if name in BUILTIN_POLICIES else ExpertAgreementSink(sim)  # a model's calls vs the expert's
+        if agreement is not None:
+            sinks.append(agreement)
         recorder = None
         if rrd_dir is not None and rrd_episodes > 0:
             from viz.recording import PredictionFeed, RerunSink
@@ -126,6 +130,9 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
         if recorder is not None:
             recorder.close()  # waits for the files still being written
         timings[label] = time.perf_counter() - t0
+        if agreement is not None:
+            for row in metrics.episodes:
+                row.update(agreement.rows[row["episode"]])
         rows += metrics.episodes
     if bar is not None:
         bar.close()
@@ -137,4 +144,5 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
               "replay": "hwysim record --policy POLICY --track TRACK --density D --episode ID --seed SEED "
                         "--steps MAX_STEPS drives the same episode (final_state_sha256 is printed by --json)"}
     return {"table": format_table(summary),
-            "json": {"config": config, "summary": summary, "episodes": rows, "seconds": timings}}
+            "json": {"config": config, "summary": summary, "agreement": agreement_summary(rows), "episodes": rows,
+                     "seconds": timings}}

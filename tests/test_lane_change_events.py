@@ -50,3 +50,30 @@ def test_offline_events_per_episode_never_match_across_episodes():
     counts = event_counts(episodes[shuffled], steps[shuffled], predicted[shuffled], expert[shuffled])
     assert counts["left"] == {"hits": 1, "predicted": 1, "expert": 1}
     assert counts["right"] == {"hits": 0, "predicted": 2, "expert": 1}
+
+
+def test_closed_loop_agreement_of_the_expert_with_itself_is_perfect(train_track):
+    from expert.reference import ReferencePolicy
+    from expert.rule_based import ExpertPolicy
+    from hwysim.agreement import ExpertAgreementSink, agreement_summary
+    from hwysim.evaluate import evaluation_specs
+    from hwysim.observe import Observer
+    from hwysim.params import SimParams
+    from hwysim.rollout import run_episodes
+    from hwysim.sim import BatchSim
+
+    specs = evaluation_specs([25.0], 2)
+    results = {}
+    for name in ("expert", "keep-lane"):
+        sim = BatchSim(train_track, 2, max_density_per_km=25.0, params=SimParams(max_steps=3000))
+        policy = ExpertPolicy(sim) if name == "expert" else ReferencePolicy(sim, "keep-lane")
+        sink = ExpertAgreementSink(sim)
+        run_episodes(sim, Observer(sim), policy, specs, 0, [sink])
+        rows = [{"policy": name, "density": 25.0, **sink.rows[s.episode]} for s in specs]
+        results[name] = agreement_summary(rows)[0]
+    expert = results["expert"]
+    assert expert["both_expert"] > 0 and expert["both_hits"] == expert["both_predicted"] == expert["both_expert"]
+    assert expert["both_f1"] == 1.0
+    keep = results["keep-lane"]  # never requests: no prediction, so no precision, recall 0
+    assert keep["both_predicted"] == 0 and keep["both_expert"] > 0
+    assert keep["both_precision"] is None and keep["both_recall"] == 0.0

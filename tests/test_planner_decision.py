@@ -170,7 +170,10 @@ def test_eval_stores_the_decision_settings_and_refuses_bad_ones(planner_tiny_che
     assert main(["eval", "--checkpoint", str(planner_tiny_checkpoint), "--episodes", "1", "--densities", "15",
                  "--max-steps", "200", "--out", str(out), "--no-progress", "--decision-hold", "3",
                  "--decision-cooldown", "2.5", "--decision-bias-left", "-1"]) == 0
-    config = json.loads((out / "results.json").read_text())["config"]
+    result = json.loads((out / "results.json").read_text())
+    config = result["config"]
+    assert [a["episodes"] for a in result["agreement"]] == [1]  # the model's calls against the expert's
+    assert all(k in result["episodes"][0] for k in ("agree_left_hits", "agree_right_predicted", "agree_left_expert"))
     assert config["decision"] == {**DecisionSettings().to_dict(), "hold": 3, "cooldown_s": 2.5, "bias_left": -1.0}
     for flag, value in (("--decision-hold", "0"), ("--decision-threshold", "1.5"), ("--decision-cooldown", "nan")):
         assert_one_line_error(hwysim("eval", "--checkpoint", str(planner_tiny_checkpoint), flag, value,
