@@ -111,6 +111,7 @@ RULES = {
     "density_min": Float(0.0, DENSITY_MAX, "vehicles/km"),
     "density_max": Float(0.0, DENSITY_MAX, "vehicles/km"),
     "decision_period": Float(DT_S, 10.0, "s (one 20 ms step to 10 s)"),
+    "beta": Float(0.0, 1.0),  # hwysim collect --beta
     "decision_bias_left": Float(-50.0, 50.0),  # hwysim/commands/decision_flags.py
     "decision_bias_right": Float(-50.0, 50.0),
     "decision_prior_tau": Float(-10.0, 10.0),

@@ -25,6 +25,13 @@ def register(sub) -> None:
                         "command over 10,000-step episodes, the paper's 69,119 / 5,147 = 13.4; dataset/process.py)")
     p.add_argument("--label-signalling", action="store_true",
                    help="also label the steps while the Travel Assist signals the change (SPEC section 4's wording)")
+    p.add_argument("--policy", default=None, metavar="CHECKPOINT",
+                   help="DAgger: this trained model (RUN/best.pt) drives while the expert's command and set speed "
+                        "on the states it reaches are stored as labels (default: the expert drives)")
+    p.add_argument("--beta", type=float, default=0.0,
+                   help="with --policy: probability that the expert drives an episode instead (default: 0)")
+    p.add_argument("--decision-period", type=float, default=0.1,
+                   help="with --policy: the model's decision period, s (default: 0.1)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -37,7 +44,8 @@ def run(args) -> int:
     config = CollectConfig(track=args.track, episodes=args.episodes, steps_per_episode=args.steps_per_episode,
                            seed=args.seed, density_min=args.density_min, density_max=args.density_max,
                            episodes_per_shard=args.episodes_per_shard, augment_steps=args.augment_steps,
-                           label_signalling=args.label_signalling)
+                           label_signalling=args.label_signalling, policy=args.policy, beta=args.beta,
+                           decision_period=args.decision_period)
     summary = collect(args.out, config, n_envs=args.envs, shard_index=args.shard_index,
                       num_shards=args.num_shards, resume=args.resume, progress=not args.no_progress)
     if args.json:

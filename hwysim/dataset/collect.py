@@ -1,5 +1,16 @@
 """Expert rollouts -> raw per-step records -> processed samples -> shards (SPEC section 4).
 
+With `policy` (a planner checkpoint) the collection is one DAgger round (Ross, Gordon and Bagnell, AISTATS
+2011): the model drives and the expert labels. Per episode, the expert drives with probability `beta` (a
+draw from (seed, episode), so an episode's driver never depends on the machine or the shard), the model
+otherwise. Whoever drives, every step stores the EXPERT's command and set speed on the state reached (the
+`command` and `set_speed` columns, hence future_label and the "set" speed target), asked of an expert that
+runs beside the driver on every step; the trajectory columns (poses, future_xy, future_speed, Travel Assist
+states, the lateral-motion TRANSITION label) are those of the car as driven. The mixture is per episode, not
+per decision: a per-step coin at 50 Hz would hand the car back and forth within one lane change, and the
+model's 5 s input history would hold states neither policy alone reaches. The manifest's config records
+the policy file, its SHA-256 and beta.
+
 Episodes are cut into work units of `episodes_per_shard`; unit u becomes shard u, written atomically, so a
 killed run loses at most the units in progress and `--resume` redoes exactly those. Machines split the work
 with shard_index / num_shards (unit u belongs to index u % num_shards). Every episode is a pure function of
@@ -8,7 +19,8 @@ with shard_index / num_shards (unit u belongs to index u % num_shards). Every ep
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+import hashlib
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +55,10 @@ class CollectConfig:
     episodes_per_shard: int = 16
     augment_steps: int = AUGMENT_STEPS  # steps before a command that carry its label (dataset/process.py)
     label_signalling: bool = False  # also label the steps while the Travel Assist signals the change
+    policy: str | None = None  # a planner checkpoint that drives (DAgger); None: the expert drives
+    policy_sha256: str | None = None  # of the policy file (filled in by collect)
+    beta: float = 0.0  # with policy: probability that the expert drives an episode
+    decision_period: float = 0.1  # [s] with policy: the model's decision period
 
     def validate(self) -> None:
         if not 1 <= self.episodes <= MAX_EPISODES:
@@ -62,6 +78,10 @@ class CollectConfig:
         if self.density_min > self.density_max:
             raise ConfigError(f"--density-min ({self.density_min:g}) must not exceed --density-max "
                               f"({self.density_max:g})")
+        if not 0.0 <= self.beta <= 1.0:
+            raise ConfigError(f"--beta must be between 0 and 1, got {self.beta:g}")
+        if self.policy is None and self.beta != 0.0:
+            raise ConfigError("--beta needs --policy (the expert drives every episode without a model)")
         if not 1 <= self.episodes_per_shard <= MAX_EPISODES:
             raise ConfigError(f"--episodes-per-shard must be at least 1, got {self.episodes_per_shard}")
 
@@ -71,6 +91,12 @@ class CollectConfig:
 
     def unit_episodes(self, unit: int) -> range:
         return range(unit * self.episodes_per_shard, min((unit + 1) * self.episodes_per_shard, self.episodes))
+
+
+def expert_drives(seed: int, episode: int, beta: float) -> bool:
+    """Whether the expert drives an episode of a DAgger collection: a draw with probability beta from
+    (seed, episode)."""
+    return bool(np.random.default_rng([seed, episode, 0xDA66E7]).random() < beta)
 
 
 def episode_scenario(seed: int, episode: int, density_min: float, density_max: float):
@@ -107,8 +133,9 @@ def prepare_output(out: Path, config: CollectConfig, resume: bool, shard_index: 
     config_dict = asdict(config)
     if (out / "manifest.json").exists():
         manifest = read_manifest(out)
-        if manifest["config"] != config_dict:
-            differing = sorted(k for k in config_dict if manifest["config"].get(k) != config_dict[k])
+        stored = {**asdict(CollectConfig()), **manifest["config"]}  # keys added since: their defaults
+        if stored != config_dict:
+            differing = sorted(k for k in config_dict if stored.get(k) != config_dict[k])
             raise DatasetError(f"{out} holds a different dataset (differs in: {', '.join(differing)}); "
                                f"choose another --out")
         done = completed_shards(out)
@@ -141,6 +168,8 @@ def collect(out, config: CollectConfig, n_envs: int = 64, shard_index: int = 0, 
     from expert.rule_based import ExpertPolicy  # hwysim core never imports expert at module level
 
     config.validate()
+    if config.policy is not None:
+        config = replace(config, policy_sha256=_file_sha256(config.policy))
     if not 1 <= n_envs <= MAX_ENVS:
         raise ConfigError(f"--envs must be at least 1 and at most {MAX_ENVS:,}, got {n_envs}")
     if not (num_shards >= 1 and 0 <= shard_index < num_shards):
@@ -170,22 +199,63 @@ def collect(out, config: CollectConfig, n_envs: int = 64, shard_index: int = 0, 
     for unit, episode in queue:
         density, mix = episode_scenario(config.seed, episode, config.density_min, config.density_max)
         specs.append(EpisodeSpec(episode=episode, density=density, behaviour_mix=mix, tag=unit))
-    sink = DatasetSink(out, config, n_envs, pending, summary, _progress_bar(progress, len(queue)))
-    run_episodes(sim, Observer(sim), ExpertPolicy(sim), specs, config.seed, [sink])
+    if config.policy is None:
+        policy, labeller = ExpertPolicy(sim), None
+    else:
+        policy = labeller = DaggerPolicy(sim, config)
+    sink = DatasetSink(out, config, n_envs, pending, summary, _progress_bar(progress, len(queue)), labeller)
+    run_episodes(sim, Observer(sim), policy, specs, config.seed, [sink])
     sink.close()
     return summary
 
 
-class DatasetSink(Sink):
-    """Records the raw columns of every step, processes each finished episode, writes complete units."""
+class DaggerPolicy:
+    """The driver of a DAgger collection: the model, or the expert in the episodes expert_drives picks; the
+    expert is asked every step either way, and its commands are the labels (label_lane, label_speed)."""
 
-    def __init__(self, out: Path, config: CollectConfig, n_envs: int, pending: dict, summary: dict, bar):
+    def __init__(self, sim, config: CollectConfig):
+        from expert.rule_based import ExpertPolicy
+        from planner.policy import ModelPolicy  # torch only for a DAgger collection
+
+        self.sim, self.seed, self.beta = sim, config.seed, config.beta
+        self.expert = ExpertPolicy(sim)
+        self.model = ModelPolicy.from_checkpoint(config.policy, sim, decision_period=config.decision_period)
+        self.by_expert = np.zeros(sim.n_envs, bool)  # (E,) who drives each environment's episode
+        self.cmd_lane = np.zeros(sim.n_envs, np.int64)
+        self.cmd_speed = np.zeros(sim.n_envs)
+
+    def reset(self, env_ids) -> None:
+        self.expert.reset(env_ids)
+        self.model.reset(env_ids)
+        for e in np.asarray(env_ids).ravel():
+            self.by_expert[e] = expert_drives(self.seed, int(self.sim.episodes.episode[e]), self.beta)
+
+    def act(self, obs):
+        label_lane, label_speed = self.expert.act(obs)
+        model_lane, model_speed = self.model.act(obs)
+        self.label_lane, self.label_speed = label_lane, label_speed
+        np.copyto(self.cmd_lane, np.where(self.by_expert, label_lane, model_lane))
+        np.copyto(self.cmd_speed, np.where(self.by_expert, label_speed, model_speed))
+        return self.cmd_lane, self.cmd_speed
+
+
+class DatasetSink(Sink):
+    """Records the raw columns of every step, processes each finished episode, writes complete units.
+
+    labeller: None (the commands that drive are the labels) or a DaggerPolicy, whose expert's label_lane /
+    label_speed of the step are stored as `command` / `set_speed` instead."""
+
+    def __init__(self, out: Path, config: CollectConfig, n_envs: int, pending: dict, summary: dict, bar,
+                 labeller=None):
         self.out, self.config, self.pending, self.summary, self.bar = out, config, pending, summary, bar
+        self.labeller = labeller
         self.recorder = EpisodeRecorder(n_envs, config.steps_per_episode)
         self.finished: dict[int, list] = {unit: [] for unit in pending}
         self.t0 = time.perf_counter()
 
     def before_step(self, sim, obs, cmd_lane, cmd_speed, running, steps) -> None:
+        if self.labeller is not None:
+            cmd_lane, cmd_speed = self.labeller.label_lane, self.labeller.label_speed
         self.recorder.record(running, steps, {
             "episode": sim.episodes.episode[running], "step": steps, "ego_speed": obs.ego_speed[running],
             "speed_limit": obs.speed_limit[running], "lane_id": obs.lane_id[running],
@@ -246,6 +316,17 @@ def _write_unit(out: Path, unit: int, episodes: list) -> None:
         table["start_row"][k] = row
         row += info["samples"]
     write_shard(out, unit, columns, table)
+
+
+def _file_sha256(path) -> str:
+    from hwysim.commands.checks import check_model_inputs
+
+    check_model_inputs(str(path), "cpu", flag="--policy")  # a readable planner checkpoint, else one error line
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
 
 
 def _progress_bar(enabled: bool, total: int):
