@@ -1,9 +1,10 @@
 """`hwysim train`: supervised training of the planner variants (SPEC section 6).
 
-    hwysim train --data DATA --out RUN --model swap_aux [--preset small|paper] [--epochs 10] [--batch-size 256]
-                 [--lr 1e-4] [--lr-schedule constant|cosine] [--lr-decay-steps N] [--seed 0] [--workers 0]
+    hwysim train --data DATA [--data DATA2 ...] --out RUN --model swap_aux [--preset small|paper] [--epochs 10]
+                 [--batch-size 256] [--lr 1e-4] [--lr-schedule constant|cosine] [--lr-decay-steps N] [--seed 0] [--workers 0]
                  [--val-fraction 0.1] [--max-steps N] [--val-every N] [--speed-target future|set]
-                 [--speed-expectile 0.5] [--precision fp32|bf16] [--resume [CKPT]] [--device auto|cpu|cuda]
+                 [--speed-expectile 0.5] [--class-weights none|inverse-frequency|sqrt] [--precision fp32|bf16]
+                 [--resume [CKPT]] [--device auto|cpu|cuda]
     python -m torch.distributed.run --nproc_per_node 2 -m hwysim.cli train ...   # DDP, unchanged flags
 
 What a run does
@@ -106,7 +107,7 @@ NEEDED_COLUMNS = tuple(OBJECT_COLUMNS) + ("ego_x", "ego_y", "ego_heading", "futu
 
 @dataclass
 class TrainOptions:
-    data: str
+    data: str | list[str]  # one dataset, or several read as one (hwysim/dataset/multi.py)
     out: str
     model: str
     preset: str | None = None  # None: "small", or the checkpoint's on --resume
@@ -218,6 +219,15 @@ def open_dataset(path, verify: bool = False) -> Dataset:
     return dataset
 
 
+def open_datasets(paths, verify: bool = False):
+    """One dataset (open_dataset), or several read as one (MultiDataset: distinct episode ids, rows in order)."""
+    from hwysim.dataset.multi import MultiDataset
+
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    parts = [open_dataset(path, verify=verify) for path in paths]
+    return parts[0] if len(parts) == 1 else MultiDataset(parts)
+
+
 def _check_out(out: Path, resume_path: Path | None) -> None:
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out} exists and is not a directory")
@@ -307,7 +317,7 @@ def train(opts: TrainOptions) -> dict:
     is_main = rank == 0
     out = Path(opts.out)
     # ---- 1. everything that can be wrong is checked before RUN is touched
-    dataset = open_dataset(opts.data, verify=opts.verify)
+    dataset = open_datasets(opts.data, verify=opts.verify)
     from hwysim.track import TrackError, load_track
 
     try:

@@ -177,6 +177,41 @@ def runs_dir_of(data_dir, tmp_path):
     return out
 
 
+def test_training_on_two_datasets_sees_both(data_dir, tmp_path):
+    import numpy as np
+
+    from hwysim.dataset.collect import CollectConfig, collect
+    from hwysim.dataset.multi import EPISODE_ID_STRIDE, MultiDataset
+    from hwysim.dataset.reader import Dataset
+    from planner.data import class_counts
+
+    second = tmp_path / "second"
+    collect(second, CollectConfig(episodes=2, steps_per_episode=600, seed=5, episodes_per_shard=2), n_envs=2,
+            progress=False)
+    out = tmp_path / "both"
+    args = ["--data", data_dir, "--data", second, "--out", out, "--model", "mlp", "--batch-size", "8",
+            "--limit-train-batches", "2", "--limit-val-batches", "1", "--val-fraction", "0.35", "--no-progress",
+            "--no-rerun"]
+    assert train_cli(*args, "--max-steps", "1") == 0
+    assert train_cli(*args, "--max-steps", "2", "--resume") == 0  # the same two datasets resume
+    run = load_checkpoint(out / "checkpoint.pt")
+    episodes = sorted(run["split"]["train_episodes"] + run["split"]["val_episodes"])
+    assert episodes == [0, 1, 2, 3, EPISODE_ID_STRIDE, EPISODE_ID_STRIDE + 1] and run["global_step"] == 2
+    one, two = Dataset(data_dir), Dataset(second)
+    both = MultiDataset([one, two])
+    assert len(both) == len(one) + len(two)
+    assert np.array_equal(both.take("ego_x", np.arange(len(one), len(both))), two.column("ego_x"))
+    assert np.array_equal(both.column("episode")[len(one):], two.column("episode") + EPISODE_ID_STRIDE)
+    split = split_episodes(both, 0.35)
+    assert run["class_counts"] == class_counts(both, split.train_rows).tolist()
+    history, valid = both.history_rows(np.array([len(one), len(one) + 60]))  # no history crosses datasets
+    assert np.array_equal(valid[0], [True] + [False] * 5) and history.min() >= len(one)
+    single = tmp_path / "single"
+    assert train_cli("--data", second, "--out", single, "--model", "mlp", "--batch-size", "8", "--max-steps", "1",
+                     "--limit-val-batches", "1", "--val-fraction", "0.5", "--no-progress", "--no-rerun") == 0
+    assert load_checkpoint(single / "checkpoint.pt")["dataset"]["config"]["seed"] == 5  # one --data: as before
+
+
 def test_set_speed_targets_follow_the_expert_set_speed(data_dir, tmp_path):
     import numpy as np
 

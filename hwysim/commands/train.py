@@ -18,7 +18,10 @@ def register(sub) -> None:
                     "preset: python -m planner.flops (the table is in the README, section The planner).",
         epilog="Writes RUN/checkpoint.pt (latest), RUN/best.pt (best validation score: step-0 macro-F1 - 0.1 x "
                "step-0 speed MAE in m/s), RUN/metrics.jsonl and RUN/training.rrd.")
-    p.add_argument("--data", required=True, help="dataset directory (from hwysim collect)")
+    p.add_argument("--data", required=True, action="append",
+                   help="dataset directory (from hwysim collect); repeat it to train on several as one (e.g. the "
+                        "expert's data and DAgger rounds: episodes keep distinct ids, the validation split stays "
+                        "by episode)")
     p.add_argument("--out", required=True, help="run directory: checkpoint.pt, metrics.jsonl, training.rrd")
     p.add_argument("--model", required=True, choices=VARIANTS, help="variant: " + ", ".join(VARIANTS))
     p.add_argument("--preset", choices=PRESETS, default=None,
