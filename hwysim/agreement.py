@@ -3,7 +3,9 @@ the same states (the closed-loop counterpart of the offline event metrics).
 
 A shadow expert (expert.rule_based.ExpertPolicy, its own instance and timers) is asked for its command on
 every state the evaluated policy drives through, right before the step; it never drives. Per episode, the
-steps where the policy requested left / right and the steps where the expert would have commanded left / right
+steps where the policy requested left / right while the Travel Assist was idle (state None: a request it
+takes or refuses, which the user sees; requests during a change are ignored by it and not counted, as in the
+paper's code) and the steps where the expert would have commanded left / right (it only commands in None)
 are matched as in hwysim/lane_change_events.py (same direction, +-1 s = 50 steps, each expert command matched
 at most once). Each episode row gets agree_<left|right>_<hits|predicted|expert>; `agreement_summary` pools
 them per policy and density into precision, recall and F1 (predicted = the policy's requests).
@@ -17,7 +19,7 @@ import numpy as np
 
 from hwysim.lane_change_events import DIRECTIONS, TOLERANCE_S, add_episode, empty_counts, event_scores
 from hwysim.rollout import Sink
-from hwysim.state import CMD_LEFT, CMD_RIGHT
+from hwysim.state import CMD_LEFT, CMD_RIGHT, TA_NONE
 
 COMMANDS = {"left": int(CMD_LEFT), "right": int(CMD_RIGHT)}
 COUNT_KEYS = ("hits", "predicted", "expert")
@@ -40,8 +42,9 @@ class ExpertAgreementSink(Sink):
 
     def before_step(self, sim, obs, cmd_lane, cmd_speed, running, steps) -> None:
         expert_lane, _ = self.expert.act(obs)
+        idle = obs.ta_state[running] == TA_NONE
         for d, command in COMMANDS.items():
-            for k in np.flatnonzero(cmd_lane[running] == command):
+            for k in np.flatnonzero((cmd_lane[running] == command) & idle):
                 self.requests[running[k]][d].append(int(steps[k]))
             for k in np.flatnonzero(expert_lane[running] == command):
                 self.decisions[running[k]][d].append(int(steps[k]))
