@@ -28,9 +28,10 @@ COMMANDS = {"left": int(CMD_LEFT), "right": int(CMD_RIGHT)}
 
 
 def event_counts(episodes: np.ndarray, steps: np.ndarray, predicted: np.ndarray, expert: np.ndarray,
-                 tolerance_s: float = TOLERANCE_S) -> dict:
+                 tolerance_s: float = TOLERANCE_S, runs: bool = True) -> dict:
     """Matched event counts (lane_change_events.empty_counts layout) of samples (n,) each: episode id, step
-    in the episode, predicted CMD_* and expert CMD_*, in any order (sorted here by episode, then step)."""
+    in the episode, predicted CMD_* and expert CMD_*, in any order (sorted here by episode, then step).
+    runs: a predicted event is the onset of a run of predictions; False: every predicted change (requests)."""
     order = np.lexsort((steps, episodes))
     episodes, steps = np.asarray(episodes)[order], np.asarray(steps, np.int64)[order]
     predicted, expert = np.asarray(predicted)[order], np.asarray(expert)[order]
@@ -40,7 +41,8 @@ def event_counts(episodes: np.ndarray, steps: np.ndarray, predicted: np.ndarray,
         if part.size == 0:
             continue
         s = steps[part]
-        add_episode(counts, {d: onsets(s, predicted[part], c) for d, c in COMMANDS.items()},
+        called = {d: onsets(s, predicted[part], c) if runs else s[predicted[part] == c] for d, c in COMMANDS.items()}
+        add_episode(counts, called,
                     {d: s[expert[part] == c] for d, c in COMMANDS.items()}, tolerance_s / DT_S)
     return counts
 
@@ -50,4 +52,43 @@ def offline_event_metrics(dataset, rows: np.ndarray, predicted: np.ndarray) -> d
     rows = np.asarray(rows, np.int64)
     counts = event_counts(dataset.take("episode", rows), dataset.take("step", rows), np.asarray(predicted),
                           dataset.take("command", rows).astype(np.int64))
+    return {f"event_{key}": value for key, value in event_scores(counts).items()}
+
+
+def offline_requests(dataset, rows: np.ndarray, logits: np.ndarray, settings, class_counts=None,
+                     decision_steps: int = 5) -> np.ndarray:
+    """(n,) CMD_* the decision layer (planner/decision.py) would request at dataset rows (n,) from their
+    step-0 logits (n, 4), replayed per episode in time order as ModelPolicy runs it: a decision every
+    decision_steps steps from the episode start, the cool-down fed the recorded Travel Assist states, keep
+    between decisions. The states are the expert's (the layer does not change them offline)."""
+    from planner.decision import DecisionLayer
+
+    rows = np.asarray(rows, np.int64)
+    episodes, steps = dataset.take("episode", rows), dataset.take("step", rows).astype(np.int64)
+    ids, episode_index = np.unique(episodes, return_inverse=True)
+    grid = np.full((ids.size, int(steps.max()) + 1), -1, np.int64)  # (episodes, steps) -> position in rows
+    grid[episode_index, steps] = np.arange(rows.size)
+    ta_state = dataset.take("ta_state", rows).astype(np.int64)
+    left, right = dataset.take("left_available", rows), dataset.take("right_available", rows)
+    layer = DecisionLayer(ids.size, settings, class_counts)
+    requests = np.zeros(rows.size, np.int64)
+    for step in range(grid.shape[1]):
+        envs = np.flatnonzero(grid[:, step] >= 0)
+        at = grid[envs, step]
+        layer.observe(envs, ta_state[at], np.full(envs.size, step))
+        if step % decision_steps == 0 and envs.size:
+            requests[at] = layer.decide(envs, logits[at], np.full(envs.size, step), left[at], right[at])
+    return requests
+
+
+def request_event_metrics(dataset, rows: np.ndarray, requests: np.ndarray) -> dict:
+    """EVENT_KEYS of requests (n,) at rows (n,): every request made while the recorded Travel Assist was idle
+    (None) is one predicted event, as the closed-loop agreement counts them (hwysim/agreement.py)."""
+    from hwysim.state import CMD_KEEP, TA_NONE
+
+    rows = np.asarray(rows, np.int64)
+    idle = dataset.take("ta_state", rows) == TA_NONE
+    counts = event_counts(dataset.take("episode", rows), dataset.take("step", rows),
+                          np.where(idle, requests, CMD_KEEP), dataset.take("command", rows).astype(np.int64),
+                          runs=False)
     return {f"event_{key}": value for key, value in event_scores(counts).items()}

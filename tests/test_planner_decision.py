@@ -179,3 +179,38 @@ def test_eval_stores_the_decision_settings_and_refuses_bad_ones(planner_tiny_che
         assert_one_line_error(hwysim("eval", "--checkpoint", str(planner_tiny_checkpoint), flag, value,
                                      "--out", str(tmp_path / "never"), "--no-progress"), flag)
     assert not (tmp_path / "never").exists()
+
+
+def test_offline_replay_of_the_decision_layer(planner_tiny_dataset):
+    from hwysim.dataset.reader import Dataset
+    from planner.event_metrics import offline_requests, request_event_metrics
+
+    ds = Dataset(planner_tiny_dataset)
+    rows = np.arange(len(ds))
+    logits = np.random.default_rng(1).normal(size=(rows.size, 4)).astype(np.float32)
+    steps = ds.take("step", rows)
+    plain = offline_requests(ds, rows, logits, DecisionSettings())
+    decided = steps % 5 == 0
+    assert np.array_equal(plain[decided], LABEL_TO_COMMAND[logits[decided].argmax(-1)])
+    assert not plain[~decided].any()
+    held = offline_requests(ds, rows, logits, DecisionSettings(hold=3))
+    assert 0 < np.count_nonzero(held) < np.count_nonzero(plain)
+    metrics = request_event_metrics(ds, rows, plain)
+    assert metrics["event_both_expert"] == np.count_nonzero(ds.take("command", rows))
+    assert 0 < metrics["event_both_predicted"] <= np.count_nonzero(plain)
+
+
+def test_decision_sweep_on_the_validation_split(planner_tiny_checkpoint, planner_tiny_dataset, tmp_path, capsys):
+    import json
+
+    from planner.decision_sweep import main as sweep_main
+
+    out = tmp_path / "sweep.json"
+    assert sweep_main(["--checkpoint", str(planner_tiny_checkpoint), "--data", str(planner_tiny_dataset),
+                       "--bias", "0,2", "--hold", "1,3", "--cooldown", "0,2", "--out", str(out)]) == 0
+    results = json.loads(out.read_text())["results"]
+    assert len(results) == 8 and len(capsys.readouterr().out.splitlines()) == 8
+    assert {r["decision"]["hold"] for r in results} == {1, 3}
+    assert sweep_main(["--checkpoint", str(planner_tiny_checkpoint), "--data", str(planner_tiny_dataset),
+                       "--hold", "0"]) == 2
+    assert "hold" in capsys.readouterr().err
