@@ -90,3 +90,15 @@ def test_bad_dagger_flags_are_one_line(tmp_path, planner_tiny_checkpoint):
                                  "--beta", "1.5"), "--beta")
     assert_one_line_error(hwysim("collect", "--out", tmp_path / "c", "--policy", tmp_path / "missing.pt"), "--policy")
     assert not any((tmp_path / name).exists() for name in "abc")
+
+
+def test_the_cli_records_the_models_decision_layer(planner_tiny_checkpoint, tmp_path):
+    from hwysim.cli import main
+    from planner.decision import DecisionSettings
+
+    out = tmp_path / "dagger"
+    assert main(["collect", "--out", str(out), "--policy", str(planner_tiny_checkpoint), "--beta", "0.25",
+                 "--episodes", "1", "--steps-per-episode", "300", "--envs", "1", "--decision-hold", "3",
+                 "--no-progress"]) == 0
+    config = Dataset(out).config
+    assert config["beta"] == 0.25 and config["decision"] == {**DecisionSettings().to_dict(), "hold": 3}

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import json
 
+from hwysim.commands.decision_flags import add_decision_flags, decision_settings
+
 
 def register(sub) -> None:
     p = sub.add_parser("collect", help="collect an imitation dataset with the rule-based expert")
@@ -32,6 +34,7 @@ def register(sub) -> None:
                    help="with --policy: probability that the expert drives an episode instead (default: 0)")
     p.add_argument("--decision-period", type=float, default=0.1,
                    help="with --policy: the model's decision period, s (default: 0.1)")
+    add_decision_flags(p)  # with --policy: the model's decision layer
     p.add_argument("--resume", action="store_true", help="continue an interrupted collection in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -45,7 +48,8 @@ def run(args) -> int:
                            seed=args.seed, density_min=args.density_min, density_max=args.density_max,
                            episodes_per_shard=args.episodes_per_shard, augment_steps=args.augment_steps,
                            label_signalling=args.label_signalling, policy=args.policy, beta=args.beta,
-                           decision_period=args.decision_period)
+                           decision_period=args.decision_period,
+                           decision=decision_settings(args).to_dict() if args.policy is not None else None)
     summary = collect(args.out, config, n_envs=args.envs, shard_index=args.shard_index,
                       num_shards=args.num_shards, resume=args.resume, progress=not args.no_progress)
     if args.json:

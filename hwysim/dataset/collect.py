@@ -9,7 +9,8 @@ runs beside the driver on every step; the trajectory columns (poses, future_xy, 
 states, the lateral-motion TRANSITION label) are those of the car as driven. The mixture is per episode, not
 per decision: a per-step coin at 50 Hz would hand the car back and forth within one lane change, and the
 model's 5 s input history would hold states neither policy alone reaches. The manifest's config records
-the policy file, its SHA-256 and beta.
+the policy file, its SHA-256, beta and the model's decision layer (the `hwysim eval` flags; drive it as it
+will be evaluated).
 
 Episodes are cut into work units of `episodes_per_shard`; unit u becomes shard u, written atomically, so a
 killed run loses at most the units in progress and `--resume` redoes exactly those. Machines split the work
@@ -59,6 +60,7 @@ class CollectConfig:
     policy_sha256: str | None = None  # of the policy file (filled in by collect)
     beta: float = 0.0  # with policy: probability that the expert drives an episode
     decision_period: float = 0.1  # [s] with policy: the model's decision period
+    decision: dict | None = None  # with policy: planner.decision.DecisionSettings fields; None: plain argmax
 
     def validate(self) -> None:
         if not 1 <= self.episodes <= MAX_EPISODES:
@@ -219,7 +221,11 @@ class DaggerPolicy:
 
         self.sim, self.seed, self.beta = sim, config.seed, config.beta
         self.expert = ExpertPolicy(sim)
-        self.model = ModelPolicy.from_checkpoint(config.policy, sim, decision_period=config.decision_period)
+        from planner.decision import DecisionSettings
+
+        decision = DecisionSettings(**config.decision) if config.decision else None
+        self.model = ModelPolicy.from_checkpoint(config.policy, sim, decision_period=config.decision_period,
+                                                 decision=decision)
         self.by_expert = np.zeros(sim.n_envs, bool)  # (E,) who drives each environment's episode
         self.cmd_lane = np.zeros(sim.n_envs, np.int64)
         self.cmd_speed = np.zeros(sim.n_envs)
