@@ -214,3 +214,14 @@ def test_decision_sweep_on_the_validation_split(planner_tiny_checkpoint, planner
     assert sweep_main(["--checkpoint", str(planner_tiny_checkpoint), "--data", str(planner_tiny_dataset),
                        "--hold", "0"]) == 2
     assert "hold" in capsys.readouterr().err
+
+
+def test_record_drives_with_the_decision_layer_and_reports_it(planner_tiny_checkpoint, tmp_path, capsys):
+    import json
+
+    from hwysim.cli import main
+
+    assert main(["record", "--checkpoint", str(planner_tiny_checkpoint), "--steps", "200", "--out",
+                 str(tmp_path / "rec"), "--decision-cooldown", "1.5", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["decision"] == {**DecisionSettings().to_dict(), "cooldown_s": 1.5} and len(result["files"]) == 1
