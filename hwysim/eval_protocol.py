@@ -10,6 +10,7 @@ from tqdm import tqdm
 
 from expert.reference import ReferencePolicy
 from expert.rule_based import ExpertPolicy
+from hwysim.agreement import ExpertAgreementSink, agreement_summary
 from hwysim.atomic import remove_stale_temporaries, write_text_atomic
 from hwysim.errors import ConfigError
 from hwysim.eval_metrics import MetricsSink, format_table, summarise
@@ -58,16 +59,27 @@ def parse_policy_names(values: list[str]) -> list[str]:
     return names
 
 
-def make_policy(name: str, sim, decision_period: float, device: str):
-    """(policy, label): a built-in policy (BUILTIN_POLICIES), or a model loaded from a checkpoint file."""
+def make_policy(name: str, sim, decision_period: float, device: str, decision=None):
+    """(policy, label): a built-in policy (BUILTIN_POLICIES), or a model loaded from a checkpoint file (with the
+    decision layer's planner.decision.DecisionSettings; None: the plain argmax)."""
     if name == POLICY_EXPERT:
         return ExpertPolicy(sim), POLICY_EXPERT
     if name in BUILTIN_POLICIES:
         return ReferencePolicy(sim, name), name
     from planner.policy import ModelPolicy  # torch only when a model is evaluated
 
-    policy = ModelPolicy.from_checkpoint(name, sim, decision_period=decision_period, device=device)
+    policy = ModelPolicy.from_checkpoint(name, sim, decision_period=decision_period, device=device,
+                                         decision=decision)
     return policy, policy.label
+
+
+def _decision_dict(decision) -> dict:
+    """The decision layer's settings as stored in results.json (the defaults when none was given)."""
+    if decision is None:
+        from planner.decision import DecisionSettings
+
+        decision = DecisionSettings()
+    return decision.to_dict()
 
 
 def _file_label(label: str) -> str:
@@ -84,7 +96,9 @@ class _Progress(Sink):
 
 def evaluate_policies(track, policies: list[str], densities, episodes: int, seed: int, max_steps: int,
                       n_envs: int, decision_period: float = 0.1, device: str = "cpu", rrd_dir=None,
-                      rrd_episodes: int = 0, progress: bool = True) -> dict:
+                      rrd_episodes: int = 0, progress: bool = True, decision=None) -> dict:
+    """Every policy on the same episodes; decision: the models' planner.decision.DecisionSettings (None: the
+    plain argmax), stored in the config."""
     specs = evaluation_specs(densities, episodes)
     params = SimParams(max_steps=max_steps)
     rows: list[dict] = []
@@ -94,9 +108,12 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
         bar = tqdm(total=len(specs) * len(policies), unit="episode", desc="eval", dynamic_ncols=True)
     for name in policies:
         sim = BatchSim(track, min(n_envs, len(specs)), max_density_per_km=max(max(densities), 1.0), params=params)
-        policy, label = make_policy(name, sim, decision_period, device)
+        policy, label = make_policy(name, sim, decision_period, device, decision)
         metrics = MetricsSink(sim, label)
         sinks: list[Sink] = [metrics]
+        agreement = None if name in BUILTIN_POLICIES else ExpertAgreementSink(sim)  # a model's calls vs the expert's
+        if agreement is not None:
+            sinks.append(agreement)
         recorder = None
         if rrd_dir is not None and rrd_episodes > 0:
             from viz.recording import PredictionFeed, RerunSink  # lazy: rerun (the viz extra) only with --rrd
@@ -115,17 +132,22 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
         if recorder is not None:
             recorder.close()  # waits for the files still being written
         timings[label] = time.perf_counter() - t0
+        if agreement is not None:
+            for row in metrics.episodes:
+                row.update(agreement.rows[row["episode"]])
         rows += metrics.episodes
     if bar is not None:
         bar.close()
     summary = summarise(rows)
     config = {"track": track.name, "densities": list(densities), "episodes_per_density": episodes, "seed": seed,
               "max_steps": max_steps, "policies": policies, "decision_period_s": decision_period,
+              "decision": _decision_dict(decision),
               "episode_ids": {f"{d:g}": [s.episode for s in specs if s.density == float(d)] for d in densities},
               "replay": "hwysim record --policy POLICY --track TRACK --density D --episode ID --seed SEED "
                         "--steps MAX_STEPS drives the same episode (final_state_sha256 is printed by --json)"}
     return {"table": format_table(summary),
-            "json": {"config": config, "summary": summary, "episodes": rows, "seconds": timings}}
+            "json": {"config": config, "summary": summary, "agreement": agreement_summary(rows), "episodes": rows,
+                     "seconds": timings}}
 
 
 def prepare_out(path) -> Path:
@@ -144,11 +166,12 @@ def prepare_out(path) -> Path:
 
 
 def evaluate_into(out, track, policies: list[str], densities, episodes: int, seed: int, max_steps: int, n_envs: int,
-                  decision_period: float = 0.1, device: str = "cpu", rrd: int = 0, progress: bool = True) -> dict:
+                  decision_period: float = 0.1, device: str = "cpu", decision=None, rrd: int = 0,
+                  progress: bool = True) -> dict:
     """`hwysim eval`: evaluate_policies, then OUT/results.json and OUT/table.md written and the table printed."""
     out = prepare_out(out)
     result = evaluate_policies(track, policies, densities, episodes, seed, max_steps, n_envs,
-                               decision_period=decision_period, device=device,
+                               decision_period=decision_period, device=device, decision=decision,
                                rrd_dir=out / "recordings" if rrd else None, rrd_episodes=rrd, progress=progress)
     write_text_atomic(out / "results.json", json.dumps(result["json"], indent=1, sort_keys=True))
     write_text_atomic(out / "table.md", result["table"] + "\n")

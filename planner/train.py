@@ -1,9 +1,10 @@
 """`hwysim train`: supervised training of the planner variants (docs/concepts/training.md).
 
-    hwysim train --data DATA --out RUN --model swap_aux [--preset small|paper] [--epochs 10] [--batch-size 256]
-                 [--lr 1e-4] [--lr-schedule constant|cosine] [--lr-decay-steps N] [--seed 0] [--workers 0]
-                 [--val-fraction 0.1] [--max-steps N] [--val-every N] [--speed-target future|set]
-                 [--speed-expectile 0.5] [--precision fp32|bf16] [--resume [CKPT]] [--device auto|cpu|cuda]
+    hwysim train --data DATA [--data DATA2 ...] --out RUN --model swap_aux [--preset small|paper] [--epochs 10]
+                 [--batch-size 256] [--lr 1e-4] [--lr-schedule constant|cosine] [--lr-decay-steps N] [--seed 0]
+                 [--workers 0] [--val-fraction 0.1] [--max-steps N] [--val-every N] [--speed-target future|set]
+                 [--speed-expectile 0.5] [--class-weights none|inverse-frequency|sqrt] [--precision fp32|bf16]
+                 [--resume [CKPT]] [--device auto|cpu|cuda]
     python -m torch.distributed.run --nproc_per_node 2 -m hwysim.cli train ...   # DDP, unchanged flags
 
 What a run does
@@ -12,9 +13,11 @@ What a run does
        (readable, same variant, same dataset schema and dataset, compatible settings), and that RUN does not
        already hold another run. Any problem: one error line, exit 2, RUN untouched.
     2. Splits the dataset by EPISODE (planner/data.py: a fixed hash of the episode ids; --val-fraction),
-       fits the normalisation on the training split (planner/normalise.py) and the inverse-frequency class
-       weights of the cross-entropy from the training split's future_label counts over all 5 steps
-       (w_c = n / (C n_c), planner/losses.py); prints the parameter count and the class weights.
+       fits the normalisation on the training split (planner/normalise.py) and the class weights of the
+       cross-entropy from the training split's future_label counts over all 5 steps (--class-weights: none, the
+       paper's plain mean; inverse-frequency, the default, w_c = n / (C n_c); sqrt, its square root;
+       losses.class_weights_for; stored in the checkpoint's train_config and every metrics.jsonl record);
+       prints the parameter count and the class weights.
     3. Trains with Adam (the paper's: lr 1e-4, betas (0.5, 0.999), batch 256 per process by default; the rate
        constant, the paper's, or with --lr-schedule cosine falling from --lr to 0 over --lr-decay-steps, by
        default --max-steps or every batch of --epochs, fixed when the run starts): loss =
@@ -22,8 +25,8 @@ What a run does
        car network for the aux variants). The speed
        head learns --speed-target: "set" (default: the expert's set speed at t ... t+2.0 s, which is what the
        policy feeds back as the set speed) or "future" (the paper's: the ego's realised speed at +0.5 ...
-       +2.5 s, on average 1.9 m/s below the set speed behind leaders, so fed back it compounds; the README
-       has the measurement). --speed-expectile tau weighs a speed above the target 2 (1 - tau), one below it
+       +2.5 s, on average 1.9 m/s below the set speed behind leaders, so fed back it compounds;
+       docs/concepts/training.md). --speed-expectile tau weighs a speed above the target 2 (1 - tau), one below it
        2 tau (losses.speed_loss; 0.5, the default, is the paper's MSE; below 0.5 the speed head errs low where
        it cannot tell whether the no-passing-on-the-right cap holds). A tqdm bar shows samples/s (all ranks
        together). --precision bf16 runs the forward pass (training and validation) under bf16 autocast, the
@@ -74,7 +77,7 @@ from hwysim.errors import ConfigError
 from hwysim.track import TrackError, load_track
 from planner.checkpoint import CheckpointError, check_resume, dataset_identity, load_checkpoint
 from planner.data import class_counts, split_episodes
-from planner.losses import inverse_frequency_weights
+from planner.losses import class_weights_for
 from planner.lr_schedule import lr_decay_steps
 from planner.model import ModelConfig, make_config
 from planner.normalise import Normaliser
@@ -83,7 +86,8 @@ from planner.train_ddp import distributed_env, end_process_group, resolve_device
 from planner.train_loop import evaluate, train_loop, training_image_dtype, to_device
 from planner.train_options import (
     ADAM_BETAS, BEST_NAME, CHECKPOINT_NAME, DEFAULTS, METRICS_NAME, NEEDED_COLUMNS, RERUN_NAME, RUN_FILES,
-    VAL_ORDER_SEED, TrainOptions, check_loss_settings, check_out, open_dataset, resolve_settings,
+    VAL_ORDER_SEED, TrainOptions, check_loss_settings, check_out, open_dataset, open_datasets,
+    resolve_settings,
 )
 
 _to_device = to_device  # the name planner/diagnostics and the tests use
@@ -97,7 +101,7 @@ def train(opts: TrainOptions) -> dict:
     is_main = rank == 0
     out = Path(opts.out)
     # ---- 1. everything that can be wrong is checked before RUN is touched
-    dataset = open_dataset(opts.data, verify=opts.verify)
+    dataset = open_datasets(opts.data, verify=opts.verify)
     try:
         track = load_track(dataset.config.get("track", "train"))
     except TrackError as error:
@@ -131,7 +135,7 @@ def train(opts: TrainOptions) -> dict:
     else:
         normaliser = Normaliser.fit(dataset, split.train_rows)
         counts = class_counts(dataset, split.train_rows)
-        weights = inverse_frequency_weights(counts)
+        weights = class_weights_for(counts, str(settings["class_weights"]))
         config = make_config(opts.model, preset)
     if not torch.all(torch.isfinite(weights)):
         raise ConfigError("class weights are not finite")
@@ -156,6 +160,6 @@ def train(opts: TrainOptions) -> dict:
         end_process_group(group_started)
 
 
-__all__ = ["TrainOptions", "train", "evaluate", "open_dataset", "check_loss_settings", "training_image_dtype",
+__all__ = ["TrainOptions", "train", "evaluate", "open_dataset", "open_datasets", "check_loss_settings", "training_image_dtype",
            "CHECKPOINT_NAME", "BEST_NAME", "METRICS_NAME", "RERUN_NAME", "RUN_FILES", "DEFAULTS", "ADAM_BETAS",
            "VAL_ORDER_SEED", "NEEDED_COLUMNS"]

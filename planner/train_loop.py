@@ -76,13 +76,13 @@ def evaluate(module: Planner, data: PlannerData, sampler: EpochBatchSampler, nor
     """Validation metrics of the unwrapped model on this rank's share of `data`, all-reduced over ranks."""
     was_training = module.training
     module.eval()
-    accumulator = MetricAccumulator(normaliser, loss_keys=_loss_keys(variant))
+    accumulator = MetricAccumulator(normaliser, loss_keys=_loss_keys(variant), events=(data.dataset, data.rows))
     for batch in make_loader(data, sampler, workers=workers, pin_memory=device.type == "cuda"):
         inputs, targets = to_device(batch, device, normaliser, precision)
         outputs = forward(module, inputs, precision, device)
         losses = planner_loss(outputs, targets, variant, class_weights, normaliser.points_scale, bezier_weight,
                               speed_expectile)
-        accumulator.update(outputs, targets, {k: float(v) for k, v in losses.items()})
+        accumulator.update(outputs, targets, {k: float(v) for k, v in losses.items()}, rows=batch["row"])
     accumulator.all_reduce()
     module.train(was_training)
     return accumulator.compute()
@@ -158,7 +158,8 @@ def train_loop(opts, out, dataset, track, split, normaliser, counts, weights, co
         print(f"data: {dataset.root}: train {n_train_ep} episode(s) / {len(train_data):,} samples, validation "
               f"{n_val_ep} episode(s) / {len(val_data):,} samples (split by episode)")
         shown = ", ".join(f"{name} {float(w):.3f} (n={int(c):,})" for name, w, c in zip(CLASS_NAMES, weights, counts))
-        print(f"class weights (inverse frequency of the training split's future labels, 5 steps): {shown}")
+        print(f"class weights ({settings['class_weights']}, from the training split's future labels, 5 steps): "
+              f"{shown}")
         if checkpoint is not None:
             source = out / CHECKPOINT_NAME if opts.resume == "auto" else opts.resume
             print(f"resume: epoch {epoch + 1}, batch {batch_in_epoch}, step {global_step} from {source}")
@@ -229,6 +230,7 @@ def train_loop(opts, out, dataset, track, split, normaliser, counts, weights, co
             metrics = evaluate(model, val_data, val_sampler, normaliser, variant, class_weights, device, opts.workers,
                                bezier_weight, precision, speed_expectile)
             record.update({f"val_{k}": v for k, v in metrics.items()})
+        record["class_weights"] = str(settings["class_weights"])
         score = selection_score(record)
         record["val_score"] = score
         is_best = score is None or best["score"] is None or score > best["score"]
@@ -276,7 +278,8 @@ def _summary_line(record: dict, out: Path) -> str:
     if record.get("train_loss_total") is not None:
         parts.append(f"train loss {record['train_loss_total']:.4f}")
     for key, label, fmt in (("val_loss_total", "val loss", ".4f"), ("val_lc_accuracy", "val acc", ".3f"),
-                            ("val_lc_macro_f1", "macro-F1", ".3f"), ("val_speed_mae", "speed MAE", ".2f"),
+                            ("val_lc_macro_f1", "macro-F1", ".3f"), ("val_event_both_f1", "event F1", ".3f"),
+                            ("val_speed_mae", "speed MAE", ".2f"),
                             ("val_ade", "ADE", ".2f"), ("val_fde", "FDE", ".2f")):
         if isinstance(record.get(key), (int, float)):
             parts.append(f"{label} {record[key]:{fmt}}")

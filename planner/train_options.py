@@ -10,11 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
+from hwysim.dataset.multi import MultiDataset
 from hwysim.dataset.reader import Dataset
 from hwysim.dataset.storage import DatasetError
 from hwysim.errors import ConfigError
 from planner.checkpoint import CheckpointError
 from planner.data import SPEED_TARGETS
+from planner.losses import CLASS_WEIGHTINGS
 from planner.lr_schedule import LR_SCHEDULES
 from planner.model import PRESETS, VARIANTS
 from planner.normalise import OBJECT_COLUMNS
@@ -28,7 +30,8 @@ METRICS_NAME = "metrics.jsonl"
 RERUN_NAME = "training.rrd"
 RUN_FILES = (CHECKPOINT_NAME, BEST_NAME, METRICS_NAME, RERUN_NAME)
 DEFAULTS = {"preset": "small", "batch_size": 256, "lr": 1e-4, "seed": 0, "val_fraction": 0.1, "bezier_weight": 1.0,
-            "speed_target": "set", "precision": "fp32", "lr_schedule": "constant", "speed_expectile": 0.5}
+            "speed_target": "set", "precision": "fp32", "lr_schedule": "constant", "speed_expectile": 0.5,
+            "class_weights": "inverse-frequency"}  # a checkpoint without a key was trained with this default
 # dataset columns the trainer reads (checked up front)
 NEEDED_COLUMNS = tuple(OBJECT_COLUMNS) + ("ego_x", "ego_y", "ego_heading", "future_xy", "future_speed",
                                           "future_label", "set_speed")
@@ -36,7 +39,7 @@ NEEDED_COLUMNS = tuple(OBJECT_COLUMNS) + ("ego_x", "ego_y", "ego_heading", "futu
 
 @dataclass
 class TrainOptions:
-    data: str
+    data: str | list[str]  # one dataset, or several read as one (hwysim/dataset/multi.py)
     out: str
     model: str
     preset: str | None = None  # None: "small", or the checkpoint's on --resume
@@ -50,6 +53,8 @@ class TrainOptions:
     speed_target: str | None = None  # None: "set", or the checkpoint's
     bezier_weight: float | None = None  # None: 1 (the paper's), or the checkpoint's
     speed_expectile: float | None = None  # in (0, 1) (losses.speed_loss); None: 0.5 (the MSE), or the checkpoint's
+    class_weights: str | None = None  # CLASS_WEIGHTINGS (losses.class_weights_for); None: "inverse-frequency",
+    # or the checkpoint's
     precision: str | None = None  # "fp32" or "bf16" (planner/precision.py); None: "fp32", or the checkpoint's
     lr_schedule: str | None = None  # "constant" or "cosine" (scheduled_lr); None: "constant", or the checkpoint's
     lr_decay_steps: int | None = None  # the cosine's length; None: --max-steps, else every batch of --epochs;
@@ -71,6 +76,8 @@ class TrainOptions:
             raise ConfigError(f"unknown --preset {self.preset!r}; allowed: {', '.join(PRESETS)}")
         if self.speed_target is not None and self.speed_target not in SPEED_TARGETS:
             raise ConfigError(f"unknown --speed-target {self.speed_target!r}; allowed: {', '.join(SPEED_TARGETS)}")
+        if self.class_weights is not None and self.class_weights not in CLASS_WEIGHTINGS:
+            raise ConfigError(f"unknown --class-weights {self.class_weights!r}; allowed: {', '.join(CLASS_WEIGHTINGS)}")
         if self.precision is not None and self.precision not in PRECISIONS:
             raise ConfigError(f"unknown --precision {self.precision!r}; allowed: {', '.join(PRECISIONS)}")
         if self.lr_schedule is not None and self.lr_schedule not in LR_SCHEDULES:
@@ -120,6 +127,13 @@ def open_dataset(path, verify: bool = False) -> Dataset:
     if np.any(counts < 0) or np.any(starts < 0) or np.any(starts + counts > len(dataset)):
         raise DatasetError(f"{root}: episode table points outside the samples (corrupt shard)")
     return dataset
+
+
+def open_datasets(paths, verify: bool = False):
+    """One dataset (open_dataset), or several read as one (MultiDataset: distinct episode ids, rows in order)."""
+    paths = [paths] if isinstance(paths, (str, Path)) else list(paths)
+    parts = [open_dataset(path, verify=verify) for path in paths]
+    return parts[0] if len(parts) == 1 else MultiDataset(parts)
 
 
 def check_out(out: Path, resume_path: Path | None) -> None:

@@ -131,6 +131,87 @@ def test_val_every_validates_mid_epoch_without_changing_training(runs, data_dir,
         assert torch.equal(full["model_state"][key], run["model_state"][key]), key
 
 
+def test_class_weighting_is_stored_logged_and_kept_on_resume(runs, data_dir, tmp_path):
+    from planner.losses import class_weights_for
+
+    default = load_checkpoint(runs[0] / "checkpoint.pt")
+    assert default["train_config"]["class_weights"] == "inverse-frequency"
+    out = tmp_path / "sqrt"
+    assert train_cli("--data", data_dir, "--out", out, "--model", "mlp", "--class-weights", "sqrt", *COMMON,
+                     "--max-steps", "1") == 0
+    assert train_cli("--data", data_dir, "--out", out, "--model", "mlp", *COMMON, "--resume") == 0
+    run = load_checkpoint(out / "checkpoint.pt")
+    assert run["train_config"]["class_weights"] == "sqrt" and run["global_step"] == 4
+    assert torch.equal(run["class_weights"], class_weights_for(run["class_counts"], "sqrt"))
+    records = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert len(records) >= 2 and all(r["class_weights"] == "sqrt" for r in records)
+    unweighted = tmp_path / "none"
+    assert train_cli("--data", data_dir, "--out", unweighted, "--model", "mlp", "--class-weights", "none", *COMMON,
+                     "--max-steps", "1") == 0
+    assert torch.equal(load_checkpoint(unweighted / "checkpoint.pt")["class_weights"], torch.ones(4))
+
+
+def test_validation_reports_event_metrics_over_whole_episodes_only(data_dir, tmp_path):
+    import numpy as np
+
+    from hwysim.dataset.reader import Dataset
+    from planner.event_metrics import EVENT_KEYS
+
+    out = tmp_path / "events"
+    assert train_cli("--data", data_dir, "--out", out, "--model", "mlp", "--batch-size", "64", "--max-steps", "1",
+                     "--val-fraction", "0.25", "--no-progress", "--no-rerun") == 0
+    record = load_checkpoint(out / "checkpoint.pt")["history"][-1]
+    assert all(f"val_{key}" in record for key in EVENT_KEYS)
+    ds = Dataset(data_dir)
+    val_rows = split_episodes(ds, 0.25).val_rows
+    commands = ds.take("command", val_rows)
+    assert record["val_event_both_expert"] == int(np.count_nonzero(commands)) > 0
+    assert record["val_event_both_predicted"] >= 0
+    partial = load_checkpoint(runs_dir_of(data_dir, tmp_path) / "checkpoint.pt")["history"][-1]
+    assert partial["val_event_both_expert"] is None  # --limit-val-batches: a subset of the samples
+
+
+def runs_dir_of(data_dir, tmp_path):
+    out = tmp_path / "limited"
+    assert train_cli("--data", data_dir, "--out", out, "--model", "mlp", *COMMON, "--max-steps", "1") == 0
+    return out
+
+
+def test_training_on_two_datasets_sees_both(data_dir, tmp_path):
+    import numpy as np
+
+    from hwysim.dataset.collect import CollectConfig, collect
+    from hwysim.dataset.multi import EPISODE_ID_STRIDE, MultiDataset
+    from hwysim.dataset.reader import Dataset
+    from planner.data import class_counts
+
+    second = tmp_path / "second"
+    collect(second, CollectConfig(episodes=2, steps_per_episode=600, seed=5, episodes_per_shard=2), n_envs=2,
+            progress=False)
+    out = tmp_path / "both"
+    args = ["--data", data_dir, "--data", second, "--out", out, "--model", "mlp", "--batch-size", "8",
+            "--limit-train-batches", "2", "--limit-val-batches", "1", "--val-fraction", "0.35", "--no-progress",
+            "--no-rerun"]
+    assert train_cli(*args, "--max-steps", "1") == 0
+    assert train_cli(*args, "--max-steps", "2", "--resume") == 0  # the same two datasets resume
+    run = load_checkpoint(out / "checkpoint.pt")
+    episodes = sorted(run["split"]["train_episodes"] + run["split"]["val_episodes"])
+    assert episodes == [0, 1, 2, 3, EPISODE_ID_STRIDE, EPISODE_ID_STRIDE + 1] and run["global_step"] == 2
+    one, two = Dataset(data_dir), Dataset(second)
+    both = MultiDataset([one, two])
+    assert len(both) == len(one) + len(two)
+    assert np.array_equal(both.take("ego_x", np.arange(len(one), len(both))), two.column("ego_x"))
+    assert np.array_equal(both.column("episode")[len(one):], two.column("episode") + EPISODE_ID_STRIDE)
+    split = split_episodes(both, 0.35)
+    assert run["class_counts"] == class_counts(both, split.train_rows).tolist()
+    history, valid = both.history_rows(np.array([len(one), len(one) + 60]))  # no history crosses datasets
+    assert np.array_equal(valid[0], [True] + [False] * 5) and history.min() >= len(one)
+    single = tmp_path / "single"
+    assert train_cli("--data", second, "--out", single, "--model", "mlp", "--batch-size", "8", "--max-steps", "1",
+                     "--limit-val-batches", "1", "--val-fraction", "0.5", "--no-progress", "--no-rerun") == 0
+    assert load_checkpoint(single / "checkpoint.pt")["dataset"]["config"]["seed"] == 5  # one --data: as before
+
+
 def test_set_speed_targets_follow_the_expert_set_speed(data_dir, tmp_path):
     import numpy as np
 
@@ -228,6 +309,11 @@ CASES = {
     "resume with another speed expectile": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux",
                                                              "--resume", "--speed-expectile", "0.3"],
                                             "--speed-expectile 0.5"),
+    "unknown class weighting": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux", "--class-weights",
+                                                 "log"], "invalid choice"),
+    "resume with another class weighting": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux",
+                                                             "--resume", "--class-weights", "none"],
+                                            "--class-weights inverse-frequency"),
     "unknown speed target": (lambda d, r, b: ["--data", d, "--out", r, "--model", "swap_aux", "--speed-target",
                                               "limit"], "invalid choice"),
 }

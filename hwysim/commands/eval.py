@@ -6,6 +6,7 @@ from pathlib import Path
 from hwysim.commands.checks import check_model_inputs, require_at_least
 from hwysim.errors import ConfigError
 from hwysim.eval_defaults import EVAL_STEPS
+from hwysim.commands.decision_flags import add_decision_flags, decision_settings
 
 
 def register(sub) -> None:
@@ -22,6 +23,7 @@ def register(sub) -> None:
     p.add_argument("--envs", type=int, default=150,
                    help="parallel environments (default: 150, the default protocol's 3 x 50 episodes in one batch)")
     p.add_argument("--decision-period", type=float, default=0.1, help="model decision period, s (default: 0.1)")
+    add_decision_flags(p)
     p.add_argument("--device", default="cpu", help="torch device for models (default: cpu)")
     p.add_argument("--out", default="eval-results", help="directory for table.md and results.json")
     p.add_argument("--rrd", type=int, default=0, metavar="N",
@@ -58,6 +60,7 @@ def run(args) -> int:
             raise ConfigError(f"--checkpoint {name}: no such file")
     check_model_inputs(args.checkpoint, args.device)  # every input is good before --out is created
     evaluate_into(args.out, track, policies, densities, args.episodes, args.seed, args.max_steps, args.envs,
-                  decision_period=args.decision_period, device=args.device, rrd=args.rrd,
+                  decision_period=args.decision_period, device=args.device, decision=decision_settings(args),
+                  rrd=args.rrd,
                   progress=not args.no_progress)
     return 0
