@@ -78,6 +78,7 @@ nav:
       - An own track: how-to/own-track.md
       - An own policy in the evaluation: how-to/own-policy.md
       - Reading the dataset (numpy, torch): how-to/read-dataset.md
+      - DAgger: how-to/dagger.md
       - Scaling out: how-to/scale-out.md
   - Reference:
       - Command line: reference/cli.md
@@ -87,6 +88,7 @@ nav:
           - Dataset: reference/api/dataset.md
           - Expert and reference policies: reference/api/expert.md
           - Planner: reference/api/planner.md
+          - Evaluation: reference/api/evaluation.md
           - Gymnasium: reference/api/gym.md
           - Recordings: reference/api/viz.md
   - Results:
