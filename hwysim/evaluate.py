@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
+from hwysim.commands.checks import split_checkpoint_value
 from hwysim.errors import ConfigError
 from hwysim.evaluation import MetricsSink, format_table, summarise
 from hwysim.observe import Observer
@@ -50,8 +52,40 @@ def parse_policy_names(values: list[str]) -> list[str]:
     return names
 
 
-def make_policy(name: str, sim, decision_period: float, device: str):
-    """(policy, label): a built-in policy (BUILTIN_POLICIES), or a model loaded from a checkpoint file."""
+def checkpoint_label(path, variant: str) -> str:
+    """The default row label of a checkpoint: "<variant> (<run folder>/<file stem>)", e.g. "swap_aux (runA/best)",
+    so that two checkpoints of one variant (two runs, or best.pt and checkpoint.pt) get rows of their own."""
+    path = Path(path).resolve()
+    return f"{variant} ({path.parent.name}/{path.stem})"
+
+
+def policy_rows(policies: list[str]) -> list[tuple[str, str]]:
+    """(row label, source) of every policy: a built-in name labels itself; a checkpoint (PATH or NAME=PATH) is
+    labelled NAME, or checkpoint_label. Every row of the table is one policy: two policies with one label would
+    pool their episodes into one row, so that is refused with a ConfigError naming both."""
+    rows: list[tuple[str, str]] = []
+    for value in policies:
+        if value in BUILTIN_POLICIES:
+            rows.append((value, value))
+            continue
+        name, path = split_checkpoint_value(value)
+        if name is None:
+            from planner.checkpoint import load_checkpoint  # torch only when a model is evaluated
+
+            name = checkpoint_label(path, load_checkpoint(path)["model_config"].get("variant", "model"))
+        rows.append((name, path))
+    seen: dict[str, str] = {}
+    for label, source in rows:
+        if label in seen:
+            raise ConfigError(f"two policies have the row label {label!r} ({seen[label]} and {source}); name "
+                              f"them apart with --checkpoint NAME=PATH")
+        seen[label] = source
+    return rows
+
+
+def make_policy(name: str, sim, decision_period: float, device: str, label: str | None = None):
+    """(policy, label): a built-in policy (BUILTIN_POLICIES), or a model loaded from a checkpoint file (labelled
+    `label`, default checkpoint_label)."""
     if name == POLICY_EXPERT:
         from expert.rule_based import ExpertPolicy
 
@@ -62,7 +96,7 @@ def make_policy(name: str, sim, decision_period: float, device: str):
         return ReferencePolicy(sim, name), name
     from planner.policy import ModelPolicy  # torch only when a model is evaluated
 
-    policy = ModelPolicy.from_checkpoint(name, sim, decision_period=decision_period, device=device)
+    policy = ModelPolicy.from_checkpoint(name, sim, decision_period=decision_period, device=device, label=label)
     return policy, policy.label
 
 
@@ -81,6 +115,9 @@ class _Progress(Sink):
 def evaluate_policies(track, policies: list[str], densities, episodes: int, seed: int, max_steps: int,
                       n_envs: int, decision_period: float = 0.1, device: str = "cpu", rrd_dir=None,
                       rrd_episodes: int = 0, progress: bool = True) -> dict:
+    """Every policy (a built-in name, a checkpoint PATH or NAME=PATH) on the same episodes: one table row per
+    policy and density, each row labelled as policy_rows says (never two policies in one row)."""
+    rows_of = policy_rows(policies)
     specs = evaluation_specs(densities, episodes)
     params = SimParams(max_steps=max_steps)
     rows: list[dict] = []
@@ -90,9 +127,9 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
         from tqdm import tqdm
 
         bar = tqdm(total=len(specs) * len(policies), unit="episode", desc="eval", dynamic_ncols=True)
-    for name in policies:
+    for label, source in rows_of:
         sim = BatchSim(track, min(n_envs, len(specs)), max_density_per_km=max(max(densities), 1.0), params=params)
-        policy, label = make_policy(name, sim, decision_period, device)
+        policy, label = make_policy(source, sim, decision_period, device, label)
         metrics = MetricsSink(sim, label)
         sinks: list[Sink] = [metrics]
         recorder = None
@@ -118,7 +155,8 @@ def evaluate_policies(track, policies: list[str], densities, episodes: int, seed
         bar.close()
     summary = summarise(rows)
     config = {"track": track.name, "densities": list(densities), "episodes_per_density": episodes, "seed": seed,
-              "max_steps": max_steps, "policies": policies, "decision_period_s": decision_period,
+              "max_steps": max_steps, "policies": [source for _, source in rows_of],
+              "labels": [label for label, _ in rows_of], "decision_period_s": decision_period,
               "episode_ids": {f"{d:g}": [s.episode for s in specs if s.density == float(d)] for d in densities},
               "replay": "hwysim record --policy POLICY --track TRACK --density D --episode ID --seed SEED "
                         "--steps MAX_STEPS drives the same episode (final_state_sha256 is printed by --json)"}

@@ -13,7 +13,6 @@ reused for the 5 later decisions that see it); then:
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -54,10 +53,16 @@ class ModelPolicy:
         self.image_ring = None
 
     @classmethod
-    def from_checkpoint(cls, path, sim, decision_period: float = 0.1, device: str = "cpu") -> "ModelPolicy":
+    def from_checkpoint(cls, path, sim, decision_period: float = 0.1, device: str = "cpu",
+                        label: str | None = None) -> "ModelPolicy":
+        """The planner of checkpoint `path`, labelled `label` (default: hwysim.evaluate.checkpoint_label, e.g.
+        "swap_aux (runA/best)")."""
+        from hwysim.evaluate import checkpoint_label
+
         model, normaliser, data = load_planner(path, map_location=device)
-        variant = data["model_config"].get("variant", "model")
-        return cls(model, normaliser, sim, decision_period, device, label=f"{variant} ({Path(path).stem})")
+        if label is None:
+            label = checkpoint_label(path, data["model_config"].get("variant", "model"))
+        return cls(model, normaliser, sim, decision_period, device, label=label)
 
     def reset(self, env_ids) -> None:
         self.steps_seen[env_ids] = 0

@@ -356,3 +356,70 @@ def test_record_replays_an_evaluation_episode_bit_for_bit(tmp_path, policy):
                        "final_state_sha256": row["final_state_sha256"]}
     other = data["episodes"][0]
     assert other["final_state_sha256"] != row["final_state_sha256"]  # the fingerprint tells episodes apart
+
+
+# ---------------------------------------------------------------- one row per checkpoint
+# Guards against the pooled-checkpoint bug: `hwysim eval --checkpoint A/best.pt --checkpoint B/best.pt` with two
+# checkpoints of one variant labelled both rows "mlp (best)", and the table and results.json pooled their
+# episodes into one row.
+
+TINY_TRAIN = ["--model", "mlp", "--batch-size", "4", "--epochs", "1", "--limit-train-batches", "1",
+              "--limit-val-batches", "1", "--val-fraction", "0.25", "--no-progress", "--no-rerun", "--device", "cpu"]
+TINY_EVAL = ["--episodes", "1", "--densities", "5", "--max-steps", "200", "--envs", "1", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def two_mlp_runs(planner_tiny_dataset, tmp_path_factory):
+    """Two one-step mlp runs (seeds 0 and 1) of one variant: runA/best.pt and runB/best.pt."""
+    from hwysim.cli import main
+
+    base = tmp_path_factory.mktemp("two_runs")
+    for name, seed in (("runA", 0), ("runB", 1)):
+        assert main(["train", "--data", str(planner_tiny_dataset), "--out", str(base / name), "--seed", str(seed),
+                     *TINY_TRAIN]) == 0
+    return base / "runA" / "best.pt", base / "runB" / "best.pt"
+
+
+def _eval_in_process(out, *args) -> tuple[dict, str]:
+    from hwysim.cli import main
+
+    assert main(["eval", *map(str, args), "--out", str(out), *TINY_EVAL]) == 0
+    return json.loads((out / "results.json").read_text()), (out / "table.md").read_text()
+
+
+def test_two_checkpoints_of_one_variant_get_two_rows_labelled_by_their_run(two_mlp_runs, tmp_path, capsys):
+    a, b = two_mlp_runs
+    data, table = _eval_in_process(tmp_path / "eval", "--checkpoint", a, "--checkpoint", b)
+    labels = ["mlp (runA/best)", "mlp (runB/best)"]
+    assert [r["policy"] for r in data["episodes"]] == labels  # one episode each, never pooled
+    assert sorted((e["policy"], e["episodes"]) for e in data["summary"]) == [(label, 1) for label in labels]
+    assert data["config"]["labels"] == labels and data["config"]["policies"] == [str(a), str(b)]
+    for label in labels:
+        assert table.count(f"| {label} | 5 |") == 1, table
+    # the two runs are different models: their rows are different episodes' figures, not copies
+    assert data["episodes"][0]["final_state_sha256"] != data["episodes"][1]["final_state_sha256"]
+
+
+def test_explicit_checkpoint_names_label_the_rows(two_mlp_runs, tmp_path, capsys):
+    a, b = two_mlp_runs
+    data, table = _eval_in_process(tmp_path / "eval", "--checkpoint", f"first={a}", "--checkpoint", f"second={b}",
+                                   "--policy", "expert")
+    assert [e["policy"] for e in data["summary"]] == ["expert", "first", "second"]
+    assert "| first | 5 |" in table and "| second | 5 |" in table and "| expert | 5 |" in table
+
+
+@pytest.mark.parametrize("values, label", [
+    (["same={a}", "same={b}"], "same"),  # one explicit name twice
+    (["{a}", "{a}"], "mlp (runA/best)"),  # one file twice
+    (["expert={a}"], "expert"),  # a name of a built-in row (--policy expert)
+])
+def test_two_rows_with_one_label_are_refused_naming_them(two_mlp_runs, tmp_path, values, label, capsys):
+    from helpers import in_process
+    from hwysim.cli import main
+
+    a, b = two_mlp_runs
+    args = [x for v in values for x in ("--checkpoint", v.format(a=a, b=b))]
+    code = main(["eval", *args, "--policy", "expert", "--out", str(tmp_path / "eval"), *TINY_EVAL])
+    line = assert_one_line_error(in_process(code, capsys), repr(label), "NAME=PATH")
+    assert str(a) in line
+    assert not (tmp_path / "eval").exists()  # refused before --out is created

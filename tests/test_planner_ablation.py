@@ -39,6 +39,12 @@ def check_reports(out: Path) -> None:
     keys = {(e["policy"], e["density"]) for e in results["summary"]}
     assert keys == {(p, d) for p in ("mlp", "transformer", *BUILTIN_POLICIES) for d in (5.0, 15.0, 25.0)}
     assert all(e["episodes"] == (1 if e["policy"] in BUILTIN_POLICIES else 2) for e in results["summary"])
+    # the pooling of seeds is the ablation's own, and explicit (guards the pooled-checkpoint bug's other side):
+    # each run's `hwysim eval` has a row label of its own, and the report pools a variant's seeds, naming them
+    for run in RUNS:
+        episodes = json.loads((out / "runs" / run / "eval" / "results.json").read_text())["episodes"]
+        assert {r["policy"] for r in episodes} == {f"{run.split('-')[0]} ({run}/best)"}, run
+    assert all(e["seeds"] == ([] if e["policy"] in BUILTIN_POLICIES else [0, 1]) for e in results["summary"])
     assert all(e[m]["n"] == e["episodes"] for e in results["summary"]
                for m in ("left_lane_changes", "right_lane_changes", "ta_failures"))
     assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -8,7 +8,7 @@ before anything is read, written or allocated: one line naming the flag, what it
 - float flags: a range that NaN and infinities fail;
 - choice flags (--device): the allowed values;
 - paths: --out must be a folder that can be written, or creatable (nothing is created here);
-  --checkpoint must be an existing regular file;
+  --checkpoint must be an existing regular file (`hwysim eval` also takes NAME=PATH);
 - size estimates: the memory a command would allocate (simulator state, collection buffers, training
   batches), against limits.memory_limit_bytes().
 
@@ -86,6 +86,25 @@ class InFile:
                 raise ConfigError(f"{flag} {path}: not a regular file")
 
 
+def split_checkpoint_value(value: str) -> tuple[str | None, str]:
+    """An `hwysim eval --checkpoint` value, PATH or NAME=PATH, as (NAME or None, PATH). A value naming an
+    existing file is a PATH even when it holds "=" (so a file called a=b.pt stays usable)."""
+    if "=" in value and not Path(value).is_file():
+        name, path = value.split("=", 1)
+        if not name.strip() or not path:
+            raise ConfigError(f"--checkpoint {value!r}: NAME=PATH needs a name and a path")
+        return name.strip(), path
+    return None, value
+
+
+class NamedInFile(InFile):
+    """InFile for values PATH or NAME=PATH (split_checkpoint_value): the PATH must be a regular file."""
+
+    def check(self, flag: str, value) -> None:
+        values = value if isinstance(value, list) else [value]
+        super().check(flag, [split_checkpoint_value(v)[1] for v in values])
+
+
 STEPS = Int(1, limits.MAX_STEPS_PER_EPISODE)
 RULES = {
     "envs": Int(1, limits.MAX_ENVS),
@@ -120,6 +139,7 @@ RULES = {
 }
 COMMAND_RULES = {  # exceptions: the same dest means something else in these commands
     "train": {"max_steps": Int(1, 10 ** 12), "log_every": Int(1, 10 ** 12)},
+    "eval": {"checkpoint": NamedInFile()},  # one row each, labelled NAME where given
 }
 
 

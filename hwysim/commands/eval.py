@@ -5,12 +5,14 @@ import json
 import os
 from pathlib import Path
 
-from hwysim.commands.checks import check_model_inputs, require_at_least
+from hwysim.commands.checks import check_model_inputs, require_at_least, split_checkpoint_value
 
 
 def register(sub) -> None:
     p = sub.add_parser("eval", help="closed-loop evaluation of policies (the paper's Table 2)")
-    p.add_argument("--checkpoint", action="append", default=[], help="a trained model (repeatable: one row each)")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]PATH",
+                   help="a trained model (repeatable: one row each, labelled NAME or by default "
+                        "'<variant> (<run folder>/<file stem>)'; two rows with one label are refused)")
     p.add_argument("--policy", action="append", default=[],
                    help="built-in policies as reference rows, comma-separated or repeated: expert, keep-lane, mobil, "
                         "left-camper (default when no --checkpoint: expert)")
@@ -68,7 +70,7 @@ def write_atomic(path: Path, text: str) -> None:
 
 def run(args) -> int:
     from hwysim.errors import ConfigError
-    from hwysim.evaluate import evaluate_policies, parse_policy_names
+    from hwysim.evaluate import evaluate_policies, parse_policy_names, policy_rows
     from hwysim.track import load_track
 
     densities = parse_densities(args.densities)
@@ -78,10 +80,12 @@ def run(args) -> int:
     policies = parse_policy_names(args.policy) + list(args.checkpoint)
     if not policies:
         policies = ["expert"]
-    for name in args.checkpoint:
-        if not Path(name).is_file():
-            raise ConfigError(f"--checkpoint {name}: no such file")
-    check_model_inputs(args.checkpoint, args.device)  # every input is good before --out is created
+    paths = [split_checkpoint_value(value)[1] for value in args.checkpoint]
+    for path in paths:
+        if not Path(path).is_file():
+            raise ConfigError(f"--checkpoint {path}: no such file")
+    check_model_inputs(paths, args.device)  # every input is good before --out is created
+    policy_rows(policies)  # and no two rows share a label (they would pool their episodes into one row)
     out = prepare_out(args.out)
     result = evaluate_policies(track, policies, densities, args.episodes, args.seed, args.max_steps, args.envs,
                                decision_period=args.decision_period, device=args.device,
