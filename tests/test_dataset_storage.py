@@ -337,3 +337,123 @@ def test_two_machines_make_the_same_dataset(reference, tmp_path):
     again = collected(out, "--num-shards", "2", "--shard-index", "0", "--resume")
     assert again["units_written"] == 0
     assert_same_dataset(reference, out)
+
+
+# --------------------------------------------------------------------------- shards started at the same moment
+# Guards against the shard start-up race: `hwysim collect --shard-index i --num-shards N` processes started
+# together into one fresh --out (a scheduler's job array) refused with "not empty and holds no hwysim dataset"
+# when they saw the first manifest's temporary, written by another of them; and two shards finishing together
+# could leave a manifest that lists only one of them.
+
+STARTER = r"""
+import sys, time
+from pathlib import Path
+from hwysim.cli import main
+import hwysim.dataset.collect, expert.rule_based  # imported before the start, so that all start together
+ready, go = Path(sys.argv[1]), Path(sys.argv[2])
+ready.write_text("")
+while not go.exists():
+    time.sleep(0.0005)
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+def test_shards_started_at_the_same_moment_all_do_their_share(reference, tmp_path):
+    out, gate = tmp_path / "together", tmp_path / "gate"
+    gate.mkdir()
+    env = {**os.environ, "NUMBA_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    processes = [subprocess.Popen(
+        [sys.executable, "-c", STARTER, str(gate / f"ready-{i}"), str(gate / "go"), "collect", "--out", str(out),
+         *DATASET, "--envs", "1", "--no-progress", "--shard-index", str(i), "--num-shards", str(N_SHARDS)],
+        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(N_SHARDS)]
+    try:
+        deadline = time.monotonic() + 120
+        while len(list(gate.glob("ready-*"))) < N_SHARDS:  # every process imported and waiting at the barrier
+            assert all(p.poll() is None for p in processes), [p.communicate() for p in processes]
+            assert time.monotonic() < deadline, "the shard processes did not start"
+            time.sleep(0.01)
+        (gate / "go").write_text("")  # released at one instant
+        results = [p.communicate(timeout=300) for p in processes]
+    finally:
+        for p in processes:
+            if p.poll() is None:
+                p.kill()
+    assert [p.returncode for p in processes] == [0] * N_SHARDS, [err for _, err in results]
+    assert_same_dataset(reference, out)  # every shard, and the manifest byte for byte that of one process
+    verified = hwysim("stats", out, "--verify", "--json")
+    assert verified.returncode == 0, verified.stderr
+    assert temp_names(out) == []
+
+
+def temp_names(root):
+    return sorted(p.name for p in Path(root).rglob("*") if ".tmp-" in p.name)
+
+
+def _config():
+    from hwysim.dataset.collect import CollectConfig
+
+    return CollectConfig(episodes=4, steps_per_episode=400, seed=21, episodes_per_shard=1)
+
+
+def test_prepare_output_beside_another_shards_first_manifest_being_written(tmp_path):
+    """Deterministic half of the race above: the folder holds another live process's temporary of the first
+    manifest (here of another host, as on a shared file system): the dataset is being created, not foreign."""
+    from hwysim.dataset.collect import prepare_output
+
+    out = tmp_path / "data"
+    out.mkdir()
+    writing = out / ".manifest.json.tmp-another-host-4242"
+    writing.write_text("")
+    assert prepare_output(out, _config(), resume=False, shard_index=1, num_shards=4) == []
+    assert json.loads((out / "manifest.json").read_text())["totals"]["shards"] == 0
+    assert writing.exists()  # another host's temporary is never removed here
+    # a folder with anything else in it is still foreign
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / ".results.json.tmp-another-host-4242").write_text("")
+    with pytest.raises(DatasetError, match="not empty"):
+        prepare_output(other, _config(), resume=False)
+
+
+def test_the_first_manifest_is_created_once(tmp_path):
+    """Two shards creating the dataset at once: the second creation leaves the first manifest standing, and
+    prepare_output then checks the config against it (another dataset is refused, the same one joins)."""
+    from dataclasses import asdict, replace
+
+    from hwysim.dataset.collect import prepare_output
+    from hwysim.dataset.storage import create_manifest
+
+    out = tmp_path / "data"
+    out.mkdir()
+    assert create_manifest(out, asdict(_config())) is True
+    first = (out / "manifest.json").read_bytes()
+    assert create_manifest(out, asdict(replace(_config(), seed=5))) is False
+    assert (out / "manifest.json").read_bytes() == first and temp_names(out) == []
+    assert prepare_output(out, _config(), resume=False, shard_index=2, num_shards=4) == []
+    with pytest.raises(DatasetError, match="different dataset"):
+        prepare_output(out, replace(_config(), seed=5), resume=False, shard_index=3, num_shards=4)
+
+
+def test_a_manifest_written_while_another_shard_finishes_lists_both(reference, tmp_path, monkeypatch):
+    """One process lists the shards and writes the manifest; in between another process renames its shard into
+    place (simulated inside the write). The manifest must end up listing that shard too."""
+    from dataclasses import asdict
+
+    import hwysim.dataset.storage as storage
+
+    out = tmp_path / "data"
+    (out / "shards").mkdir(parents=True)
+    shutil.copytree(reference / "shards" / SHARD_NAMES[0], out / "shards" / SHARD_NAMES[0])
+    real_write = storage.write_json_atomic
+    calls = []
+
+    def write_then_another_shard_lands(path, data):
+        real_write(path, data)
+        calls.append(path)
+        if len(calls) == 1:  # the other process's shard appears right after this process's write
+            shutil.copytree(reference / "shards" / SHARD_NAMES[1], out / "shards" / SHARD_NAMES[1])
+
+    monkeypatch.setattr(storage, "write_json_atomic", write_then_another_shard_lands)
+    storage.write_manifest(out, asdict(_config()))
+    listed = [s["name"] for s in json.loads((out / "manifest.json").read_text())["shards"]]
+    assert listed == SHARD_NAMES[:2]

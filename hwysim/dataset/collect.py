@@ -13,12 +13,13 @@ from pathlib import Path
 
 import numpy as np
 
+from hwysim.atomic import is_dead_temporary
 from hwysim.dataset.integrity import check_shard
 from hwysim.dataset.process import process_episode
 from hwysim.dataset.schema import AUGMENT_STEPS, EPISODE_COLUMNS, RAW_COLUMNS
 from hwysim.dataset.storage import (
-    DatasetError, completed_shards, is_effectively_empty, read_manifest, remove_stale_temporaries, shard_name,
-    write_manifest, write_shard,
+    MANIFEST, DatasetError, completed_shards, create_manifest, manifest_temporary_prefix, read_manifest,
+    remove_stale_temporaries, shard_name, write_manifest, write_shard,
 )
 from hwysim.errors import ConfigError
 from hwysim.limits import (
@@ -97,42 +98,56 @@ class EpisodeRecorder:
         return {name: buffer[env, :n_steps] for name, buffer in self.buffers.items()}
 
 
+def _foreign_entries(out: Path) -> list[str]:
+    """What in `out` is not part of a dataset being created: all but this host's dead temporaries, any
+    process's temporary of the first manifest (a shard started at the same moment, on any host, writing it)."""
+    prefix = manifest_temporary_prefix()
+    return sorted(p.name for p in out.iterdir()
+                  if not is_dead_temporary(p) and not p.name.startswith(prefix))
+
+
 def prepare_output(out: Path, config: CollectConfig, resume: bool, shard_index: int = 0,
                    num_shards: int = 1) -> list[str]:
     """Create or check the output directory; returns the shards already complete.
 
     Without resume, refuse only when this machine's share (units u % num_shards == shard_index) already has
     shards: the other machines' shards in a shared --out are no reason to ask for --resume.
+
+    Shards started together into one fresh --out (a scheduler's job array) race to create the dataset: the
+    first manifest is created exclusively (storage.create_manifest), and while it is being written its
+    temporary is no reason to call the folder foreign; whoever did not create it checks the one that stands.
     """
     config_dict = asdict(config)
-    if (out / "manifest.json").exists():
-        manifest = read_manifest(out)
-        if manifest["config"] != config_dict:
-            differing = sorted(k for k in config_dict if manifest["config"].get(k) != config_dict[k])
-            raise DatasetError(f"{out} holds a different dataset (differs in: {', '.join(differing)}); "
-                               f"choose another --out")
-        done = completed_shards(out)
-        for name in done:  # a damaged shard is named with its remedy, not built upon
-            try:
-                check_shard(out, name)
-            except DatasetError as error:
-                raise DatasetError(f"{error}; delete {out / 'shards' / name} and run again with --resume to "
-                                   f"collect it anew") from None
-        mine = {shard_name(u) for u in range(config.n_units) if u % num_shards == shard_index}
-        own_done = [name for name in done if name in mine]
-        if own_done and not resume:
-            raise DatasetError(f"{out} already holds {len(own_done)} shard(s) of this dataset; pass --resume "
-                               f"to continue it")
-        remove_stale_temporaries(out)  # what killed runs of this host left half-written
-        return done
-    if out.exists() and not out.is_dir():
-        raise DatasetError(f"--out {out} exists and is not a folder")
-    if out.exists() and not is_effectively_empty(out):
-        raise DatasetError(f"{out} is not empty and holds no hwysim dataset; choose another --out")
-    remove_stale_temporaries(out)  # a run killed inside its first manifest write left only these
-    out.mkdir(parents=True, exist_ok=True)
-    write_manifest(out, config_dict)
-    return []
+    if not (out / MANIFEST).exists():
+        if out.exists() and not out.is_dir():
+            raise DatasetError(f"--out {out} exists and is not a folder")
+        # listed first, then the manifest looked for again: a creator writes its manifest before anything else,
+        # so what a shard started at the same moment wrote meanwhile comes with a manifest
+        if out.exists() and _foreign_entries(out) and not (out / MANIFEST).exists():
+            raise DatasetError(f"{out} is not empty and holds no hwysim dataset; choose another --out")
+        remove_stale_temporaries(out)  # a run killed inside its first manifest write left only these
+        out.mkdir(parents=True, exist_ok=True)
+        if create_manifest(out, config_dict):
+            return []
+    manifest = read_manifest(out)
+    if manifest["config"] != config_dict:
+        differing = sorted(k for k in config_dict if manifest["config"].get(k) != config_dict[k])
+        raise DatasetError(f"{out} holds a different dataset (differs in: {', '.join(differing)}); "
+                           f"choose another --out")
+    done = completed_shards(out)
+    for name in done:  # a damaged shard is named with its remedy, not built upon
+        try:
+            check_shard(out, name)
+        except DatasetError as error:
+            raise DatasetError(f"{error}; delete {out / 'shards' / name} and run again with --resume to "
+                               f"collect it anew") from None
+    mine = {shard_name(u) for u in range(config.n_units) if u % num_shards == shard_index}
+    own_done = [name for name in done if name in mine]
+    if own_done and not resume:
+        raise DatasetError(f"{out} already holds {len(own_done)} shard(s) of this dataset; pass --resume "
+                           f"to continue it")
+    remove_stale_temporaries(out)  # what killed runs of this host left half-written
+    return done
 
 
 def collect(out, config: CollectConfig, n_envs: int = 64, shard_index: int = 0, num_shards: int = 1,

@@ -11,6 +11,7 @@ when a collection starts in the directory, those of live processes and of other 
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -138,11 +139,9 @@ def read_manifest(root: Path) -> dict:
     return manifest
 
 
-def write_manifest(root: Path, config: dict) -> dict:
-    """(Re)write the manifest from the config and the shards completed so far; returns it."""
-    shards = completed_shards(root)
+def _manifest_data(root: Path, config: dict, shards: list[str]) -> dict:
     metas = [read_shard_meta(root, name) for name in shards]
-    manifest = {
+    return {
         "kind": DATASET_KIND, "schema_version": SCHEMA_VERSION, "config": config,
         "shards": [{"name": m["name"], "unit": m["unit"], "samples": m["samples"], "episodes": m["episodes"],
                     "bytes": sum(f["bytes"] for f in m["files"].values())} for m in metas],
@@ -150,5 +149,54 @@ def write_manifest(root: Path, config: dict) -> dict:
                    "episodes": sum(m["episodes"] for m in metas),
                    "bytes": sum(f["bytes"] for m in metas for f in m["files"].values())},
     }
-    write_json_atomic(root / MANIFEST, manifest)
-    return manifest
+
+
+def write_manifest(root: Path, config: dict) -> dict:
+    """(Re)write the manifest from the config and the shards completed so far; returns it.
+
+    Several processes (shards of one dataset, on one machine or several hosts sharing the folder) rewrite it
+    as they finish units, so one may list the shards, another finish a shard and write, and the first then
+    write its older list over it. Hence: write, list the shards again, and write again until the list did not
+    change. The last write of all then lists every shard completed before it: a shard renamed into place after
+    that writer's last listing would have been followed by its own process's write, a later one.
+    """
+    while True:
+        shards = completed_shards(root)
+        manifest = _manifest_data(root, config, shards)
+        write_json_atomic(root / MANIFEST, manifest)
+        if completed_shards(root) == shards:
+            return manifest
+
+
+def create_manifest(root: Path, config: dict) -> bool:
+    """Write the first manifest of a new dataset unless one exists; True when this process wrote it.
+
+    Exclusive: the manifest is written to a temporary and hard-linked to its name, which fails when another
+    process (another shard started at the same moment, on this host or another sharing the folder) got there
+    first; then the manifest already there stands (the caller checks that its config is this one)."""
+    manifest = _manifest_data(root, config, [])
+    path = root / MANIFEST
+    tmp = path.with_name(temp_name(path.name))
+    try:
+        with open(tmp, "w") as handle:
+            json.dump(manifest, handle, indent=1, sort_keys=True)
+            handle.flush()
+            os.fsync(handle.fileno())
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            return False
+        except OSError as error:  # a file system without hard links: not exclusive, but never a torn manifest
+            if error.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EMLINK):
+                raise
+            if path.exists():
+                return False
+            os.replace(tmp, path)
+        return True
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def manifest_temporary_prefix() -> str:
+    """The name start of every process's temporary of the manifest (temp_name): '.manifest.json.tmp-'."""
+    return f".{MANIFEST}{TEMP_MARK}"
