@@ -115,3 +115,67 @@ def test_target_turning_unsafe_after_the_line_ends_in_success(train_track, progr
         assert (events & int(EV_LC_SUCCESS)).any()
         assert sim.vehicles.lane[0, 0] == 1
         assert sim.vehicles.lane[0, 1] == 1  # the car did move into the target lane, behind the ego
+
+
+# ---------------------------------------------------------------- exactly at the thresholds
+# Guards against a flipped comparison (`<=` for `<` in travel_assist.target_lane_is_safe): the twins above sit
+# 1 m / 0.1 s away from the thresholds and cannot tell `>=` from `>`. The README states the check as
+# "gaps >= 5 m and time to collision >= 2 s": a gap of exactly 5 m and a time to collision of exactly 2 s are
+# safe, the next float below is not. Both vehicles 4 m long, on a straight (curvature 0), so that the gap the
+# check computes, ds - 0.5 (4 + 4), and ta_min_ttc x closing speed are exact in floating point.
+EXACT_LENGTH = 4.0  # [m] both vehicles
+
+
+def check_with_exact_state(track, car_s, car_v):
+    """Ego in lane 0, a car in lane 1 at car_s [m], car_v [m/s], both 4 m long. Request a left change; on the
+    step that runs the safety check, set s and v to these exact values (the ego at EGO_S, EGO_V). Returns the
+    events of that step."""
+    sim = BatchSim(track, 1, max_density_per_km=5.0, params=P)
+    sim.set_vehicles(0, s=[EGO_S, car_s], lane=[0, 1], v=[EGO_V, car_v], length=[EXACT_LENGTH] * 2,
+                     speed_factor=[1.0, car_v / LIMIT])
+    sim.vehicles.lc_cooldown[0, 1:] = NEVER
+    for t in range(SIGNAL_STEPS + 2):
+        veh = sim.vehicles
+        if int(sim.ego.ta_state[0]) == TA_READY_TO_CHANGE:  # this step runs the check, before anything moves
+            veh.s[0, 0], veh.v[0, 0] = EGO_S, EGO_V
+            veh.s[0, 1], veh.v[0, 1] = car_s, car_v
+            assert veh.kappa[0, 0] == 0.0
+            sim.step(np.array([CMD_KEEP]))
+            return int(sim.episodes.events[0])
+        sim.step(np.array([CMD_LEFT if t == 0 else CMD_KEEP]))
+    raise AssertionError("the Travel Assist never reached Ready-to-change")
+
+
+def one_float_closer(x, to):
+    return float(np.nextafter(x, to))
+
+
+@pytest.mark.parametrize("ahead", [True, False], ids=["front", "rear"])
+@pytest.mark.parametrize("exact", [True, False], ids=["exactly 5 m", "one float closer"])
+def test_gap_exactly_at_the_threshold_is_safe(train_track, ahead, exact):
+    assert P.ta_min_gap_front == P.ta_min_gap_rear == 5.0
+    car_s = EGO_S + (9.0 if ahead else -9.0)  # 309 / 291 m: a 9 m reference distance, a 5 m bumper gap
+    if not exact:
+        car_s = one_float_closer(car_s, EGO_S)
+    gap = abs(car_s - EGO_S) - EXACT_LENGTH  # exact in floating point (Sterbenz), as the check computes it
+    assert (gap == 5.0) == exact and gap > 4.999
+    events = check_with_exact_state(train_track, car_s, EGO_V)  # same speed: no time to collision
+    assert bool(events & int(EV_LC_STARTED)) == exact
+    assert bool(events & int(EV_LC_INTERRUPTED)) == (not exact)
+
+
+@pytest.mark.parametrize("ahead", [True, False], ids=["front", "rear"])
+@pytest.mark.parametrize("exact", [True, False], ids=["exactly 2 s", "one float faster"])
+def test_time_to_collision_exactly_at_the_threshold_is_safe(train_track, ahead, exact):
+    """Gap 10 m, closing speed 5 m/s: time to collision exactly 2 s (10 m >= 2 s x 5 m/s); with the car one
+    float faster towards the ego, just below 2 s."""
+    assert P.ta_min_ttc == 2.0
+    car_s = EGO_S + (14.0 if ahead else -14.0)  # a 10 m bumper gap
+    car_v = EGO_V - 5.0 if ahead else EGO_V + 5.0  # 15 / 25 m/s: closing at 5 m/s
+    if not exact:
+        car_v = one_float_closer(car_v, 0.0 if ahead else np.inf)
+    closing = abs(car_v - EGO_V)  # exact, as the check computes it
+    assert (closing == 5.0) == exact and closing < 5.001
+    events = check_with_exact_state(train_track, car_s, car_v)
+    assert bool(events & int(EV_LC_STARTED)) == exact
+    assert bool(events & int(EV_LC_INTERRUPTED)) == (not exact)
