@@ -80,3 +80,28 @@ def test_car_moving_into_the_ego_is_cut_in_and_not_the_egos_fault(train_track, c
     assert ep.collision_kind[0] == COLLISION_CUT_IN
     assert int(ep.collision_kind[0]) not in EGO_FAULT_KINDS
     assert np.isclose(sim.vehicles.lc_duration[0, 1], P.cut_in_duration)  # still cutting in when it hit
+
+
+@pytest.mark.parametrize("car_s", [102.0, 98.0], ids=["car 2 m ahead", "car 2 m behind"])
+def test_ego_lane_change_meeting_a_cut_in_into_the_same_lane_is_the_cut_in(train_track, car_s):
+    """Both vehicles move sideways at once, into one lane: the ego (Travel Assist, 60 % of its way from lane 0
+    to lane 1, past the line, no abort) and a car alongside in lane 2, 60 % through a cut-in into lane 1 (lane
+    competition makes exactly this). They meet in lane 1 while both still move: the kind is cut_in, not the
+    ego's fault, whether the car is slightly ahead or behind.
+
+    Guards against the order of the kind checks in hwysim/collisions.ego_collision_kind: with the ego's
+    lane-change check first, this collision would be ego_lane_change, the ego's fault; every one-sided scene
+    above gives the same kind in either order."""
+    sim = scene(train_track, s=[100.0, car_s], lane=[0, 2], v=[20.0, 20.0])
+    start_lateral_motion(sim, 0, 1, P.ta_move_time, 0.6)
+    ego = sim.ego
+    ego.ta_state[0], ego.ta_dir[0], ego.ta_origin_lane[0], ego.ta_target_lane[0] = TA_START_MOVEMENT, CMD_LEFT, 0, 1
+    start_lateral_motion(sim, 1, 1, P.cut_in_duration, 0.6)
+    t = run_until_done(sim, 50)
+    ep, veh = sim.episodes, sim.vehicles
+    assert t is not None and ep.done_reason[0] == DONE_COLLISION and ep.collision_with[0] == 1
+    # both were still moving sideways into lane 1 when they touched
+    assert veh.lc_duration[0, 0] > 0.0 and (veh.lane_from[0, 0], veh.lane[0, 0]) == (0, 1)
+    assert veh.lc_duration[0, 1] > 0.0 and (veh.lane_from[0, 1], veh.lane[0, 1]) == (2, 1)
+    assert ep.collision_kind[0] == COLLISION_CUT_IN
+    assert int(ep.collision_kind[0]) not in EGO_FAULT_KINDS
