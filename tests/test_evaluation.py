@@ -282,6 +282,62 @@ def test_exact_table_row_of_a_scripted_scene(train_track):
     assert r0["mean_speed_mps"] == pytest.approx(travelled / (1500 * sim.params.dt))
 
 
+class ScriptedEgo:
+    """The ego's lane commands by step of the episode (CMD_KEEP otherwise) at a fixed ACC set speed [m/s]."""
+
+    def __init__(self, set_speed: float, commands: dict | None = None):
+        self.set_speed, self.commands, self.t = set_speed, commands or {}, 0
+
+    def reset(self, env_ids) -> None:
+        self.t = 0
+
+    def act(self, obs):
+        command = self.commands.get(self.t, CMD_KEEP)
+        self.t += 1
+        return np.array([command], np.int64), np.array([self.set_speed], np.float64)
+
+
+def test_table_row_of_a_right_change_and_a_collision_not_the_egos_fault(train_track):
+    """Two scripted episodes through the real rollout loop (hwysim.rollout.run_episodes) into one MetricsSink,
+    then one Table 2 row. Episode A: the ego alone in the middle lane asks for a right change at once, and it
+    succeeds. Episode B: the ego stands still in the right lane and a car from behind (30 m/s, 1 m/s2 brakes)
+    runs into it: a collision, not the ego's fault.
+
+    Guards against two bugs the other exact-row test cannot see (its one collision is the ego's fault, its one
+    right change fails): a "Collisions (ego fault)" cell that counts every collision as the ego's, and a right
+    lane change counter that counts nothing."""
+    from helpers import run_scripted
+    from hwysim.evaluation import format_table
+
+    params = SimParams(cut_in_share=0.0, risky_cut_in_share=0.0, competition_share=0.0, incident_share=0.0,
+                       max_brake=1.0, max_steps=500)
+    sim = BatchSim(train_track, 1, max_density_per_km=5.0, params=params)
+    sink = MetricsSink(sim, "scripted")
+
+    def traffic_keeps_its_lane(sim, env):
+        sim.vehicles.lc_cooldown[env, 1:] = 1.0e9
+
+    run_scripted(sim, ScriptedEgo(20.0, {0: CMD_RIGHT}), [sink], dict(s=[100.0], lane=[1], v=[20.0]),
+                 spec=EpisodeSpec(episode=0, density=0.0, behaviour_mix=(0.3, 0.5, 0.2)))
+    run_scripted(sim, ScriptedEgo(0.0), [sink],
+                 dict(s=[100.0, 93.0], lane=[0, 0], v=[0.0, 30.0], speed_factor=[1.0, 1.5], ego_set_speed=0.0),
+                 spec=EpisodeSpec(episode=1, density=0.0, behaviour_mix=(0.3, 0.5, 0.2)),
+                 prepare=traffic_keeps_its_lane)
+    a, b = sink.episodes
+    assert (a["right_lane_changes"], a["left_lane_changes"], a["ta_failures"], a["collision"]) == (1, 0, 0, False)
+    assert a["steps"] == 500 and a["rightmost_lane_share"] > 0.0  # ran to the step budget, ended in lane 0
+    assert b["collision"] and b["collision_kind"] == "rear_ended" and not b["ego_fault"] and b["steps"] < 100
+    (entry,) = summarise(sink.episodes)
+    row = format_table([entry]).splitlines()[2]
+    sd = np.array([a["speed_diff_mps"], b["speed_diff_mps"]])
+    ms = np.array([a["mean_speed_mps"], b["mean_speed_mps"]])
+    kr = np.array([a["keep_right_violation_share"], b["keep_right_violation_share"]])
+    expected = (f"| scripted | 0 | {sd.mean():.2f} ± {sd.std():.2f} | {ms.mean():.2f} ± {ms.std():.2f} | n/a | 0% | "
+                f"0.000 ± 0.000 | 0.00 ± 0.00 | {kr.mean():.3f} ± {kr.std():.3f} | 0.0 ± 0.0 | 0.5 ± 0.5 | "
+                f"1 (0) | 0.0 ± 0.0 |")
+    assert row == expected
+
+
 def test_expert_ranks_ahead_of_the_left_camper_at_every_density(eval_track):
     """Table 2's new columns reward keeping right and real overtakes: at 5, 15 and 25 veh/km (3 laps each) the
     expert has fewer keep-right violations and a higher left overtake ratio than the left-lane camper, and
