@@ -65,3 +65,31 @@ def test_images_matter_only_to_their_own_sample(variant, preset):
     encoder_grads = [p.grad for p in model.image_encoder.parameters()]
     assert encoder_grads and all(g is not None for g in encoder_grads)
     assert sum(g.abs().sum() for g in encoder_grads) > 0
+
+
+@pytest.mark.parametrize("variant, preset", [(v, "small") for v in VARIANTS] + [("swap_aux", "paper")])
+def test_every_one_of_the_six_image_frames_matters(variant, preset):
+    """Perturb one frame alone (t, t - 1 s, ..., t - 5 s in turn) of sample 1's six lane-ID images: sample 1's
+    outputs move every time, the other samples' do not.
+
+    Guards against an image path that looks only at the newest frame (or drops any one frame): the test above
+    perturbs all six frames at once, so such an encoder passed it."""
+    torch.manual_seed(0)
+    model = Planner(make_config(variant, preset)).eval()
+    objects, frame_mask, object_mask, images = inputs()
+    with torch.no_grad():
+        before = model(objects, frame_mask, object_mask, images)
+        for frame in range(T):
+            perturbed = images.clone()
+            perturbed[1, frame] = 0.0  # an empty frame instead of a busy one (uniform noise would average out)
+            after = model(objects, frame_mask, object_mask, perturbed)
+            # random weights respond weakly (1e-6 .. 1e-5), but an input that is read changes the output's bits
+            assert any(not torch.equal(before[key][1], after[key][1]) for key in before), frame
+            for key in before:
+                for other in (0, 2):
+                    assert torch.allclose(before[key][other], after[key][other], rtol=0, atol=1e-6), (frame, key)
+    images = images.clone().requires_grad_(True)
+    out = model(objects, frame_mask, object_mask, images)
+    sum(value[1].sum() for value in out.values()).backward()
+    for frame in range(T):  # and the gradient of sample 1's outputs reaches every one of its frames
+        assert images.grad[1, frame].abs().sum() > 0, frame
