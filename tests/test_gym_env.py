@@ -134,3 +134,20 @@ def test_bench_keys():
     figures = measure_gym(quick=True)
     for key in ("gym_vector_env_steps_per_s", "gym_vector_vehicle_updates_per_s", "gym_single_env_steps_per_s"):
         assert math.isfinite(figures[key]) and figures[key] > 0, key
+
+
+def test_seed_0_is_a_seed_like_any_other():
+    """Guards against seed 0 handled as "no seed" (`if seed:` instead of `if seed is not None:`, which draws a
+    random base seed): two fresh environments reset with seed=0 start and continue identically (the next
+    reset without a seed included), and seed=1 starts another episode."""
+    def episode_starts(seed):
+        env = HighwayEnv(EnvConfig(episode_s=1.0))
+        first, _ = env.reset(seed=seed)
+        second, _ = env.reset()
+        return first, second
+
+    a, b, other = episode_starts(0), episode_starts(0), episode_starts(1)
+    for x, y in zip(a, b):
+        for key in x:
+            assert np.array_equal(x[key], y[key]), key
+    assert any(not np.array_equal(a[0][key], other[0][key]) for key in a[0])

@@ -199,3 +199,21 @@ def test_episodes_with_incidents_at_the_same_ids_are_the_same_whatever_the_batch
         assert b.episodes.incident_slot[0] == a.episodes.incident_slot[e]
         assert b.episodes.incident_start[0] == a.episodes.incident_start[e]
         assert b.episodes.incident_end[0] == a.episodes.incident_end[e]
+
+
+def test_seed_0_is_a_seed_like_any_other(train_track):
+    """Guards against seed 0 handled as "no seed" (`if seed:` / `seed or clock`): two fresh simulators reset with
+    seed 0 give the bit-identical episode start and rollout, and seed 0 differs from seed 1."""
+    def run(seed):
+        sim = BatchSim(train_track, 2)
+        sim.reset([0, 1], [15.0, 30.0], seed=seed)
+        start = sim.snapshot()
+        rollout(sim, 100)
+        return start, sim.snapshot()
+
+    first, again, other = run(0), run(0), run(1)
+    assert_same(first[0], again[0], "reset, seed 0")
+    assert_same(first[1], again[1], "rollout, seed 0")
+    for e in range(2):
+        assert not np.array_equal(first[0]["vehicle_f"][e], other[0]["vehicle_f"][e])
+        assert first[0]["key"][e] != other[0]["key"][e]

@@ -59,6 +59,20 @@ def test_same_seed_same_first_epoch_losses(runs):
     assert stopped["history"][-1]["partial"] is True
 
 
+def test_seed_0_is_a_seed_like_any_other(data_dir, tmp_path):
+    """Guards against --seed 0 handled as "no seed" (`if seed:` before seeding torch, numpy and python): two runs
+    with --seed 0 in one process end with identical weights (unseeded, the second run would start from the RNG
+    state the first left)."""
+    states = []
+    for k in range(2):
+        assert train_cli("--data", data_dir, "--out", tmp_path / f"run{k}", "--model", "mlp", "--seed", "0",
+                         *COMMON, "--max-steps", "1", "--no-rerun") == 0
+        states.append(load_checkpoint(tmp_path / f"run{k}" / "checkpoint.pt")["model_state"])
+    assert states[0].keys() == states[1].keys()
+    for key in states[0]:
+        assert torch.equal(states[0][key], states[1][key]), key
+
+
 def test_interrupted_and_resumed_run_matches_uninterrupted(runs):
     full, interrupted, _ = runs
     a, b = load_checkpoint(full / "checkpoint.pt"), load_checkpoint(interrupted / "checkpoint.pt")
