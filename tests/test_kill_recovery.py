@@ -4,7 +4,9 @@ A small driver runs the real CLI in a subprocess with one library call wrapped s
 itself (SIGKILL, as `kill -9`) at the chosen moment:
 - `hwysim collect` inside its very first manifest write (the temporary exists, 0 bytes, nothing else);
 - `hwysim train` inside a checkpoint save (the temporary holds the bytes, the rename never happens), at the
-  first save (no checkpoint yet) and at the second (epoch 1's checkpoint is there).
+  first save (no checkpoint yet) and at the second (epoch 1's checkpoint is there);
+- `hwysim train` half-way through writing a checkpoint's bytes (a checkpoint written in place, without a
+  temporary and a rename, would be left truncated there).
 Then the plain command (or --resume) runs in the same folder and must succeed, leave no temporary behind and
 give what an uninterrupted run gives.
 """
@@ -37,6 +39,20 @@ if where == "manifest":
                 os.kill(os.getpid(), signal.SIGKILL)
         return real_dump(obj, handle, **kw)
     json.dump = dump
+elif where == "checkpoint-half":
+    import io, torch
+    real_save = torch.save
+    def save(obj, f, *a, **k):  # inside a checkpoint save: half of the bytes are written, then the kill
+        calls[0] += 1
+        if calls[0] != nth:
+            return real_save(obj, f, *a, **k)
+        buffer = io.BytesIO()
+        real_save(obj, buffer, *a, **k)
+        f.write(buffer.getvalue()[: len(buffer.getvalue()) // 2])
+        f.flush()
+        os.fsync(f.fileno())
+        os.kill(os.getpid(), signal.SIGKILL)
+    torch.save = save
 else:
     import torch
     real_save = torch.save
@@ -119,3 +135,47 @@ def test_train_killed_in_its_second_epochs_checkpoint_save_resumes(planner_tiny_
     assert resumed["global_step"] == uninterrupted["global_step"] == 2
     for key, value in uninterrupted["model_state"].items():
         assert torch.equal(resumed["model_state"][key], value), key
+
+
+def test_train_killed_half_way_through_writing_a_checkpoint_leaves_the_last_one_whole(planner_tiny_dataset,
+                                                                                       tmp_path, capsys):
+    """Guards against a checkpoint written in place (no temporary + rename): killed with half of epoch 2's
+    bytes written, RUN/best.pt and RUN/checkpoint.pt must both still load as the whole checkpoints of epoch 1
+    (the half-written bytes are in a dead temporary), and --resume finishes the run. The kill tests above stop
+    after the bytes are complete, where an in-place write is caught only by accident."""
+    from planner.checkpoint import load_checkpoint
+
+    run = tmp_path / "run"
+    argv = [*TRAIN, "--data", planner_tiny_dataset, "--out", run]
+    killed_run("checkpoint-half", 3, argv)  # saves 1 and 2 are epoch 1's best.pt and checkpoint.pt
+    (half,) = temporaries(run)
+    assert half.startswith((".best.pt.tmp-", ".checkpoint.pt.tmp-"))
+    for name in ("best.pt", "checkpoint.pt"):
+        assert load_checkpoint(run / name)["global_step"] == 1, name  # whole, and epoch 1's
+    assert main([str(a) for a in [*argv, "--resume"]]) == 0, capsys.readouterr().err
+    assert temporaries(run) == []
+    assert load_checkpoint(run / "checkpoint.pt")["global_step"] == 2
+
+
+def test_a_checkpoint_save_writes_only_a_temporary_and_renames_it(tmp_path, monkeypatch):
+    """The same guard in-process: while torch.save writes, the bytes go to this process's temporary next to the
+    checkpoint (hwysim.atomic.temp_name), and the checkpoint already there is untouched until the rename."""
+    import planner.checkpoint as checkpoint
+    from hwysim.atomic import temp_name
+
+    path = tmp_path / "checkpoint.pt"
+    checkpoint.save_checkpoint(path, {"global_step": 1})
+    before = path.read_bytes()
+    real_save = torch.save
+    seen = []
+
+    def save(obj, f, *a, **k):
+        seen.append(Path(f.name).name)
+        assert path.read_bytes() == before  # the old checkpoint stands while the new one is written
+        real_save(obj, f, *a, **k)
+        assert path.read_bytes() == before
+
+    monkeypatch.setattr(checkpoint.torch, "save", save)
+    checkpoint.save_checkpoint(path, {"global_step": 2})
+    assert seen == [temp_name(path.name)]
+    assert torch.load(path, weights_only=True)["global_step"] == 2 and temporaries(tmp_path) == []
