@@ -368,7 +368,7 @@ def test_evaluation_episode_ids_depend_on_the_density_value_only():
 
 
 def _spawn_is_capacity_independent(track) -> bool:
-    """Whether BatchSim gives the same episode whatever its capacity (spawn.py's part of issue 9)."""
+    """Whether BatchSim gives the same episode whatever its capacity."""
     states = []
     for max_density in (15.0, 25.0):
         sim = BatchSim(track, 1, max_density_per_km=max_density)
@@ -386,8 +386,10 @@ def _eval_rows(out, *args):
 
 
 def test_eval_of_one_density_drives_the_episodes_of_that_density_in_a_list(tmp_path, eval_track):
-    if not _spawn_is_capacity_independent(eval_track):
-        pytest.skip("spawn.py still draws from the batch capacity (the traffic half of issue 9 fixes it)")
+    """`--densities 15` sizes its simulator for 15 veh/km, `--densities 5,15,25` for 25: the 15 veh/km episodes
+    must be the same. Guards against spawning that depends on the batch capacity (this test once skipped
+    itself when it did, the very property it guards; now that is a failure)."""
+    assert _spawn_is_capacity_independent(eval_track), "an episode depends on the simulator's capacity"
     alone = _eval_rows(tmp_path / "alone", "--densities", "15")["episodes"]
     among = [r for r in _eval_rows(tmp_path / "among", "--densities", "5,15,25")["episodes"] if r["density"] == 15.0]
     assert alone == among
