@@ -37,12 +37,17 @@ def expert_quality(track, densities=QUALITY_DENSITIES, episodes: int = 30, n_env
                    max_steps: int = 20_000) -> dict:
     """Bench keys `expert_*` (module docstring); per-density right passes as expert_right_passes_per_episode_<D>."""
     rows = expert_quality_rows(track, densities, episodes, n_envs, seed, max_steps)
+    return quality_figures(rows, densities, track.name)
+
+
+def quality_figures(rows: list[dict], densities, track_name: str) -> dict:
+    """The `expert_*` figures of MetricsSink rows (each row's "density" one of `densities`)."""
 
     def mean(key, subset=None):
         return float(np.mean([float(r[key]) for r in (rows if subset is None else subset)]))
 
     out = {"expert_episodes": len(rows), "expert_quality_densities": [float(d) for d in densities],
-           "expert_quality_track": track.name}
+           "expert_quality_track": track_name}
     per_density = []
     for d in densities:
         subset = [r for r in rows if r["density"] == float(d)]
