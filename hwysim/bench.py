@@ -202,11 +202,12 @@ def _probe_seconds(cache_dir: str) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
-def measure_compile_times() -> dict:
-    """Cold (empty numba cache) and cached start of every simulator kernel, in fresh processes."""
+def measure_compile_times(cached_repeats: int = 3) -> dict:
+    """Cold (empty numba cache) and cached start of every simulator kernel, in fresh processes (the cached one
+    the median of `cached_repeats`)."""
     with tempfile.TemporaryDirectory(prefix="hwysim-numba-cache-") as cache_dir:
         cold = _probe_seconds(cache_dir)
-        cached = statistics.median(_probe_seconds(cache_dir) for _ in range(3))
+        cached = statistics.median(_probe_seconds(cache_dir) for _ in range(cached_repeats))
     return {"compile_cold_s": cold, "compile_cached_s": cached}
 
 
@@ -307,7 +308,7 @@ def measure_planner(quick: bool) -> dict:
     results["eval_policy_decisions_per_s_small_50_envs"] = measure_eval_decisions_per_s(
         model, normaliser, steps=12 if quick else 40, n_envs=50)
     results["rrd_logging_overhead_fraction"] = _rrd_overhead(
-        repeats=2 if quick else 5, steps=500 if quick else 3000,
+        repeats=1 if quick else 5, steps=300 if quick else 3000,
         make_policy=lambda s: ModelPolicy(model, normaliser, s, decision_period=0.1))
     return results
 
@@ -330,7 +331,7 @@ def measure_expert_episodes_per_min(n_episodes: int = 50, density: float = 15.0)
 def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
     results = {"quick": quick, "threads": int(numba.config.NUMBA_NUM_THREADS), "track": track_name,
                "envs": BENCH_ENVS}
-    results.update(measure_compile_times())
+    results.update(measure_compile_times(cached_repeats=1 if quick else 3))
     steps, repeats = (100, 3) if quick else (300, 7)
     fused = measure_step_rate(track_name, steps=steps, repeats=repeats, steps_per_call=10)
     single = measure_step_rate(track_name, steps=steps, repeats=repeats, steps_per_call=1)
@@ -344,13 +345,13 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
     if quick:
         results.update(measure_traffic_collisions(track_name, n_envs=16, steps=1000))
         results.update(measure_right_pass_share(track_name, n_envs=16, steps=1500))
-        results.update(measure_risk_and_congestion(track_name, n_episodes=32, n_envs=32))
+        results.update(measure_risk_and_congestion(track_name, n_episodes=8, n_envs=16))
         results.update(measure_collect(track_name, **collect_config(quick)))
         results["raster_images_per_s_per_core"] = measure_raster_images_per_s(n_images=1024, repeats=3)
         results.update(expert_quality(load_track(track_name), episodes=4, n_envs=12, max_steps=3000))
         results.update(measure_expert_episodes_per_min(n_episodes=10))
         results.update(measure_planner(quick=True))
-        results["rrd_logging_overhead_fraction_expert"] = _rrd_overhead(repeats=3)
+        results["rrd_logging_overhead_fraction_expert"] = _rrd_overhead(repeats=1, steps=1000)
     else:
         results.update(measure_traffic_collisions(track_name, n_envs=64, steps=5000))
         results.update(measure_right_pass_share(track_name))

@@ -209,17 +209,12 @@ def test_eval_bad_input_is_one_line(args, fragment):
 
 
 @pytest.mark.slow
-def test_eval_of_a_trained_checkpoint_beside_the_expert(tmp_path):
+def test_eval_of_a_trained_checkpoint_beside_the_expert(planner_tiny_dataset, tmp_path):
     """A tiny trained model drives closed loop through the same protocol as the expert (rows for both)."""
-    from hwysim.dataset.collect import CollectConfig, collect
-
-    data = tmp_path / "data"
-    collect(data, CollectConfig(episodes=2, steps_per_episode=600, episodes_per_shard=2), n_envs=2,
-            progress=False)
     run = tmp_path / "run"
-    trained = hwysim("train", "--data", data, "--out", run, "--model", "swap_aux", "--preset", "small", "--epochs",
-                     "1", "--max-steps", "3", "--batch-size", "16", "--val-fraction", "0.5", "--no-progress",
-                     "--no-rerun", timeout=600)
+    trained = hwysim("train", "--data", planner_tiny_dataset, "--out", run, "--model", "swap_aux", "--preset",
+                     "small", "--epochs", "1", "--max-steps", "3", "--batch-size", "16", "--val-fraction", "0.5",
+                     "--limit-val-batches", "4", "--no-progress", "--no-rerun", timeout=600)
     assert trained.returncode == 0, trained.stderr
     out = tmp_path / "eval"
     result = hwysim("eval", "--checkpoint", str(run / "checkpoint.pt"), "--policy", "expert", "--episodes", "1",
