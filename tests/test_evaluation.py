@@ -209,17 +209,19 @@ def test_eval_bad_input_is_one_line(args, fragment):
 
 
 @pytest.mark.slow
-def test_eval_of_a_trained_checkpoint_beside_the_expert(planner_tiny_dataset, tmp_path):
-    """A tiny trained model drives closed loop through the same protocol as the expert (rows for both)."""
+def test_eval_of_a_trained_checkpoint_beside_the_expert(planner_tiny_dataset, tmp_path, capsys):
+    """A tiny trained model drives closed loop through the same protocol as the expert (rows for both); the
+    commands run in this process (the CLI's own process contract is tested elsewhere)."""
+    from hwysim.cli import main
+
     run = tmp_path / "run"
-    trained = hwysim("train", "--data", planner_tiny_dataset, "--out", run, "--model", "swap_aux", "--preset",
-                     "small", "--epochs", "1", "--max-steps", "3", "--batch-size", "16", "--val-fraction", "0.5",
-                     "--limit-val-batches", "4", "--no-progress", "--no-rerun", timeout=600)
-    assert trained.returncode == 0, trained.stderr
+    assert main(["train", "--data", str(planner_tiny_dataset), "--out", str(run), "--model", "swap_aux", "--preset",
+                 "small", "--epochs", "1", "--max-steps", "3", "--batch-size", "16", "--val-fraction", "0.5",
+                 "--limit-val-batches", "4", "--no-progress", "--no-rerun"]) == 0, capsys.readouterr().err
     out = tmp_path / "eval"
-    result = hwysim("eval", "--checkpoint", str(run / "checkpoint.pt"), "--policy", "expert", "--episodes", "1",
-                    "--densities", "15", "--max-steps", "400", "--out", str(out), "--no-progress")
-    assert result.returncode == 0, result.stderr
+    assert main(["eval", "--checkpoint", str(run / "checkpoint.pt"), "--policy", "expert", "--episodes", "1",
+                 "--densities", "15", "--max-steps", "400", "--out", str(out), "--no-progress"]) == 0, \
+        capsys.readouterr().err
     rows = json.loads((out / "results.json").read_text())["episodes"]
     assert sorted(r["policy"].split(" ")[0] for r in rows) == ["expert", "swap_aux"]
     assert all(r["steps"] > 0 for r in rows)
