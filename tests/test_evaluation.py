@@ -376,9 +376,11 @@ def _spawn_is_capacity_independent(track) -> bool:
 
 
 def _eval_rows(out, *args):
-    result = hwysim("eval", "--policy", "expert", "--episodes", "2", "--max-steps", "1000", "--out", str(out),
-                    "--no-progress", *args)
-    assert result.returncode == 0, result.stderr
+    """`hwysim eval` of the expert in this process (a fresh process gives the same rows: the record test)."""
+    from hwysim.cli import main
+
+    assert main(["eval", "--policy", "expert", "--episodes", "2", "--max-steps", "1000", "--out", str(out),
+                 "--no-progress", *args]) == 0
     return json.loads((out / "results.json").read_text())
 
 
@@ -397,9 +399,11 @@ def test_record_replays_an_evaluation_episode_bit_for_bit(tmp_path, policy):
     """`hwysim record --episode ID` with eval's policy, track, density, seed and step budget drives the very
     episode that `hwysim eval` drove (same final state fingerprint), whichever environment slot eval used.
     One density, so that both simulators have the same capacity before spawn.py's capacity fix."""
-    result = hwysim("eval", "--policy", policy, "--densities", "15", "--episodes", "3", "--max-steps", "1000",
-                    "--seed", "4", "--out", str(tmp_path / "eval"), "--no-progress")
-    assert result.returncode == 0, result.stderr
+    from hwysim.cli import main
+
+    # eval in this process, record in a fresh one: the fingerprint does not depend on the process either
+    assert main(["eval", "--policy", policy, "--densities", "15", "--episodes", "3", "--max-steps", "1000",
+                 "--seed", "4", "--out", str(tmp_path / "eval"), "--no-progress"]) == 0
     data = json.loads((tmp_path / "eval" / "results.json").read_text())
     assert data["config"]["episode_ids"]["15"] == [r["episode"] for r in data["episodes"] if r["policy"] == policy]
     row = data["episodes"][-1]
