@@ -1,13 +1,12 @@
 """The planner's training throughput on a GPU (bf16 autocast, DataLoader workers): one short run for a lent device.
 
     python examples/gpu_throughput.py [--device cuda] [--preset paper] [--workers 0,4,8] [--steps 300]
-                                      [--model-steps 10] [--episodes 48] [--steps-per-episode 2000] [--out DIR]
+                                      [--episodes 48] [--steps-per-episode 2000] [--out DIR]
 
 1. Collects an expert dataset into OUT/data (--episodes x --steps-per-episode on the train track; 48 x 2000:
    about 94 k samples).
 2. The optimiser step alone (planner/train_bench.measure_train_samples_per_s, as `hwysim bench` measures it on
-   the CPU): swap_aux of --preset, batch 256, fp32 and bf16, median of --model-steps steps (10) after half as
-   many warm-up steps.
+   the CPU): swap_aux of --preset, batch 256, fp32 and bf16, median of 10 steps after 5 warm-up steps.
 3. End to end, for each --workers W: `hwysim train`'s training loop (planner/train.train) with --precision bf16,
    batch 256, --steps steps, validated every steps / 3 on 2 batches. Each of the three segments between
    validations reports its own samples/s (the loader's workers restart at each); the first holds the
@@ -40,17 +39,15 @@ def collect_data(out: Path, episodes: int, steps_per_episode: int) -> int:
     return int(summary["samples"])
 
 
-def model_step_rates(data: Path, preset: str, device: str, steps: int = 10) -> dict:
-    """Samples/s of the optimiser step alone, fp32 and bf16 (None where bf16 is not native): the median of
-    `steps` steps after steps // 2 warm-up steps (at least one)."""
+def model_step_rates(data: Path, preset: str, device: str) -> dict:
+    """Samples/s of the optimiser step alone, fp32 and bf16 (None where bf16 is not native)."""
     from hwysim.errors import ConfigError
     from planner.train_bench import measure_train_samples_per_s
 
     rates = {}
     for precision in ("fp32", "bf16"):
         try:
-            rates[precision] = measure_train_samples_per_s(data, preset, batch_size=BATCH, steps=steps,
-                                                           warmup=max(1, steps // 2),
+            rates[precision] = measure_train_samples_per_s(data, preset, batch_size=BATCH, steps=10, warmup=5,
                                                            device=device, precision=precision)
         except ConfigError as error:
             rates[precision] = None
@@ -82,8 +79,6 @@ def main(argv=None) -> dict:
     parser.add_argument("--preset", default="paper", choices=("paper", "small"), help="model preset (default: paper)")
     parser.add_argument("--workers", default="0,4,8", help="comma-separated DataLoader worker counts (default: 0,4,8)")
     parser.add_argument("--steps", type=int, default=300, help="optimiser steps per end-to-end run (default: 300)")
-    parser.add_argument("--model-steps", type=int, default=10,
-                        help="optimiser steps timed alone per precision (default: 10)")
     parser.add_argument("--episodes", type=int, default=48, help="expert episodes to collect (default: 48)")
     parser.add_argument("--steps-per-episode", type=int, default=2000, help="steps per episode (default: 2000)")
     parser.add_argument("--out", default="gpu-throughput", help="output directory (default: gpu-throughput)")
@@ -92,10 +87,8 @@ def main(argv=None) -> dict:
         workers = [int(w) for w in args.workers.split(",")]
     except ValueError:
         parser.error(f"--workers must be comma-separated whole numbers, got {args.workers!r}")
-    if any(w < 0 for w in workers) or args.steps < 3 or args.model_steps < 1 or args.episodes < 2 or \
-            args.steps_per_episode < 700:
-        parser.error("--workers must be >= 0, --steps >= 3, --model-steps >= 1, --episodes >= 2 and "
-                     "--steps-per-episode >= 700")
+    if any(w < 0 for w in workers) or args.steps < 3 or args.episodes < 2 or args.steps_per_episode < 700:
+        parser.error("--workers must be >= 0, --steps >= 3, --episodes >= 2 and --steps-per-episode >= 700")
     import torch
 
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -116,7 +109,7 @@ def main(argv=None) -> dict:
     result = {
         "device": torch.cuda.get_device_name(0) if args.device == "cuda" else "cpu",
         "torch": str(torch.__version__), "preset": args.preset, "batch": BATCH,
-        "model_step_samples_per_s": model_step_rates(data, args.preset, args.device, args.model_steps),
+        "model_step_samples_per_s": model_step_rates(data, args.preset, args.device),
         "end_to_end": [end_to_end_rate(data, out / f"run-w{w}", args.preset, args.device, w, args.steps, precision)
                        for w in workers],
     }
