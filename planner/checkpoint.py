@@ -147,6 +147,13 @@ def set_rng_state(state: dict) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- inference
+def checkpoint_label(path, variant: str) -> str:
+    """The default row label of a checkpoint: "<variant> (<run folder>/<file stem>)", e.g. "swap_aux (runA/best)",
+    so that two checkpoints of one variant (two runs, or best.pt and checkpoint.pt) get rows of their own."""
+    path = Path(path).resolve()
+    return f"{variant} ({path.parent.name}/{path.stem})"
+
+
 def load_planner(path, map_location="cpu"):
     """(model in eval mode, Normaliser, checkpoint dict) for inference from a training checkpoint."""
     data = load_checkpoint(path, map_location=map_location)

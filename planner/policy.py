@@ -14,16 +14,15 @@ reused for the 5 later decisions that see it); then:
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 import torch
 
 from hwysim.raster import IMAGE_COLS, IMAGE_ROWS, render_lane_images
 from hwysim.state import CMD_KEEP
-from planner.checkpoint import load_planner
-from planner.image_layout import gather_images
+from planner.checkpoint import checkpoint_label, load_planner
 from planner.decision import DecisionLayer, DecisionSettings
+from planner.image_layout import gather_images
 from planner.inference import inference_network
 from planner.losses import bezier_points, bezier_times
 from planner.normalise import OBJECT_COLUMNS, cell_validity, object_features
@@ -59,11 +58,14 @@ class ModelPolicy:
 
     @classmethod
     def from_checkpoint(cls, path, sim, decision_period: float = 0.1, device: str = "cpu",
-                        decision: DecisionSettings | None = None) -> "ModelPolicy":
+                        decision: DecisionSettings | None = None, label: str | None = None) -> "ModelPolicy":
+        """The planner of checkpoint `path`, labelled `label` (default: planner.checkpoint.checkpoint_label, e.g.
+        "swap_aux (runA/best)"), deciding with `decision` (None: the plain argmax)."""
         model, normaliser, data = load_planner(path, map_location=device)
-        variant = data["model_config"].get("variant", "model")
-        return cls(model, normaliser, sim, decision_period, device, label=f"{variant} ({Path(path).stem})",
-                   decision=decision, class_counts=data.get("class_counts"))
+        if label is None:
+            label = checkpoint_label(path, data["model_config"].get("variant", "model"))
+        return cls(model, normaliser, sim, decision_period, device, label=label, decision=decision,
+                   class_counts=data.get("class_counts"))
 
     def reset(self, env_ids) -> None:
         self.steps_seen[env_ids] = 0

@@ -8,7 +8,7 @@ before anything is read, written or allocated: one line naming the flag, what it
 - float flags: a range that NaN and infinities fail;
 - choice flags (--device): the allowed values;
 - paths: --out must be a folder that can be written, or creatable (nothing is created here);
-  --checkpoint must be an existing regular file;
+  --checkpoint must be an existing regular file (`hwysim eval` also takes NAME=PATH);
 - size estimates: the memory a command would allocate (simulator state, collection buffers, training
   batches), against limits.memory_limit_bytes() (hwysim/commands/estimates.py).
 
@@ -24,6 +24,7 @@ from pathlib import Path
 from hwysim import limits
 from hwysim.commands.estimates import DENSITY_MAX, ESTIMATES
 from hwysim.errors import ConfigError
+from hwysim.eval_defaults import split_checkpoint_value
 
 DT_S = 0.02  # [s] simulator step
 
@@ -86,6 +87,14 @@ class InFile:
                 raise ConfigError(f"{flag} {path}: not a regular file")
 
 
+class NamedInFile(InFile):
+    """InFile for values PATH or NAME=PATH (split_checkpoint_value): the PATH must be a regular file."""
+
+    def check(self, flag: str, value) -> None:
+        values = value if isinstance(value, list) else [value]
+        super().check(flag, [split_checkpoint_value(v)[1] for v in values])
+
+
 STEPS = Int(1, limits.MAX_STEPS_PER_EPISODE)
 RULES = {
     "envs": Int(1, limits.MAX_ENVS),
@@ -127,6 +136,7 @@ RULES = {
 }
 COMMAND_RULES = {  # exceptions: the same dest means something else in these commands
     "train": {"max_steps": Int(1, 10 ** 12), "log_every": Int(1, 10 ** 12)},
+    "eval": {"checkpoint": NamedInFile()},  # one row each, labelled NAME where given
 }
 
 

@@ -4,14 +4,16 @@ from __future__ import annotations
 from pathlib import Path
 
 from hwysim.commands.checks import check_model_inputs, require_at_least
-from hwysim.errors import ConfigError
-from hwysim.eval_defaults import EVAL_STEPS
 from hwysim.commands.decision_flags import add_decision_flags, decision_settings
+from hwysim.errors import ConfigError
+from hwysim.eval_defaults import EVAL_STEPS, split_checkpoint_value
 
 
 def register(sub) -> None:
     p = sub.add_parser("eval", help="closed-loop evaluation of policies (the paper's Table 2)")
-    p.add_argument("--checkpoint", action="append", default=[], help="a trained model (repeatable: one row each)")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="[NAME=]PATH",
+                   help="a trained model (repeatable: one row each, labelled NAME or by default "
+                        "'<variant> (<run folder>/<file stem>)'; two rows with one label are refused)")
     p.add_argument("--policy", action="append", default=[],
                    help="built-in policies as reference rows, comma-separated or repeated: expert, keep-lane, mobil, "
                         "left-camper (default when no --checkpoint: expert)")
@@ -45,7 +47,7 @@ def parse_densities(text: str) -> list[float]:
 
 
 def run(args) -> int:
-    from hwysim.eval_protocol import evaluate_into, parse_policy_names  # lazy: numba (and torch for a model)
+    from hwysim.eval_protocol import evaluate_into, parse_policy_names, policy_rows  # lazy: numba (and torch)
     from hwysim.track import load_track
 
     densities = parse_densities(args.densities)
@@ -55,12 +57,13 @@ def run(args) -> int:
     policies = parse_policy_names(args.policy) + list(args.checkpoint)
     if not policies:
         policies = ["expert"]
-    for name in args.checkpoint:
-        if not Path(name).is_file():
-            raise ConfigError(f"--checkpoint {name}: no such file")
-    check_model_inputs(args.checkpoint, args.device)  # every input is good before --out is created
+    paths = [split_checkpoint_value(value)[1] for value in args.checkpoint]
+    for path in paths:
+        if not Path(path).is_file():
+            raise ConfigError(f"--checkpoint {path}: no such file")
+    check_model_inputs(paths, args.device)  # every input is good before --out is created
+    policy_rows(policies)  # and no two rows share a label (they would pool their episodes into one row)
     evaluate_into(args.out, track, policies, densities, args.episodes, args.seed, args.max_steps, args.envs,
                   decision_period=args.decision_period, device=args.device, decision=decision_settings(args),
-                  rrd=args.rrd,
-                  progress=not args.no_progress)
+                  rrd=args.rrd, progress=not args.no_progress)
     return 0
