@@ -91,6 +91,24 @@ class _PlaceScene:
         return self.policy.act(obs)
 
 
+class ScriptedEgo:
+    """The ego's lane commands by step of the episode (CMD_KEEP otherwise) at a fixed ACC set speed [m/s]; one
+    environment (a policy for run_scripted)."""
+
+    def __init__(self, set_speed: float, commands: dict | None = None):
+        self.set_speed, self.commands, self.t = set_speed, commands or {}, 0
+
+    def reset(self, env_ids) -> None:
+        self.t = 0
+
+    def act(self, obs):
+        from hwysim.state import CMD_KEEP
+
+        command = self.commands.get(self.t, CMD_KEEP)
+        self.t += 1
+        return np.array([command], np.int64), np.array([self.set_speed], np.float64)
+
+
 def run_scripted(sim, policy, sinks, vehicles: dict, spec=None, prepare=None) -> None:
     """One episode in environment 0 of `sim` (n_envs = 1) through hwysim.rollout.run_episodes, its vehicles
     placed by hand (`vehicles`: the keyword arguments of BatchSim.set_vehicles). It ends as any episode does

@@ -9,15 +9,18 @@ import re
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-FOLDERS = ("hwysim", "planner", "expert", "viz", "examples")
+FOLDERS = ("hwysim", "planner", "expert", "viz", "examples", "tests")
+THIS_FILE = Path(__file__).resolve()  # it names the patterns it looks for
 FORBIDDEN = {"a citation of a file outside the repository": re.compile(r"SPEC section"),
              "a date": re.compile(r"20\d\d-\d\d-\d\d")}
 
 
-def test_no_spec_citation_and_no_date_in_code():
+def test_no_spec_citation_and_no_date_in_code_or_tests():
     found = []
     for folder in FOLDERS:
         for path in sorted((REPO / folder).rglob("*.py")):
+            if path.resolve() == THIS_FILE:
+                continue
             for number, line in enumerate(path.read_text().splitlines(), 1):
                 for what, pattern in FORBIDDEN.items():
                     if pattern.search(line):

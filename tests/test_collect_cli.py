@@ -1,4 +1,4 @@
-"""`hwysim collect` and `hwysim stats` on the command line (SPEC section 4): bad flags give one clear error line
+"""`hwysim collect` and `hwysim stats` on the command line (docs/concepts/dataset.md): bad flags give one clear error line
 and exit 2; the stats figures (the paper's Table 1 rows) agree with the manifest and the shard files."""
 
 import json

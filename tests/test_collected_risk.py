@@ -30,26 +30,11 @@ from hwysim.state import (
     EV_LC_FAILED, EV_LC_INTERRUPTED, EV_LC_REQUESTED, EV_LC_STARTED, EV_LC_SUCCESS, TA_FAILED, TA_INSTANTIATED,
     TA_INTERRUPTED, TA_READY_TO_CHANGE, TA_START_MOVEMENT, TA_SUCCESS,
 )
-from helpers import run_scripted
+from helpers import ScriptedEgo, run_scripted
 
 QUIET = SimParams(cut_in_share=0.0, risky_cut_in_share=0.0, competition_share=0.0, incident_share=0.0)
 NEVER = 1.0e9  # [s] a lane-change cooldown that never runs out in a test
 LIMIT_80 = 80.0 / 3.6  # [m/s] the train track's limit on its first straight (s = 0 .. 700 m)
-
-
-class ScriptedEgo:
-    """The ego's commands by step (CMD_KEEP otherwise) at a fixed ACC set speed [m/s]; one environment."""
-
-    def __init__(self, set_speed: float, commands: dict | None = None):
-        self.set_speed, self.commands, self.t = set_speed, commands or {}, 0
-
-    def reset(self, env_ids) -> None:
-        self.t = 0
-
-    def act(self, obs):
-        command = self.commands.get(self.t, CMD_KEEP)
-        self.t += 1
-        return np.array([command], np.int64), np.array([self.set_speed], np.float64)
 
 
 class Truth(Sink):

@@ -1,6 +1,8 @@
-"""Dataset processing (SPEC section 4): future points / speeds / labels of one episode (synthetic raw episodes
+"""Dataset processing (docs/concepts/dataset.md): future points / speeds / labels of one episode (synthetic raw episodes
 built by hand, no simulator), and the derived inputs of the reader (history rows, car network, images) on a
-small real dataset."""
+small real dataset.
+
+(One file: every test here checks one function, hwysim.dataset.process, and the reader's view of its output.)"""
 
 import shutil
 
@@ -183,7 +185,7 @@ def controller_episode(n=1200):
 
 
 def test_step_labels_follow_the_controller_states():
-    """SPEC section 4's wording: 20 steps before a command and the signalling steps carry its label."""
+    """The wording of docs/concepts/dataset.md: 20 steps before a command and the signalling steps carry its label."""
     command, ta_state, ta_dir, moving = controller_episode()
     window = 20
     labels = step_labels(command.astype(np.int8), ta_state.astype(np.int8), ta_dir.astype(np.int8), moving,
@@ -247,7 +249,7 @@ def test_default_augmentation_labels_14_step0_samples_per_command():
     # command at 450 is inside a transition and labels 450 - 361 = 89 > 13 steps of it: none of its own
     assert int((label0 == LABEL_LEFT).sum()) == 14 + 6
     assert int((label0 == LABEL_RIGHT).sum()) == 14 + 14
-    # a wider window and the signalling steps are parameters: SPEC's wording gives 20 + 1 + 60 per command
+    # a wider window and the signalling steps are parameters: docs/concepts/dataset.md gives 20 + 1 + 60 per command
     wide = process_episode(raw, collided=False, augment_steps=20, label_signalling=True)["future_label"][:, 0]
     assert int((wide[280:361] == LABEL_LEFT).sum()) == 21 + 60
     with pytest.raises(ValueError, match="augment_steps"):

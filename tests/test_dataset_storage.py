@@ -1,8 +1,9 @@
-"""Dataset storage (SPEC section 4): deterministic, atomically written shards; resume after an interruption;
+"""Dataset storage (docs/concepts/dataset.md): deterministic, atomically written shards; resume after an interruption;
 checksums that name the bad shard; refusal of a wrong --out; splitting across machines (shard index/count).
 
 All runs go through the `hwysim collect` command line in subprocesses, on one small dataset definition
 (4 episodes of 400 steps, one episode per shard), compared with one clean reference run.
+(One file: every test compares against that one reference run, built once for the module.)
 """
 
 import json

@@ -1,4 +1,4 @@
-"""The rule-based expert (SPEC section 3, expert.rule_based) on scripted scenarios and in closed loop.
+"""The rule-based expert (docs/concepts/expert.md, expert.rule_based) on scripted scenarios and in closed loop.
 
 Scenarios sit on the southern straight of the train track (s 0..750, lane 0 rightmost, 80 km/h zone from
 s = 0 to 700) with cut-ins off. Every "keep" case has a twin that differs in one quantity and requests the
@@ -267,7 +267,7 @@ def test_closed_loop_expert_drives_safely_and_deterministically(train_track):
     ("target-lane follower at bumper gap 7 m", (S0 - HALF - 7.0, 1, 10.0), CMD_LEFT),
 ])
 def test_safety_gaps_in_both_lanes(train_track, what, car, expected):
-    """SPEC section 3: 8 m front / 6 m rear in the current lane as in the target lane (a slow leader 30 m ahead
+    """docs/concepts/expert.md: 8 m front / 6 m rear in the current lane as in the target lane (a slow leader 30 m ahead
     gives the speed gain; the extra car drives at the ego's speed, so only its gap matters)."""
     s, lane, v = car
     if lane == 0 and s > S0:  # the close leader replaces the slow one

@@ -1,4 +1,4 @@
-"""Observations (SPEC section 2): the ego tuple and the object list of hwysim.observe.
+"""Observations (docs/concepts/observations.md): the ego tuple and the object list of hwysim.observe.
 
 The object list is checked against a brute-force pure-Python reference built only from the track geometry
 (hwysim.geometry.frenet_to_world) and the Frenet state: Euclidean distance <= 100 m from the ego's centre,

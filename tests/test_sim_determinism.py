@@ -1,4 +1,4 @@
-"""Determinism (SPEC section 1): the same (seed, episode) gives bit-identical trajectories whatever the thread
+"""Determinism (docs/concepts/road-and-tracks.md): the same (seed, episode) gives bit-identical trajectories whatever the thread
 count and whatever other environments share the batch; different seeds give different episodes."""
 
 import os

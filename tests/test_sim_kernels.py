@@ -7,6 +7,8 @@ and lane-competition decisions, the step's accelerations, the counter-based rand
 splitmix64), the road lookups of hwysim.road (vs hwysim.geometry), the zone look-ahead of the desired speed,
 the s-order, the collision detector (brute force over all pairs) and the cut-in fault window.
 Frenet <-> world is covered by tests/test_geometry.py.
+
+(One file: it mirrors tests/sim_reference.py, one test per kernel beside the reference it is compared with.)
 """
 
 import math

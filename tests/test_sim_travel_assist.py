@@ -1,4 +1,4 @@
-"""Travel Assist (the ego's lane-change controller, SPEC section 1) on scripted scenarios.
+"""Travel Assist (the ego's lane-change controller, docs/concepts/ego-and-travel-assist.md) on scripted scenarios.
 
     None -> Instantiated (signal ta_signal_time) -> Ready-to-change (safety check) -> Start-movement
     -> Success -> None;  unsafe -> Interrupted (back to the lane) -> Failed -> None.

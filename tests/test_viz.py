@@ -1,4 +1,4 @@
-"""Rerun recordings (SPEC section 8): one .rrd per episode, read back with rerun.chunk.RrdReader.
+"""Rerun recordings (docs/concepts/recordings.md): one .rrd per episode, read back with rerun.chunk.RrdReader.
 
 The recordings are checked through what a viewer would load: entity paths, per-step rows, the stored default
 blueprint and the event log; the follow-the-ego transform is checked numerically; `hwysim record` (simulation
