@@ -1,6 +1,8 @@
-"""`hwysim ablation`: every variant x seed trained on one dataset with one budget, then the Table 2 protocol.
+"""`hwysim ablation`: every variant x seed trained on one dataset with one budget, then the Table 2 protocol;
+with --budgets, also the learning curves (every run evaluated at several numbers of samples seen).
 
     hwysim ablation --data DATA --out DIR [--variants all] [--seeds 3] [--preset small] [--samples N] ...
+    hwysim ablation --data DATA --out DIR --budgets 250000,500000,1000000,2000000 ...   # learning curves
     hwysim ablation --data DATA --out DIR --print-commands    # per-run commands for a scheduler, nothing run
     hwysim ablation --out DIR                                 # only assemble (every run trained and evaluated)
 
@@ -9,12 +11,23 @@ process, planner.train.train and hwysim.eval_protocol.evaluate_into, with the se
     ablation.json                  the settings (written first; later calls with --out alone read them)
     runs/<variant>-seed<s>/        `hwysim train --max-steps ceil(samples / batch) ...`: checkpoint.pt, best.pt, ...
     runs/<variant>-seed<s>/eval/   `hwysim eval --checkpoint .../best.pt ...`: results.json, table.md
+    with --budgets B1,...,Bn (samples seen; --samples is then Bn):
+    runs/<variant>-seed<s>/snapshots/samples-<B>.pt    the same run's checkpoint after B samples (`hwysim train
+                                   --snapshot-samples B1,...,Bn`: one run per variant x seed, trained to Bn in
+                                   stages with its exact resume; planner/train_snapshots.py)
+    runs/<variant>-seed<s>/eval-samples-<B>/   `hwysim eval --checkpoint .../snapshots/samples-<B>.pt ...`
     reference/<policy>/            `hwysim eval --policy <policy> ...` for every built-in policy of `hwysim eval`
     table.md, offline.md, results.json, curves.png, curves.rrd   (planner/ablation_report.py)
+    best_model/                    the best variant's best seed: best.pt without the optimiser state, and
+                                   model_card.md / model_card.json (planner/model_card.py)
     timing.json                    wall seconds of every step this driver ran
 
-Resume. A run is finished when its checkpoint.pt has reached the step budget; an unfinished one continues with
-`--resume` (exact, planner/train.py); a folder without checkpoint.pt starts afresh. An evaluation is finished
+Every training run gets --class-weights, every evaluation of a model the --decision-period and --decision-*
+flags (the decision layer, planner/decision.py); all of them are in ablation.json.
+
+Resume. A run is finished when its checkpoint.pt has reached the step budget (and, with --budgets, every
+snapshot exists); an unfinished one continues with `--resume` (exact, planner/train.py); a folder without
+checkpoint.pt starts afresh. An evaluation is finished
 when its results.json exists. So a killed ablation, started again with the same command, redoes only what
 was not finished.
 """
@@ -34,11 +47,14 @@ import torch
 from tqdm import tqdm
 
 from hwysim.atomic import remove_stale_temporaries, write_text_atomic
+from hwysim.commands.decision_flags import FLAGS as DECISION_FLAGS
 from hwysim.commands.estimates import ESTIMATES
 from hwysim.errors import ConfigError
 from hwysim.eval_protocol import BUILTIN_POLICIES, evaluate_into
 from hwysim.track import load_track
+from planner.decision import DecisionSettings
 from planner.train import TrainOptions, train
+from planner.train_snapshots import snapshot_path, train_with_snapshots
 
 SETTINGS_NAME = "ablation.json"
 TIMING_NAME = "timing.json"
@@ -72,10 +88,25 @@ class AblationSettings:
     eval_envs: int = 150
     eval_max_steps: int = 20_000
     track: str = "eval"
+    class_weights: str = "inverse-frequency"  # hwysim train --class-weights (an ablation.json from before the
+    # flag was trained with this, the trainer's default then)
+    decision_period: float = 0.1  # [s] hwysim eval --decision-period of every model evaluation
+    decision: dict = None  # planner.decision.DecisionSettings fields (hwysim eval --decision-*); None: defaults
+    budgets: list = None  # samples seen at which every run is evaluated (learning curves); None: only --samples
+
+    def __post_init__(self) -> None:
+        self.decision = DecisionSettings(**(self.decision or {})).to_dict()  # every field, the defaults filled in
+        if self.budgets is not None:
+            self.budgets = [int(b) for b in self.budgets]
+            self.samples = max(self.budgets)  # the runs train to the largest budget
 
     @property
     def max_steps(self) -> int:
         return int(math.ceil(self.samples / self.batch_size))
+
+    @property
+    def decision_settings(self) -> DecisionSettings:
+        return DecisionSettings(**self.decision)
 
     @property
     def validation_every(self) -> int:
@@ -103,7 +134,9 @@ def train_argv(settings: AblationSettings, out: Path, variant: str, seed: int, r
             "--epochs", "1000000", "--val-every", str(settings.validation_every),
             "--limit-val-batches", str(settings.val_batches), "--workers", str(settings.workers),
             "--speed-target", settings.speed_target, "--speed-expectile", repr(float(settings.speed_expectile)),
-            "--precision", settings.precision, "--no-progress"]
+            "--precision", settings.precision, "--class-weights", settings.class_weights, "--no-progress"]
+    if settings.budgets is not None:
+        argv += ["--snapshot-samples", ",".join(str(b) for b in settings.budgets)]
     return argv + (["--resume"] if resume else [])
 
 
@@ -115,14 +148,18 @@ def train_options(settings: AblationSettings, out: Path, variant: str, seed: int
         seed=seed, batch_size=settings.batch_size, lr=float(settings.lr), bezier_weight=float(settings.bezier_weight),
         max_steps=settings.max_steps, epochs=1_000_000, val_every=settings.validation_every,
         limit_val_batches=settings.val_batches, workers=settings.workers, speed_target=settings.speed_target,
-        speed_expectile=float(settings.speed_expectile), precision=settings.precision, progress=False,
-        resume="auto" if resume else None)
+        speed_expectile=float(settings.speed_expectile), precision=settings.precision,
+        class_weights=settings.class_weights, progress=False, resume="auto" if resume else None)
 
 
 def _train(settings: AblationSettings, out: Path, variant: str, seed: int, resume: bool) -> None:
     """One run, as `hwysim train` with train_argv runs it (its memory estimate first)."""
     ESTIMATES["train"](SimpleNamespace(batch_size=settings.batch_size, workers=settings.workers))
-    train(train_options(settings, out, variant, seed, resume))
+    options = train_options(settings, out, variant, seed, resume)
+    if settings.budgets is None:
+        train(options)
+    else:
+        train_with_snapshots(options, settings.budgets)
 
 
 def _evaluate(settings: AblationSettings, folder: Path, policy: str, progress: bool) -> None:
@@ -132,7 +169,9 @@ def _evaluate(settings: AblationSettings, folder: Path, policy: str, progress: b
     ESTIMATES["eval"](SimpleNamespace(episodes=settings.episodes, densities=densities, track=settings.track,
                                       envs=settings.eval_envs))
     evaluate_into(folder, load_track(settings.track), [policy], settings.densities, settings.episodes,
-                  settings.eval_seed, settings.eval_max_steps, settings.eval_envs, progress=progress)
+                  settings.eval_seed, settings.eval_max_steps, settings.eval_envs,
+                  decision_period=float(settings.decision_period), decision=settings.decision_settings,
+                  progress=progress)
 
 
 def _eval_common(settings: AblationSettings) -> list[str]:
@@ -141,9 +180,36 @@ def _eval_common(settings: AblationSettings) -> list[str]:
             str(settings.eval_max_steps), "--track", settings.track]
 
 
+def _decision_argv(settings: AblationSettings) -> list[str]:
+    """--decision-period and every --decision-* flag with the settings' value (hwysim/commands/decision_flags.py)."""
+    argv = ["--decision-period", repr(float(settings.decision_period))]
+    for dest, (field, kind, _, _) in DECISION_FLAGS.items():
+        argv += ["--" + dest.replace("_", "-"), str(kind(settings.decision[field]))]
+    return argv
+
+
 def eval_argv(settings: AblationSettings, out: Path, variant: str, seed: int, progress: bool = False) -> list[str]:
     run = out / "runs" / run_name(variant, seed)
-    argv = ["eval", "--checkpoint", str(run / "best.pt"), "--out", str(run / "eval"), *_eval_common(settings)]
+    argv = ["eval", "--checkpoint", str(run / "best.pt"), "--out", str(run / "eval"), *_eval_common(settings),
+            *_decision_argv(settings)]
+    return argv + ([] if progress else ["--no-progress"])
+
+
+def budgets_of(settings: AblationSettings) -> list[int]:
+    """The learning curve's budgets (samples seen); empty for a single-budget ablation."""
+    return list(settings.budgets or [])
+
+
+def curve_eval_folder(out: Path, variant: str, seed: int, budget: int) -> Path:
+    return out / "runs" / run_name(variant, seed) / f"eval-samples-{int(budget)}"
+
+
+def curve_eval_argv(settings: AblationSettings, out: Path, variant: str, seed: int, budget: int,
+                    progress: bool = False) -> list[str]:
+    """`hwysim eval` of the run's snapshot after `budget` samples, on the same protocol and decision layer."""
+    run = out / "runs" / run_name(variant, seed)
+    argv = ["eval", "--checkpoint", str(snapshot_path(run, budget)), "--out",
+            str(curve_eval_folder(out, variant, seed, budget)), *_eval_common(settings), *_decision_argv(settings)]
     return argv + ([] if progress else ["--no-progress"])
 
 
@@ -160,7 +226,7 @@ def run_finished(settings: AblationSettings, run: Path) -> bool:
         step = int(torch.load(run / "checkpoint.pt", weights_only=True, map_location="cpu")["global_step"])
     except Exception:  # unreadable: train --resume reports it properly
         return False
-    return step >= settings.max_steps
+    return step >= settings.max_steps and all(snapshot_path(run, b).is_file() for b in budgets_of(settings))
 
 
 def eval_finished(folder: Path) -> bool:
@@ -168,10 +234,14 @@ def eval_finished(folder: Path) -> bool:
 
 
 def commands(settings: AblationSettings, out: Path) -> list[str]:
-    """Shell lines: every train command, then every evaluation (each needs its run's train line first)."""
+    """Shell lines: every train command (with --budgets: to the largest budget, keeping a snapshot at each), then
+    every evaluation of a best.pt, then (with --budgets) one per snapshot (each needs its run's train line
+    first), then the reference policies."""
     prog = [sys.executable, "-m", "hwysim.cli"]
     lines = [shlex.join(prog + train_argv(settings, out, v, s)) for v, s in runs_of(settings)]
     lines += [shlex.join(prog + eval_argv(settings, out, v, s)) for v, s in runs_of(settings)]
+    lines += [shlex.join(prog + curve_eval_argv(settings, out, v, s, b))
+              for v, s in runs_of(settings) for b in budgets_of(settings)]
     lines += [shlex.join(prog + reference_argv(settings, out, p)) for p in reference_policies()]
     return lines
 
@@ -217,13 +287,15 @@ def run_all(settings: AblationSettings, out: Path, progress: bool = True) -> dic
     timing = json.loads((out / TIMING_NAME).read_text()) if (out / TIMING_NAME).is_file() else {}
     references = reference_policies()
     steps = [("train", v, s) for v, s in runs_of(settings)] + [("eval", v, s) for v, s in runs_of(settings)]
+    steps += [("curve", (v, b), s) for v, s in runs_of(settings) for b in budgets_of(settings)]
     steps += [("reference", p, None) for p in references]
     bar = None
     if progress:
         bar = tqdm(total=len(steps), unit="step", desc="ablation", dynamic_ncols=True, file=sys.stderr)
     for kind, name, seed in steps:
         if bar is not None:
-            bar.set_postfix_str(f"{kind} {name}" + ("" if seed is None else f" seed {seed}"))
+            label = name if kind != "curve" else f"{name[0]} at {name[1]:,} samples"
+            bar.set_postfix_str(f"{kind} {label}" + ("" if seed is None else f" seed {seed}"))
         if kind == "train":
             run = out / "runs" / run_name(name, seed)
             if not run_finished(settings, run):
@@ -236,6 +308,13 @@ def run_all(settings: AblationSettings, out: Path, progress: bool = True) -> dic
             if not eval_finished(run / "eval"):
                 _timed(timing, f"eval/{run.name}", out,
                        lambda: _evaluate(settings, run / "eval", str(run / "best.pt"), progress))
+        elif kind == "curve":
+            variant, budget = name
+            folder = curve_eval_folder(out, variant, seed, budget)
+            if not eval_finished(folder):
+                snapshot = snapshot_path(out / "runs" / run_name(variant, seed), budget)
+                _timed(timing, f"eval/{run_name(variant, seed)}/samples-{budget}", out,
+                       lambda: _evaluate(settings, folder, str(snapshot), progress))
         elif not eval_finished(out / "reference" / name):
             _timed(timing, f"reference/{name}", out,
                    lambda: _evaluate(settings, out / "reference" / name, name, progress))
@@ -255,5 +334,8 @@ def missing_steps(settings: AblationSettings, out: Path) -> list[str]:
             missing.append(f"train {run.name}")
         elif not eval_finished(run / "eval"):
             missing.append(f"eval {run.name}")
+        else:
+            missing += [f"eval {run.name} at {b} samples" for b in budgets_of(settings)
+                        if not eval_finished(curve_eval_folder(out, variant, seed, b))]
     missing += [f"reference {p}" for p in reference_policies() if not eval_finished(out / "reference" / p)]
     return missing

@@ -10,9 +10,15 @@ offline.md  the validation metrics of each run's best.pt record (the validation 
             mean ± std over seeds: step-0 and all-step lane-change macro-F1, step-0 recall per class and
             precision of left and right (n/a for runs from before the precision existed), speed MAE,
             ADE / FDE and car-network MAE (trained only in the aux variants).
-results.json  settings, per run (best record, timing), per variant and density the statistics above.
-curves.png  training loss and validation score of every run (Pillow; skipped with a note without it).
-curves.rrd  the same curves as one Rerun recording, entity <variant>/seed<s>/... (skipped without rerun-sdk).
+            With --budgets, then the learning-curve table (planner/ablation_curves.py): per variant and
+            samples seen, time to finish, lane changes and Travel Assist failures per episode at every density,
+            mean over seeds [95 % bootstrap interval over seeds].
+results.json  settings, per run (best record, timing), per variant and density the statistics above; with
+            --budgets, "learning_curve": every (variant, budget, density) point; "best_model": the card.
+curves.png  training loss and validation score of every run, and with --budgets the learning curves against
+            samples seen (log x; Pillow; skipped with a note without it).
+curves.rrd  the training curves as one Rerun recording, entity <variant>/seed<s>/... (skipped without rerun-sdk).
+best_model/ the best variant's checkpoint and model card (planner/model_card.py).
 """
 from __future__ import annotations
 
@@ -26,7 +32,10 @@ import torch
 
 from hwysim.atomic import write_text_atomic
 from planner.ablation import TIMING_NAME, reference_policies, run_name, runs_of
+from planner.ablation_curves import collect_curves, curve_table_md
 from planner.ablation_plots import write_curves_png, write_curves_rrd
+from planner.decision import DecisionSettings
+from planner.model_card import write_best_model
 
 MAIN_METRICS = (("speed_diff_mps", "Speed diff (m/s)", 2), ("time_to_finish_s", "Time to finish (s)", 1),
                 ("left_overtake_ratio", "Left overtake ratio", 3))
@@ -106,7 +115,9 @@ def collect(settings, out: Path) -> dict:
                     entry[metric]["ci95_over_seeds"] = bootstrap_interval(per_seed)
             entry["episodes"] = sum(1 for eps in by_seed.values() for r in eps if r["density"] == density)
             summary.append(entry)
-    return {"densities": densities, "runs": runs, "summary": summary, "timing": timing}
+    episodes = {(v, s): eps for v, by_seed in rows.items() for s, eps in by_seed.items() if s is not None}
+    return {"densities": densities, "runs": runs, "summary": summary, "timing": timing, "episodes": episodes,
+            "learning_curve": collect_curves(settings, out)}
 
 
 def _cell(stat: dict | None, digits, percent: bool = False) -> str:
@@ -123,6 +134,17 @@ def _expectile_note(settings) -> str:
     return "" if tau == 0.5 else f", speed loss expectile {tau:g}"
 
 
+def _training_and_decision_note(settings) -> str:
+    """", class weights X" and, where not the defaults, the models' decision period and decision layer."""
+    note = f", class weights {settings.class_weights}"
+    if float(settings.decision_period) != 0.1:
+        note += f", decision period {float(settings.decision_period):g} s"
+    changed = {k: v for k, v in settings.decision.items() if v != getattr(DecisionSettings(), k)}
+    if changed:
+        note += ", decision layer " + ", ".join(f"{k} {v:g}" for k, v in changed.items())
+    return note
+
+
 def table_md(data: dict, settings) -> str:
     densities = data["densities"]
     by_key = {(e["policy"], e["density"]): e for e in data["summary"]}
@@ -130,7 +152,8 @@ def table_md(data: dict, settings) -> str:
     d_text = " / ".join(f"{d:g}" for d in densities)
     lines = [f"Closed loop on `{settings.track}`, {settings.episodes} episodes per density ({d_text} veh/km), "
              f"{settings.seeds} training seed(s) per variant ({settings.preset} preset, {settings.samples:,} samples "
-             f"seen per run{_expectile_note(settings)}); mean ± std over episodes and seeds; "
+             f"seen per run{_expectile_note(settings)}{_training_and_decision_note(settings)}); "
+             f"mean ± std over episodes and seeds; "
              f"[95 % bootstrap interval over seeds].", ""]
     header = ["Policy"] + [f"{label} @ {d:g}" for _, label, _ in MAIN_METRICS for d in densities]
     lines += ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
@@ -147,6 +170,8 @@ def table_md(data: dict, settings) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     for metrics in (RULE_METRICS, LANE_CHANGE_METRICS):
         lines += _per_density_table(data["summary"], by_key, names, densities, metrics)
+    if data.get("learning_curve"):
+        lines += ["", curve_table_md(data["learning_curve"], densities).rstrip("\n")]
     return "\n".join(lines) + "\n"
 
 
@@ -192,12 +217,16 @@ def _write_text(path: Path, text: str) -> None:
 def write_reports(settings, out: Path) -> dict:
     """Write table.md, offline.md, results.json, curves.png and curves.rrd; returns {"png": bool, "rrd": bool}."""
     data = collect(settings, out)
+    card = write_best_model(settings, out, data["episodes"])
     _write_text(out / "table.md", table_md(data, settings))
     _write_text(out / "offline.md", offline_md(data))
     results = {"settings": asdict(settings), "summary": data["summary"], "timing": data["timing"],
-               "runs": [{k: v for k, v in r.items() if k not in ("history", "curves")} for r in data["runs"]]}
+               "runs": [{k: v for k, v in r.items() if k not in ("history", "curves")} for r in data["runs"]],
+               "best_model": card}
+    if data["learning_curve"]:
+        results["learning_curve"] = data["learning_curve"]
     _write_text(out / "results.json", json.dumps(_finite(results), indent=1, sort_keys=True) + "\n")
-    return {"png": write_curves_png(out / "curves.png", data["runs"]),
+    return {"png": write_curves_png(out / "curves.png", data["runs"], data["learning_curve"], data["densities"]),
             "rrd": write_curves_rrd(out / "curves.rrd", data["runs"])}
 
 

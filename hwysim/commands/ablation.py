@@ -8,7 +8,9 @@ import importlib.util
 from pathlib import Path
 
 from hwysim.commands.checks import require_at_least
+from hwysim.commands.decision_flags import add_decision_flags, decision_settings
 from hwysim.commands.eval import parse_densities
+from hwysim.commands.train import CLASS_WEIGHTINGS, parse_sample_budgets
 from hwysim.errors import ConfigError
 
 VARIANTS = ("mlp", "transformer", "transformer_aux", "transformer_swap", "swap_aux")  # = planner.model.VARIANTS
@@ -20,8 +22,10 @@ def register(sub) -> None:
         description="Trains every variant x seed on one dataset with the same number of samples seen (each a "
                     "plain `hwysim train` in OUT/runs/<variant>-seed<s>), evaluates every best.pt and the "
                     "built-in reference policies with `hwysim eval`, and writes OUT/table.md, offline.md, "
-                    "results.json, curves.png and curves.rrd. Finished steps are skipped: run it again after a "
-                    "kill. With --out alone it only assembles a finished folder.")
+                    "results.json, curves.png and curves.rrd, and OUT/best_model (the best variant's checkpoint "
+                    "and its model card). With --budgets, every run also keeps a snapshot at each budget, each "
+                    "is evaluated the same way, and the reports add the learning curves. Finished steps are "
+                    "skipped: run it again after a kill. With --out alone it only assembles a finished folder.")
     p.add_argument("--data", default=None, help="dataset directory (from hwysim collect); leave out to assemble")
     p.add_argument("--out", required=True, help="ablation folder")
     p.add_argument("--variants", default="all", help="comma-separated variants or all (default: all = "
@@ -29,6 +33,10 @@ def register(sub) -> None:
     p.add_argument("--seeds", type=int, default=3, help="training seeds 0..N-1 per variant (default: 3)")
     p.add_argument("--preset", choices=("small", "paper"), default="small", help="model size (default: small)")
     p.add_argument("--samples", type=int, default=250_000, help="samples seen per run (default: 250000)")
+    p.add_argument("--budgets", default=None, metavar="B1,B2,...",
+                   help="learning curves: samples seen at which every run is evaluated, ascending (e.g. "
+                        "250000,500000,1000000,2000000); one run per variant x seed trains to the largest (which "
+                        "replaces --samples) and keeps a snapshot at each (default: none, only --samples)")
     p.add_argument("--batch-size", type=int, default=256, help="batch size of every run (default: 256)")
     p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate of every run (default: 1e-4)")
     p.add_argument("--bezier-weight", type=float, default=1.0,
@@ -44,6 +52,9 @@ def register(sub) -> None:
                         "the MSE)")
     p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
                    help="training precision of every run (hwysim train --precision; default: fp32)")
+    p.add_argument("--class-weights", choices=CLASS_WEIGHTINGS, default="inverse-frequency",
+                   help="weights of the lane-change cross-entropy of every run (hwysim train --class-weights; "
+                        "none is the paper's; default: inverse-frequency)")
     p.add_argument("--episodes", type=int, default=50, help="evaluation episodes per density (default: 50)")
     p.add_argument("--densities", default="5,15,25", help="comma-separated vehicles/km (default: 5,15,25)")
     p.add_argument("--eval-seed", type=int, default=0, help="seed of the evaluation episodes (default: 0)")
@@ -51,6 +62,9 @@ def register(sub) -> None:
                    help="parallel evaluation environments (default: 150)")
     p.add_argument("--eval-max-steps", type=int, default=20_000, help="step budget per episode (default: 20000)")
     p.add_argument("--track", default="eval", help="evaluation track (default: eval)")
+    p.add_argument("--decision-period", type=float, default=0.1,
+                   help="decision period of every model evaluation, s (hwysim eval --decision-period; default: 0.1)")
+    add_decision_flags(p)  # every model evaluation's decision layer (hwysim eval --decision-*)
     p.add_argument("--print-commands", action="store_true",
                    help="print the per-run commands (train lines first, then evaluations) and run nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -95,7 +109,10 @@ def run(args) -> int:
             val_batches=args.val_batches, workers=args.workers, speed_target=args.speed_target,
             precision=args.precision, speed_expectile=args.speed_expectile,
             episodes=args.episodes, densities=parse_densities(args.densities), eval_seed=args.eval_seed,
-            eval_envs=args.eval_envs, eval_max_steps=args.eval_max_steps, track=args.track)
+            eval_envs=args.eval_envs, eval_max_steps=args.eval_max_steps, track=args.track,
+            class_weights=args.class_weights, decision_period=args.decision_period,
+            decision=decision_settings(args).to_dict(),
+            budgets=None if args.budgets is None else parse_sample_budgets(args.budgets, "--budgets"))
     elif args.print_commands:
         raise ConfigError("--print-commands needs --data (the commands train on it)")
     settings = load_or_store_settings(out, given)
@@ -112,5 +129,6 @@ def run(args) -> int:
     print((out / "table.md").read_text())
     print(f"ablation: {out / 'table.md'}, {out / 'offline.md'}, {out / 'results.json'}"
           + (f", {out / 'curves.png'}" if written["png"] else " (no curves.png: Pillow is not installed)")
-          + (f", {out / 'curves.rrd'}" if written["rrd"] else " (no curves.rrd: rerun-sdk is not installed)"))
+          + (f", {out / 'curves.rrd'}" if written["rrd"] else " (no curves.rrd: rerun-sdk is not installed)")
+          + f", {out / 'best_model'}")
     return 0

@@ -65,6 +65,10 @@ def register(sub) -> None:
                    help="fp32, or bf16: forward pass under bf16 autocast (attention and the loss in fp32), "
                         "weights and Adam in fp32; needs a CPU with AVX512-BF16/AMX or a bf16 GPU (default: "
                         "fp32; on --resume the checkpoint's, which a resume cannot change)")
+    p.add_argument("--snapshot-samples", default=None, metavar="B1,B2,...",
+                   help="also keep RUN/snapshots/samples-<B>.pt, the checkpoint after B samples seen, for every B "
+                        "(trains in stages with --resume, exactly the uninterrupted run; --max-steps defaults to "
+                        "the largest B's steps; planner/train_snapshots.py)")
     p.add_argument("--resume", nargs="?", const="auto", default=None, metavar="CHECKPOINT",
                    help="continue a run (default checkpoint: OUT/checkpoint.pt)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default: auto")
@@ -91,5 +95,23 @@ def run(args) -> int:
         speed_expectile=args.speed_expectile, class_weights=args.class_weights,
         limit_train_batches=args.limit_train_batches, limit_val_batches=args.limit_val_batches,
         log_every=args.log_every, progress=not args.no_progress, verify=args.verify, rerun=not args.no_rerun)
-    train(options)
+    if args.snapshot_samples is None:
+        train(options)
+        return 0
+    from planner.train_snapshots import train_with_snapshots  # lazy, as above
+
+    train_with_snapshots(options, parse_sample_budgets(args.snapshot_samples, "--snapshot-samples"))
     return 0
+
+
+def parse_sample_budgets(text: str, flag: str) -> list[int]:
+    """Comma-separated positive sample counts, ascending and distinct ("250000,500000")."""
+    try:
+        values = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise ConfigError(f"{flag} must be comma-separated whole numbers of samples, got {text!r}") from None
+    if not values or min(values) < 1:
+        raise ConfigError(f"{flag} needs positive sample counts, got {text!r}")
+    if values != sorted(set(values)):
+        raise ConfigError(f"{flag} {text!r}: give each budget once, in ascending order")
+    return values
