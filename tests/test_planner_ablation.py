@@ -3,6 +3,7 @@
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -178,3 +179,190 @@ def test_table_reports_lane_changes_and_travel_assist_failures_per_episode(tmp_p
     assert "Travel Assist failures @ 25" in header
     no_columns = report.table_md({"densities": [5.0], "summary": [{"policy": "x", "density": 5.0}]}, settings)
     assert "Left lane changes" not in no_columns  # an `hwysim eval` without these columns gets no empty table
+
+
+# ---------------------------------------------------------------------------------------------- learning curves
+CURVES = [*TINY, "--budgets", "4,8", "--class-weights", "sqrt", "--decision-hold", "2"]  # steps 1 and 2 of batch 4
+
+
+@pytest.mark.slow
+def test_learning_curve_ablation_killed_and_resumed(planner_tiny_dataset, tmp_path):
+    """Two budgets: one run per variant x seed with a snapshot at each, every snapshot evaluated; a kill
+    mid-training and a lost evaluation are redone, nothing else; the best model's card matches the run."""
+    import torch
+
+    from model_card_check import assert_card_reproduces
+    from planner.ablation import AblationSettings, run_finished
+
+    out = tmp_path / "curves"
+    cmd = [sys.executable, "-m", "hwysim.cli", "ablation", "--data", str(planner_tiny_dataset), "--out", str(out),
+           *CURVES]
+    process = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                               env={**os.environ, "OMP_NUM_THREADS": "1"}, start_new_session=True)
+    deadline = time.time() + 300
+    try:  # kill it once the second run has started (so the first is finished with both snapshots)
+        while not (out / "runs" / RUNS[1]).exists():
+            assert process.poll() is None, process.stderr.read().decode()[-2000:]
+            assert time.time() < deadline, "the first run took over 300 s"
+            time.sleep(0.02)
+    finally:
+        os.killpg(process.pid, signal.SIGKILL)
+        process.wait()
+    settings = AblationSettings.from_dict(json.loads((out / "ablation.json").read_text()))
+    assert settings.budgets == [4, 8] and settings.samples == 8 and settings.class_weights == "sqrt"
+    assert settings.decision["hold"] == 2
+    first = out / "runs" / RUNS[0]
+    assert run_finished(settings, first)
+    kept = {p.name: digest(p) for p in [first / "checkpoint.pt", *sorted((first / "snapshots").iterdir())]}
+    assert sorted(kept) == ["checkpoint.pt", "samples-4.pt", "samples-8.pt"]
+    assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *CURVES]) == 0
+    for name, value in kept.items():  # the finished run is not retrained
+        assert digest(first / ("snapshots" if name.startswith("samples") else "") / name) == value, name
+    for run in RUNS:  # every snapshot is the run's checkpoint at its budget; the last one is the run's end
+        folder = out / "runs" / run
+        steps = [torch.load(folder / "snapshots" / f"samples-{b}.pt", weights_only=True)["global_step"]
+                 for b in (4, 8)]
+        assert steps == [1, 2], run
+        final = torch.load(folder / "checkpoint.pt", weights_only=True)
+        last = torch.load(folder / "snapshots" / "samples-8.pt", weights_only=True)
+        assert all(torch.equal(final["model_state"][k], last["model_state"][k]) for k in final["model_state"])
+        for budget in (4, 8):
+            evaluated = json.loads((folder / f"eval-samples-{budget}" / "results.json").read_text())
+            assert evaluated["config"]["decision"]["hold"] == 2
+    check_reports(out)
+    results = json.loads((out / "results.json").read_text())
+    assert results["settings"]["budgets"] == [4, 8] and results["settings"]["class_weights"] == "sqrt"
+    points = {(p["variant"], p["budget"], p["density"]): p for p in results["learning_curve"]}
+    assert set(points) == {(v, b, d) for v in ("mlp", "transformer") for b in (4, 8) for d in (5.0, 15.0, 25.0)}
+    assert all(p["episodes"] == 2 and p["seeds"] == [0, 1] for p in points.values())
+    table = (out / "table.md").read_text()
+    assert "class weights sqrt, decision layer hold 2" in table
+    assert "| Variant | Samples seen | Time to finish (s) @ 5 |" in table
+    assert "| mlp | 4 |" in table and "| transformer | 8 |" in table
+    # a lost evaluation is redone, the others are not
+    lost = out / "runs" / RUNS[3] / "eval-samples-4"
+    others = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/eval*/results.json") if p.parent != lost}
+    shutil.rmtree(lost)
+    assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *CURVES]) == 0
+    assert (lost / "results.json").is_file()
+    assert all(p.stat().st_mtime_ns == mtime for p, mtime in others.items())
+    # the best model: the card against the run it came from, and reproduced by hwysim eval
+    card = json.loads((out / "best_model" / "model_card.json").read_text())
+    assert results["best_model"]["variant"] == card["variant"]
+    source = out / "runs" / f"{card['variant']}-seed{card['seed']}"
+    episodes = json.loads((source / "eval" / "results.json").read_text())["episodes"]
+    for density, figures in card["closed_loop"].items():
+        rows = [r for r in episodes if r["density"] == float(density)]
+        assert figures["episodes"] == len(rows) == 1
+        assert figures["speed_diff_mps"] == pytest.approx(sum(r["speed_diff_mps"] for r in rows) / len(rows))
+        assert figures["ta_failures"] == pytest.approx(sum(r["ta_failures"] for r in rows) / len(rows))
+    best = torch.load(source / "best.pt", weights_only=True)
+    shipped = torch.load(out / "best_model" / "best.pt", weights_only=True)  # no pickled objects
+    assert all(torch.equal(best["model_state"][k], shipped["model_state"][k]) for k in best["model_state"])
+    assert shipped["optimizer_state"] == {} and card["checkpoint"]["step"] == best["global_step"]
+    assert card["validation"]["val_score"] == pytest.approx(best["history"][-1]["val_score"])
+    assert f"--model {card['variant']}" in card["train_command"] and "--class-weights sqrt" in card["train_command"]
+    assert card["data_command"].startswith(f"hwysim collect --out {planner_tiny_dataset}")
+    assert "--episodes 4" in card["data_command"]
+    markdown = (out / "best_model" / "model_card.md").read_text()
+    assert card["train_command"] in markdown and card["eval_command"] in markdown
+    assert_card_reproduces(out / "best_model" / "best.pt", card, tmp_path / "card-eval")
+
+
+@pytest.mark.slow
+def test_snapshots_are_the_uninterrupted_run(planner_tiny_dataset, tmp_path):
+    """train --snapshot-samples trains in stages with --resume: the end is the plain run's, each snapshot the
+    plain run stopped at its budget; a checkpoint past a missing snapshot is refused."""
+    import torch
+
+    common = ["train", "--data", str(planner_tiny_dataset), "--model", "mlp", "--batch-size", "4",
+              "--limit-val-batches", "1", "--no-progress", "--no-rerun"]
+    assert main([*common, "--out", str(tmp_path / "staged"), "--snapshot-samples", "4,12"]) == 0
+    assert main([*common, "--out", str(tmp_path / "plain1"), "--max-steps", "1"]) == 0
+    assert main([*common, "--out", str(tmp_path / "plain3"), "--max-steps", "3"]) == 0
+
+    def weights(path):
+        return torch.load(path, weights_only=True)["model_state"]
+
+    def same(a, b):
+        return all(torch.equal(a[k], b[k]) for k in a)
+
+    assert same(weights(tmp_path / "staged" / "snapshots" / "samples-4.pt"), weights(tmp_path / "plain1" / "checkpoint.pt"))
+    assert same(weights(tmp_path / "staged" / "checkpoint.pt"), weights(tmp_path / "plain3" / "checkpoint.pt"))
+    assert torch.load(tmp_path / "staged" / "snapshots" / "samples-12.pt", weights_only=True)["global_step"] == 3
+    assert main([*common, "--out", str(tmp_path / "plain3"), "--resume", "--snapshot-samples", "4,12"]) == 2
+    assert main([*common, "--out", str(tmp_path / "x"), "--snapshot-samples", "12,4"]) == 2
+
+
+def test_learning_curve_options_are_settings_and_reach_every_command(planner_tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "printed"
+    assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *CURVES,
+                 "--decision-cooldown", "3", "--print-commands"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    trains = [line for line in lines if " train " in line]
+    evals = [line for line in lines if " eval " in line and "--checkpoint" in line]
+    assert len(trains) == 4 and len(evals) == 4 + 4 * 2  # best.pt of every run, then every snapshot
+    assert all("--snapshot-samples 4,8" in line and "--max-steps 2" in line and "--class-weights sqrt" in line
+               for line in trains)
+    assert all("--decision-hold 2" in line and "--decision-cooldown 3.0" in line for line in evals)
+    assert sum("snapshots/samples-4.pt" in line for line in evals) == 4
+    assert len(lines) == len(trains) + len(evals) + len(BUILTIN_POLICIES)
+    for changed, named in ((["--budgets", "4,16"], "budgets, samples"), (["--class-weights", "none"], "class_weights"),
+                           (["--decision-hold", "3"], "decision")):
+        argv = [*CURVES, "--decision-cooldown", "3", *changed]
+        assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *argv,
+                     "--print-commands"]) == 2
+        assert f"other settings ({named})" in capsys.readouterr().err
+    assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *TINY, "--budgets", "8,4"]) == 2
+    assert "ascending" in capsys.readouterr().err
+
+
+def test_old_settings_are_the_single_budget_ablation_they_ran():
+    from dataclasses import asdict
+
+    from planner.ablation import AblationSettings, budgets_of
+
+    new = AblationSettings(data="d", variants=["mlp"], densities=[5.0])
+    old = {k: v for k, v in asdict(new).items() if k not in ("class_weights", "decision", "decision_period",
+                                                               "budgets")}
+    settings = AblationSettings.from_dict(old)  # an ablation.json from before the flags
+    assert asdict(settings) == asdict(new) and budgets_of(settings) == []
+    assert settings.class_weights == "inverse-frequency" and settings.decision_settings.is_plain_argmax
+
+
+def test_curve_table_from_hand_made_episodes():
+    from planner.ablation_curves import curve_entry, curve_table_md
+
+    def episode(density, time_s, left, right, failures):
+        return {"density": density, "time_to_finish_s": time_s, "left_lane_changes": left,
+                "right_lane_changes": right, "ta_failures": failures}
+
+    two_seeds = {0: [episode(5.0, 200.0, 1, 1, 0), episode(5.0, 202.0, 3, 1, 2)],  # seed means 201, 3, 1
+                 1: [episode(5.0, 211.0, 4, 2, 1), episode(5.0, None, 2, 2, 1)]}  # 211 (one finished), 5, 1
+    one_seed = {0: [episode(5.0, 190.0, 0, 0, 0)]}
+    points = [curve_entry("mlp", 250_000, 5.0, two_seeds), curve_entry("mlp", 1_000_000, 5.0, one_seed)]
+    assert points[0]["time_to_finish_s"]["seed_means"] == [201.0, 211.0]
+    assert points[0]["lane_changes"]["seed_means"] == [3.0, 5.0] and points[0]["episodes"] == 4
+    table = curve_table_md(points, [5.0]).splitlines()
+    assert table[2] == "| Variant | Samples seen | Time to finish (s) @ 5 | Lane changes (L+R) / episode @ 5 | " \
+                       "TA failures / episode @ 5 |"
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in table[4:]]
+    assert rows == [["mlp", "250,000", "206.0 [201.0, 211.0]", "4.0 [3.0, 5.0]", "1.00 [1.00, 1.00]"],
+                    ["mlp", "1,000,000", "190.0", "0.0", "0.00"]]  # one seed: no interval
+
+
+def test_best_model_selection_rule():
+    from planner.ablation import AblationSettings
+    from planner.model_card import select_best
+
+    settings = AblationSettings(data="d", variants=["mlp", "swap_aux", "transformer"], seeds=2, densities=[5.0, 25.0])
+
+    def runs(times, ego_fault=0):
+        return [{"density": d, "time_to_finish_s": t, "ego_fault": ego_fault} for d, t in zip((5.0, 25.0), times)]
+
+    episodes = {("mlp", 0): runs((210, 230)), ("mlp", 1): runs((212, 232)),
+                ("swap_aux", 0): runs((200, 220), ego_fault=1), ("swap_aux", 1): runs((200, 220)),  # fastest, a fault
+                ("transformer", 0): runs((209, 231)), ("transformer", 1): runs((205, 225))}
+    assert select_best(settings, episodes) == ("transformer", 1)
+    episodes[("swap_aux", 0)] = runs((200, 220))
+    assert select_best(settings, episodes) == ("swap_aux", 0)  # a tie between seeds: the lower one
