@@ -6,7 +6,7 @@ Per seed, the mean over its episodes at the density of
     lane_changes       left + right lane changes per episode
     ta_failures        failed Travel Assist requests per episode
 then per variant the mean over seeds with a 95 % percentile bootstrap interval over the seeds' means
-(ablation_report.bootstrap_interval, the interval table.md gives time to finish). table.md prints one row per
+(planner/bootstrap.py, the interval table.md gives time to finish). table.md prints one row per
 variant and budget; results.json keeps every number under "learning_curve"; curves.png plots them against
 samples seen (planner/ablation_plots.py).
 """
@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from planner.ablation import budgets_of, curve_eval_folder, runs_of
+from planner.bootstrap import bootstrap_interval
 
 CURVE_METRICS = (("time_to_finish_s", "Time to finish (s)", 1), ("lane_changes", "Lane changes (L+R) / episode", 1),
                  ("ta_failures", "TA failures / episode", 2))  # per episode
@@ -39,8 +40,6 @@ def _mean(values) -> float | None:
 def curve_entry(variant: str, budget: int, density: float, episodes_by_seed: dict) -> dict:
     """One point of the curves: {variant, budget, density, seeds, episodes, <metric>: {mean, seed_means,
     ci95_over_seeds}} from {seed: [episode dicts of hwysim eval's results.json]}."""
-    from planner.ablation_report import bootstrap_interval  # the report imports this module
-
     entry = {"variant": variant, "budget": int(budget), "density": float(density),
              "seeds": sorted(episodes_by_seed), "episodes": 0}
     for metric, _, _ in CURVE_METRICS:

@@ -34,6 +34,7 @@ from hwysim.atomic import write_text_atomic
 from planner.ablation import TIMING_NAME, reference_policies, run_name, runs_of
 from planner.ablation_curves import collect_curves, curve_table_md
 from planner.ablation_plots import write_curves_png, write_curves_rrd
+from planner.bootstrap import bootstrap_interval
 from planner.decision import DecisionSettings
 from planner.model_card import write_best_model
 
@@ -52,24 +53,12 @@ OFFLINE_METRICS = (("val_lc0_macro_f1", "macro-F1 (step 0)", 3), ("val_lc_macro_
                    ("val_speed0_mae", "speed MAE step 0 (m/s)", 2), ("val_speed_mae", "speed MAE (m/s)", 2),
                    ("val_ade", "ADE (m)", 2), ("val_fde", "FDE (m)", 2),
                    ("val_car_network_mae", "car-network MAE (m)", 2))
-BOOTSTRAP_RESAMPLES = 10_000
 
 
 def _stats(values) -> dict:
     values = np.asarray([v for v in values if v is not None], np.float64)
     return {"mean": float(values.mean()) if values.size else None,
             "std": float(values.std()) if values.size else None, "n": int(values.size)}
-
-
-def bootstrap_interval(seed_means, level: float = 0.95, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0):
-    """Percentile bootstrap interval of the mean over seeds; None with fewer than 2 seeds."""
-    means = np.asarray([m for m in seed_means if m is not None], np.float64)
-    if means.size < 2:
-        return None
-    picks = np.random.default_rng(seed).integers(0, means.size, size=(resamples, means.size))
-    resampled = means[picks].mean(axis=1)
-    tail = 100 * (1 - level) / 2
-    return [float(np.percentile(resampled, tail)), float(np.percentile(resampled, 100 - tail))]
 
 
 def _episodes(path: Path) -> list[dict]:
