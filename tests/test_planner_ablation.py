@@ -14,7 +14,7 @@ import pytest
 
 from hwysim.cli import main
 from hwysim.eval_protocol import BUILTIN_POLICIES
-from planner.bootstrap import bootstrap_interval
+from planner.ablation_report import bootstrap_interval
 
 TINY = ["--variants", "mlp,transformer", "--seeds", "2", "--samples", "8", "--batch-size", "4", "--val-batches", "1",
         "--episodes", "1", "--densities", "5,15,25", "--eval-max-steps", "250", "--eval-envs", "3", "--no-progress"]
