@@ -238,7 +238,8 @@ def commands(settings: AblationSettings, out: Path) -> list[str]:
     every evaluation of a best.pt, then (with --budgets) one per snapshot (each needs its run's train line
     first), then the reference policies."""
     prog = [sys.executable, "-m", "hwysim.cli"]
-    lines = [shlex.join(prog + train_argv(settings, out, v, s)) for v, s in runs_of(settings)]
+    # --resume: a printed line run again after a kill continues its run (or starts it, if it never checkpointed)
+    lines = [shlex.join(prog + train_argv(settings, out, v, s, resume=True)) for v, s in runs_of(settings)]
     lines += [shlex.join(prog + eval_argv(settings, out, v, s)) for v, s in runs_of(settings)]
     lines += [shlex.join(prog + curve_eval_argv(settings, out, v, s, b))
               for v, s in runs_of(settings) for b in budgets_of(settings)]

@@ -109,14 +109,19 @@ def train(opts: TrainOptions) -> dict:
     identity = dataset_identity(dataset)
     resume_path = None
     checkpoint = None
-    if opts.resume is not None:
+    # `--resume` (OUT/checkpoint.pt) with no checkpoint there yet starts the run from the beginning, so that a
+    # scheduler can run the same line again after any kill (before the first checkpoint or after it)
+    restart = opts.resume == "auto" and not (out / CHECKPOINT_NAME).exists()
+    if restart and is_main:
+        print(f"--resume: {out / CHECKPOINT_NAME} does not exist yet; the run starts from the beginning")
+    if opts.resume is not None and not restart:
         resume_path = out / CHECKPOINT_NAME if opts.resume == "auto" else Path(opts.resume)
         checkpoint = load_checkpoint(resume_path)
         check_resume(checkpoint, resume_path, opts.model, identity)
         if opts.preset is not None and opts.preset != checkpoint.get("preset"):
             raise CheckpointError(f"{resume_path}: checkpoint of preset {checkpoint.get('preset')!r}, but --preset "
                                   f"is {opts.preset!r}")
-    check_out(out, resume_path)
+    check_out(out, resume_path, restart)
     settings = resolve_settings(opts, checkpoint)
     if checkpoint is not None:
         # a resume refuses another --lr-decay-steps before anything else

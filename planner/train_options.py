@@ -136,10 +136,12 @@ def open_datasets(paths, verify: bool = False):
     return parts[0] if len(parts) == 1 else MultiDataset(parts)
 
 
-def check_out(out: Path, resume_path: Path | None) -> None:
+def check_out(out: Path, resume_path: Path | None, restart: bool = False) -> None:
+    """RUN is a folder that holds no other run. restart: `--resume` found no RUN/checkpoint.pt, so what a run
+    killed before its first checkpoint left (best.pt, metrics.jsonl, training.rrd) is overwritten."""
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out} exists and is not a directory")
-    if resume_path is None:
+    if resume_path is None and not restart:
         held = [name for name in RUN_FILES if (out / name).exists()]
         if held:
             raise ConfigError(f"--out {out} already holds a training run ({', '.join(held)}); pass --resume to "

@@ -137,6 +137,28 @@ def test_train_killed_in_its_second_epochs_checkpoint_save_resumes(planner_tiny_
         assert torch.equal(resumed["model_state"][key], value), key
 
 
+def test_the_same_line_with_resume_continues_a_run_killed_before_or_after_its_first_checkpoint(
+        planner_tiny_dataset, tmp_path, capsys):
+    """Guards the scheduler's recipe (hwysim ablation --print-commands prints every training line with --resume):
+    a line run again after a kill between the run's first two saves (best.pt whole, checkpoint.pt not yet
+    written) must start the run afresh, and the finished run must equal an uninterrupted one."""
+    argv = [*TRAIN, "--data", planner_tiny_dataset, "--resume"]
+    full = tmp_path / "full"
+    assert main([str(a) for a in [*argv, "--out", full]]) == 0, capsys.readouterr().err  # --resume, nothing there
+    run = tmp_path / "run"
+    killed_run("checkpoint", 2, [*argv, "--out", run])  # save 1 (best.pt) done, killed inside checkpoint.pt's
+    assert (run / "best.pt").is_file() and not (run / "checkpoint.pt").exists()
+    capsys.readouterr()
+    assert main([str(a) for a in [*argv, "--out", run]]) == 0, capsys.readouterr().err
+    assert "starts from the beginning" in capsys.readouterr().out
+    assert temporaries(run) == []
+    resumed = torch.load(run / "checkpoint.pt", weights_only=True)
+    uninterrupted = torch.load(full / "checkpoint.pt", weights_only=True)
+    assert resumed["global_step"] == uninterrupted["global_step"]
+    for key, value in uninterrupted["model_state"].items():
+        assert torch.equal(resumed["model_state"][key], value), key
+
+
 def test_train_killed_half_way_through_writing_a_checkpoint_leaves_the_last_one_whole(planner_tiny_dataset,
                                                                                        tmp_path, capsys):
     """Guards against a checkpoint written in place (no temporary + rename): killed with half of epoch 2's

@@ -70,7 +70,8 @@ def register(sub) -> None:
                         "(trains in stages with --resume, exactly the uninterrupted run; --max-steps defaults to "
                         "the largest B's steps; planner/train_snapshots.py)")
     p.add_argument("--resume", nargs="?", const="auto", default=None, metavar="CHECKPOINT",
-                   help="continue a run (default checkpoint: OUT/checkpoint.pt)")
+                   help="continue a run (default checkpoint: OUT/checkpoint.pt; while OUT holds none yet, the run starts "
+                        "from the beginning, so a scheduler can rerun the same line after a kill)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default: auto")
     p.add_argument("--limit-train-batches", type=int, default=None, help="at most N batches per epoch and process")
     p.add_argument("--limit-val-batches", type=int, default=None, help="at most N validation batches per process")
