@@ -59,6 +59,15 @@ def training_image_dtype(device: torch.device, precision: str) -> str:
     return "uint8" if device.type == "cuda" or precision == "bf16" else "float32"
 
 
+def make_optimizer(model: torch.nn.Module, lr: float) -> torch.optim.Adam:
+    """The run's Adam (betas ADAM_BETAS) in its multi-tensor form (foreach=True): on a CPU torch's default is the
+    per-tensor loop, which runs a dozen small ops per parameter tensor (67 tensors in the small preset); the
+    foreach form runs each op once over all of them, bit for bit the same values, in 0.6x the step time
+    (docs/results/performance.md, "Training step on an AVX2 CPU"). (fused=True is faster still but rounds
+    differently, so runs made before it would no longer be retraced.)"""
+    return torch.optim.Adam(model.parameters(), lr=lr, betas=ADAM_BETAS, foreach=True)
+
+
 def _loss_keys(variant: str) -> tuple[str, ...]:
     return ("lane_change", "speed", "bezier", "car_network", "total") if uses_aux(variant) else \
         ("lane_change", "speed", "total")
@@ -104,7 +113,7 @@ def train_loop(opts, out, dataset, track, split, normaliser, counts, weights, co
     precision = str(settings["precision"])
     model = prepare_model(Planner(config).to(device), device)
     n_params = model.num_parameters()
-    optimizer = torch.optim.Adam(model.parameters(), lr=lr, betas=ADAM_BETAS)
+    optimizer = make_optimizer(model, lr)
     epoch, batch_in_epoch, global_step = 0, 0, 0
     history: list[dict] = []
     curves: dict[str, list] = {key: [] for key in _loss_keys(variant)}
@@ -120,6 +129,7 @@ def train_loop(opts, out, dataset, track, split, normaliser, counts, weights, co
                                   f"({str(error).splitlines()[0][:160]})") from None
         for group in optimizer.param_groups:
             group["lr"] = lr
+            group["foreach"] = True  # a checkpoint's groups carry its optimizer's form; the values are the same
         epoch, batch_in_epoch = int(checkpoint["epoch"]), int(checkpoint["batch_in_epoch"])
         global_step = int(checkpoint["global_step"])
         history = [dict(r) for r in checkpoint["history"]]

@@ -50,3 +50,25 @@ def test_cli_prints_both_tables_and_refuses_a_batch_larger_than_the_data(planner
     assert main(["--data", str(planner_tiny_dataset), "--batch-size", "100000", "--decision-steps", "0"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "fewer than --batch-size" in err
+
+
+def test_the_trainers_foreach_adam_steps_the_per_tensor_adams_values_bit_for_bit():
+    from planner.train_loop import make_optimizer
+    from planner.train_options import ADAM_BETAS
+
+    models = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        models.append(Planner(make_config("swap_aux", "small")))
+    optimizers = [make_optimizer(models[0], 1e-3),
+                  torch.optim.Adam(models[1].parameters(), lr=1e-3, betas=ADAM_BETAS, foreach=False)]
+    generator = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        grads = [torch.randn(p.shape, generator=generator) for p in models[0].parameters()]
+        for model, optimizer in zip(models, optimizers):
+            for parameter, grad in zip(model.parameters(), grads):
+                parameter.grad = grad.clone()
+            optimizer.step()
+    assert optimizers[0].param_groups[0]["foreach"] is True
+    for a, b in zip(models[0].parameters(), models[1].parameters()):
+        assert torch.equal(a, b)

@@ -57,8 +57,7 @@ from planner.losses import planner_loss
 from planner.model import PRESETS, VARIANTS, Planner, make_config
 from planner.policy import ModelPolicy
 from planner.precision import PRECISIONS, check_precision, forward, prepare_model
-from planner.train_loop import to_device, training_image_dtype
-from planner.train_options import ADAM_BETAS
+from planner.train_loop import make_optimizer, to_device, training_image_dtype
 
 __all__ = ["TRAIN_PARTS", "DECISION_PARTS", "breakdown_train_step", "breakdown_eval_decisions", "cpu_model_name"]
 
@@ -180,7 +179,7 @@ def breakdown_train_step(data_dir, preset: str = "small", variant: str = "swap_a
     torch.manual_seed(seed)
     model = prepare_model(Planner(make_config(variant, preset)), device)
     model.train()
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, betas=ADAM_BETAS)
+    optimizer = make_optimizer(model, 1e-4)
     weights = torch.ones(4)
     dataset, normaliser = data.dataset, data.normaliser
     render, lut = _Timed(dataset.images), _Timed(normaliser.images_channels_last)

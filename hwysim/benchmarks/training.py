@@ -13,7 +13,8 @@ from planner.losses import planner_loss
 from planner.model import PRESETS, Planner, make_config
 from planner.normalise import Normaliser
 from planner.precision import check_precision, forward, prepare_model
-from planner.train import ADAM_BETAS, _resolve_device, _to_device, open_dataset, training_image_dtype
+from planner.train import _resolve_device, _to_device, open_dataset, training_image_dtype
+from planner.train_loop import make_optimizer
 
 __all__ = ["measure_loader_samples_per_s_per_worker", "measure_train_samples_per_s"]
 
@@ -79,7 +80,7 @@ def measure_train_samples_per_s(data_dir, preset: str = "small", variant: str = 
     data = _bench_data(data_dir, training_image_dtype(dev, precision))  # what `hwysim train` ships
     torch.manual_seed(0)
     model = prepare_model(Planner(make_config(variant, preset)).to(dev), dev)
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, betas=ADAM_BETAS)
+    optimizer = make_optimizer(model, 1e-4)
     sampler = EpochBatchSampler(len(data), batch_size, seed=0)
     batches = [batch for _, batch in zip(range(min(warmup + steps, len(sampler))), make_loader(data, sampler))]
     weights = torch.ones(4, device=dev)
