@@ -73,7 +73,9 @@ def test_bench_quick_json_has_the_keys():
                 "expert_mean_abs_speed_diff_mps", "loader_samples_per_s_per_worker",
                 "train_samples_per_s_small_cpu", "train_samples_per_s_paper_cpu", "eval_policy_decisions_per_s_small",
                 "eval_episodes_per_min_expert", "rrd_logging_overhead_fraction",
-                "rrd_logging_overhead_fraction_expert"):
+                "rrd_logging_overhead_fraction_expert", "train_step_ms_total_small_cpu",
+                "train_step_ms_backward_torso_small_cpu", "eval_decision_ms_total_small",
+                "eval_decision_ms_forward_small"):
         assert key in figures and math.isfinite(figures[key]), key
     from planner.precision import cpu_has_native_bf16
 

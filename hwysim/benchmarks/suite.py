@@ -32,6 +32,13 @@ Figures (medians over repeats after warm-up, so that a shared, noisy machine mov
   train_samples_per_s_small_cpu_bf16 / train_samples_per_s_paper_cpu_bf16   the same two with
                               `hwysim train --precision bf16` (bf16 autocast, fp32 attention and loss; planner/
                               precision.py); left out, with a note on stderr, on a CPU without native bf16
+  train_step_ms_<part>_small_cpu   one training step of small swap_aux, batch 256, fp32, split into its parts
+                              (hwysim/benchmarks/train_breakdown.py: loader_render, loader_image_lut, loader_rest,
+                              to_tensors, forward_image_encoder, forward_torso, forward_heads, losses, backward_heads,
+                              backward_torso, backward_image_encoder, optimizer), median ms per part over the steps;
+                              train_step_ms_total_small_cpu the median step (loader included, as --workers 0)
+  eval_decision_ms_<part>_small   the same for one decision step of 150 environments (store, inputs, render,
+                              forward, decision; eval_decision_ms_total_small the median act() call)
   eval_policy_decisions_per_s_small  small swap_aux decisions (history, 6 images, forward) per second, batched
                               over 150 environments deciding every step, as `hwysim eval` batches its default
                               protocol (target >= 5,000); `_50_envs`: the same over 50 (eval's batch before)
@@ -61,6 +68,7 @@ from expert.quality import expert_quality
 from expert.rule_based import ExpertPolicy
 from hwysim.benchmarks.contended import measure_contended
 from hwysim.benchmarks.raster import measure_raster_images_per_s
+from hwysim.benchmarks.train_breakdown import breakdown_eval_decisions, breakdown_train_step
 from hwysim.benchmarks.training import measure_loader_samples_per_s_per_worker, measure_train_samples_per_s
 from hwysim.benchmarks.viz import measure_rrd_logging_overhead
 from hwysim.benchmarks.workloads import collect_config, measure_collect, measure_eval_decisions_per_s, planner_fixture
@@ -229,6 +237,9 @@ def measure_planner(quick: bool) -> dict:
             data, "small", batch_size=256, steps=3 if quick else 6, warmup=warmup)
         results["train_samples_per_s_paper_cpu"] = measure_train_samples_per_s(
             data, "paper", batch_size=256, steps=1 if quick else 4, warmup=warmup)
+        step = breakdown_train_step(data, "small", "swap_aux", batch_size=256, steps=3 if quick else 6, warmup=warmup)
+        results.update({f"train_step_ms_{key}_small_cpu": 1e3 * value for key, value in step["parts_s"].items()})
+        results["train_step_ms_total_small_cpu"] = 1e3 * step["step_s"]
         if cpu_has_native_bf16():
             results["train_samples_per_s_small_cpu_bf16"] = measure_train_samples_per_s(
                 data, "small", batch_size=256, steps=3 if quick else 6, warmup=warmup, precision="bf16")
@@ -238,6 +249,9 @@ def measure_planner(quick: bool) -> dict:
             print("bench: this CPU has no native bf16 (AVX512-BF16/AMX): no train_*_cpu_bf16 keys", file=sys.stderr)
     results["eval_policy_decisions_per_s_small"] = measure_eval_decisions_per_s(model, normaliser,
                                                                                  steps=12 if quick else 40)
+    decision = breakdown_eval_decisions(model, normaliser, steps=12 if quick else 40)
+    results.update({f"eval_decision_ms_{key}_small": 1e3 * value for key, value in decision["parts_s"].items()})
+    results["eval_decision_ms_total_small"] = 1e3 * decision["act_s"]
     results["eval_policy_decisions_per_s_small_50_envs"] = measure_eval_decisions_per_s(
         model, normaliser, steps=12 if quick else 40, n_envs=50)
     results["rrd_logging_overhead_fraction"] = _rrd_overhead(

@@ -23,8 +23,8 @@ The backward boundaries are tensor hooks on the forward's intermediate outputs. 
 runs one thread and, among the ready nodes, the one created last first, so the heads and the neck finish before
 the torso starts and the torso before the image encoder (created first in the forward pass) starts: the three
 backward parts partition the backward pass (a part that came out negative would show that this order did not
-hold). Each part is the median over `steps` steps after `warmup`. "samples/s" is batch / median step (loader included, as
-with --workers 0); "model samples/s" leaves the loader and the tensors out, as `hwysim bench`'s
+hold). Each part is the median over `steps` steps after `warmup`. "samples/s" is batch / median step (loader
+included, as with --workers 0); "model samples/s" leaves the loader and the tensors out, as `hwysim bench`'s
 train_samples_per_s_* keys do.
 
 Decision (`breakdown_eval_decisions`): the small model deciding every step for 150 environments as
@@ -36,6 +36,7 @@ object features and normalisation -> model inputs, outputs -> commands and Bezie
 from __future__ import annotations
 
 import argparse
+import platform
 import statistics
 import sys
 import tempfile
@@ -47,6 +48,7 @@ import torch
 
 from hwysim.benchmarks.training import _bench_data
 from hwysim.benchmarks.workloads import EVAL_BENCH_ENVS, planner_fixture
+from hwysim.dataset.reader import Dataset
 from hwysim.errors import ConfigError
 from hwysim.observe import Observer
 from hwysim.sim import BatchSim
@@ -55,6 +57,7 @@ from planner.cpu_memory import keep_freed_memory
 from planner.data import EpochBatchSampler, make_loader
 from planner.losses import planner_loss
 from planner.model import PRESETS, VARIANTS, Planner, make_config
+from planner.normalise import Normaliser
 from planner.policy import ModelPolicy
 from planner.precision import PRECISIONS, check_precision, forward, prepare_model
 from planner.train_loop import make_optimizer, to_device, training_image_dtype
@@ -94,8 +97,6 @@ def cpu_model_name() -> str:
                 return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    import platform  # lazy: only where /proc/cpuinfo is missing
-
     return platform.processor() or "unknown"
 
 
@@ -337,10 +338,8 @@ def main(argv=None) -> int:
             print(train_table(result))
             if args.decision_steps > 0:
                 if model is None:
-                    from planner.normalise import Normaliser  # lazy: only with --data
-                    from hwysim.dataset.reader import Dataset
-
-                    normaliser = Normaliser.fit(Dataset(data), np.arange(len(Dataset(data))))
+                    dataset = Dataset(data)
+                    normaliser = Normaliser.fit(dataset, np.arange(len(dataset)))
                     torch.manual_seed(0)
                     model = Planner(make_config("swap_aux", "small"))
                 print()
