@@ -83,6 +83,8 @@ from planner.resnet import IMAGE_ENCODERS, SMALL_CNN_STEMS, make_image_encoder
 
 VARIANTS = ("mlp", "transformer", "transformer_aux", "transformer_swap", "swap_aux")
 PRESETS = ("paper", "small")
+# the width SwapBlock.attention_through_token_width pads its queries, keys and values to a multiple of (zeros)
+ATTENTION_WIDTH_MULTIPLE = 16
 AUX_VARIANTS = ("transformer_aux", "swap_aux")
 SWAP_VARIANTS = ("transformer_swap", "swap_aux")
 
@@ -279,10 +281,15 @@ class SwapBlock(nn.Module):
             # x whose gradient must be summed back over the heads. (x's gradient is now summed in another order,
             # within 5e-7, so swap-variant training no longer retraces runs made before this form.) The CPU flash kernel also runs the longer
             # query sequence faster: paper sizes (B 256, H 8, L 106), forward + backward, 105.5 -> 76.4 ms.
-            key = x[:, None]  # (B, 1, L, W + 1), keys and values
-            z = F.scaled_dot_product_attention(query.reshape(B, 1, H * L, W + 1), key, key,
+            # Queries, keys and values padded with zero columns to a multiple of ATTENTION_WIDTH_MULTIPLE: the
+            # zeros add nothing to q k^T and give zero output columns, which are cut off; the CPU flash kernel runs
+            # a head width of 16 about twice as fast as one of 7 (forward + backward, B 256, 212 queries, 106 keys).
+            pad = -(W + 1) % ATTENTION_WIDTH_MULTIPLE
+            key = F.pad(x, (0, pad))[:, None]  # (B, 1, L, P), keys and values; P = W + 1 + pad
+            z = F.scaled_dot_product_attention(F.pad(query.reshape(B, 1, H * L, W + 1), (0, pad)), key, key,
                                                attn_mask=key_valid[:, None, None, :],
-                                               scale=Dh ** -0.5).view(B, H, L, W + 1)  # (B, H, L, W + 1)
+                                               scale=Dh ** -0.5)  # (B, 1, H L, P)
+            z = z[..., :W + 1].reshape(B, H, L, W + 1)  # (B, H, L, W + 1)
             return torch.einsum("bhlk,hkw->blw", z, n) + self.proj.bias  # (B, L, W)
 
     def forward(self, x: torch.Tensor, frame_valid: torch.Tensor, feature_valid: torch.Tensor) -> torch.Tensor:

@@ -159,10 +159,11 @@ def test_attention_runs_over_the_paper_tokens(variant, monkeypatch):
     with torch.no_grad():
         model(*make_inputs(B=2))
     head = cfg.attn_dim // cfg.n_heads
-    # a feature block attends in its token width plus one (T + 1 = 7 < head width; see the next test), with its
-    # heads' queries as one sequence of H F queries over the F feature tokens shared by every head
+    # a feature block attends in its token width plus one (T + 1 = 7 < head width; see the next test), padded
+    # with zero columns to 16 (ATTENTION_WIDTH_MULTIPLE), with its heads' queries as one sequence of H F queries
+    # over the F feature tokens shared by every head
     time_call = ((2, cfg.n_heads, T, head), (2, cfg.n_heads, T, head))
-    feature_call = ((2, 1, cfg.n_heads * F, T + 1), (2, 1, F, T + 1))
+    feature_call = ((2, 1, cfg.n_heads * F, 16), (2, 1, F, 16))
     expected = [time_call if axis == "time" else feature_call for axis in cfg.block_axes]
     assert seen == expected
     if variant == "mlp":
