@@ -263,7 +263,8 @@ class SwapBlock(nn.Module):
                 = sum_h softmax((x M_h) x^T / sqrt(Dh)) x N_h + b_o     N_h = Wv_h^T Wo_h^T (W + 1, W)
         So one attention per head runs with queries x M_h, keys and values x, all (B, H, L, W + 1), and the
         (B, L, 3 A) projection never exists. Exact (up to rounding) for any W; cheaper when W + 1 < Dh,
-        which is the feature block (W = T = 6 against Dh = 32 or 64): 7 / Dh of the products and memory.
+        which is the feature block (W = T = 6 against Dh = 32 or 64): 7 / Dh of the products and memory (the
+        attention itself runs padded to a width of 16, below, which the CPU kernel runs faster than 7).
         """
         B, L, W = seq.shape
         H, Dh = self.n_heads, self.attn_dim // self.n_heads
