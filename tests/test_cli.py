@@ -80,3 +80,7 @@ def test_bench_quick_json_has_the_keys():
     for key in ("train_samples_per_s_small_cpu_bf16", "train_samples_per_s_paper_cpu_bf16"):
         assert (key in figures and math.isfinite(figures[key])) == cpu_has_native_bf16(), key
     assert figures["sim_vehicle_updates_per_s"] > 0 and figures["collect_samples_per_s"] > 0
+    from hwysim.benchmarks.kernels import STAGES
+
+    for name in (*STAGES, "sum_of_kernels", "full_step", "dispatch", "observation"):  # the per-kernel table
+        assert figures[f"sim_ns_per_vehicle_{name}"] >= 0.0, name

@@ -41,6 +41,8 @@ Figures (medians over repeats after warm-up, so that a shared, noisy machine mov
   rrd_logging_overhead_fraction_expert   the same with the expert, the cheapest policy: the worst case
   gym_vector_env_steps_per_s / gym_vector_vehicle_updates_per_s / gym_single_env_steps_per_s
                               the Gymnasium environments (hwysim/benchmarks/gym.py; only with the `gym` extra)
+  sim_ns_per_vehicle_* / gym_overhead_ns_per_env_*   where a step's time goes, stage by stage, and the vector
+                              env's own work per decision, part by part (hwysim/benchmarks/kernels.py)
   *_contended, *_contended_fraction, collect_two_shards_*   beside a busy process / two shards (contended.py)
 """
 from __future__ import annotations
@@ -60,6 +62,7 @@ import numpy as np
 from expert.quality import expert_quality
 from expert.rule_based import ExpertPolicy
 from hwysim.benchmarks.contended import measure_contended
+from hwysim.benchmarks.kernels import benchmark_sim
 from hwysim.benchmarks.raster import measure_raster_images_per_s
 from hwysim.benchmarks.training import measure_loader_samples_per_s_per_worker, measure_train_samples_per_s
 from hwysim.benchmarks.viz import measure_rrd_logging_overhead
@@ -268,6 +271,7 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
     results["sim_env_steps_per_s"] = fused["env_steps_per_s"]
     results["sim_vehicle_updates_per_s_one_step_calls"] = single["updates_per_s"]
     results["vehicles_per_env"] = fused["vehicles_per_env"]
+    results.update(benchmark_sim(rounds=10 if quick else 40, track_name=track_name))
     if quick:
         results.update(measure_traffic_collisions(track_name, n_envs=16, steps=1000))
         results.update(measure_right_pass_share(track_name, n_envs=16, steps=1500))
@@ -294,6 +298,8 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         measure_gym = None
     if measure_gym is not None:
         results.update(measure_gym(quick=quick, track_name=track_name))
+        from hwysim.benchmarks.kernels import benchmark_gym
+        results.update(benchmark_gym(decisions=20 if quick else 60, repeats=3 if quick else 5, track_name=track_name))
     results.update(measure_contended(results, quick, track_name))  # last: it starts a busy process beside this one
     return results
 

@@ -1,0 +1,85 @@
+"""The per-kernel cost table (hwysim/benchmarks/kernels.py): its stages are the step's own, in the step's order,
+and the tool gives every key with non-negative figures on a tiny batch. No timed assertions."""
+import json
+
+import numpy as np
+import pytest
+
+from hwysim.benchmarks.kernels import (
+    GYM_PARTS, STAGES, Scratch, benchmark_sim, compiled, main, stage_args, state_arrays,
+)
+from hwysim.params import SimParams
+from hwysim.sim import BatchSim
+from hwysim.track import load_track
+
+SIM_KEYS = [f"sim_ns_per_vehicle_{name}" for name in
+            (*STAGES, "sum_of_kernels", "full_step", "dispatch", "observation")]
+
+
+def _twins(n_envs=4, density=30.0, max_steps=400):
+    """Two identical batches; a short step budget so that episodes end (and are skipped) within the test."""
+    params = SimParams(max_steps=max_steps)
+    sims = [BatchSim(load_track("train"), n_envs, max_density_per_km=density, params=params) for _ in range(2)]
+    for sim in sims:
+        sim.reset(np.arange(n_envs), np.linspace(10.0, density, n_envs), seed=5)
+    return sims
+
+
+def _assert_same_state(a: BatchSim, b: BatchSim, where):
+    for name, array in a.snapshot().items():
+        assert np.array_equal(array, b.snapshot()[name]), (where, name)
+
+
+def test_timed_stage_calls_reproduce_the_production_step():
+    """Each stage's timed call (its compiled entry, on a copy of the state before it) leaves exactly the state
+    the dispatcher call on the batch leaves, and the stages chained give step_batch's state, bit for bit, for
+    every step, including the steps after episodes ended (budget of 400 steps, runs to 420)."""
+    production, staged = _twins()
+    scratch = Scratch(staged.n_envs, staged.road.lane_offset.shape[0], staged.capacity)
+    copy_state = [a.copy() for a in state_arrays(staged)]
+    copy_scratch = [a.copy() for a in scratch.arrays()]
+    copy_args = stage_args(staged, copy_state, copy_scratch)
+    entries = {name: compiled(stage, copy_args) for name, stage in STAGES.items()}
+    args = stage_args(staged, state_arrays(staged), scratch.arrays())
+    for step in range(420):
+        production.step()
+        check = step % 50 == 0 or step >= 395
+        for name, stage in STAGES.items():
+            if check:
+                for target, source in zip(copy_state + copy_scratch, state_arrays(staged) + scratch.arrays()):
+                    np.copyto(target, source)
+                entries[name](*copy_args)
+            stage(*args)
+            if check:
+                for copied, original in zip(copy_state + copy_scratch, state_arrays(staged) + scratch.arrays()):
+                    assert np.array_equal(copied, original), (step, name)
+        _assert_same_state(production, staged, step)
+    assert staged.episodes.done.all() and staged.episodes.step.max() == 400  # the last 20 steps skipped them all
+
+
+def test_table_gives_every_key_non_negative():
+    results = benchmark_sim(n_envs=2, vehicles=8, rounds=2, repeats=1, warmup_steps=5)
+    for key in SIM_KEYS:
+        assert key in results and np.isfinite(results[key]) and results[key] >= 0.0, key
+    parts = sum(results[f"sim_ns_per_vehicle_{name}"] for name in STAGES)
+    assert results["sim_ns_per_vehicle_sum_of_kernels"] == pytest.approx(parts)
+
+
+def test_gym_overhead_gives_every_part():
+    pytest.importorskip("gymnasium")
+    from hwysim.benchmarks.kernels import benchmark_gym
+
+    results = benchmark_gym(n_envs=2, decisions=2, repeats=1)
+    for name in (*GYM_PARTS, "other", "total"):
+        key = f"gym_overhead_ns_per_env_{name}"
+        assert key in results and results[key] >= 0.0, key
+    assert results["gym_sim_ns_per_env_substeps"] > 0.0
+
+
+def test_command_line(capsys):
+    assert main(["--envs", "2", "--vehicles", "6", "--rounds", "1", "--repeats", "1", "--gym-envs", "0",
+                 "--json"]) == 0
+    results = json.loads(capsys.readouterr().out)
+    assert all(results[key] >= 0.0 for key in SIM_KEYS)
+    assert main(["--envs", "0"]) == 2
+    assert "must be" in capsys.readouterr().err
