@@ -103,27 +103,33 @@ def contested_lane(vf, ei):
 
 
 @hot_kernel
-def move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, dt, lookahead_brake, i):
-    """Apply vf[F_ACCEL, i] for one step of dt [s]: speed, arc length (wrapped), distance, lateral motion,
-    refresh (lookahead_brake [m/s2]: params.zone_lookahead_brake)."""
-    v_new, distance = ballistic_update(vf[F_V, i], vf[F_ACCEL, i], dt)
-    ds_ref = distance / (1.0 - vf[F_KAPPA, i] * vf[F_D, i])
-    s = vf[F_S, i] + ds_ref
-    if s >= ref_length:
-        s -= ref_length
-    vf[F_S, i] = s
-    vf[F_V, i] = v_new
-    vf[F_TRAVELLED, i] += ds_ref
-    if vf[F_LC_COOLDOWN, i] > 0.0:
-        vf[F_LC_COOLDOWN, i] -= dt
-    if vf[F_LC_DURATION, i] > 0.0:
-        vf[F_LC_ELAPSED, i] += dt
-        if vf[F_LC_ELAPSED, i] >= vf[F_LC_DURATION, i] - 1e-9:
-            vi[I_LANE_FROM, i] = vi[I_LANE, i]
-            vf[F_LC_ELAPSED, i] = 0.0
-            vf[F_LC_DURATION, i] = 0.0
-    vf[F_D, i] = lateral_offset(vf, vi, lane_offset, i)
-    refresh_vehicle(vf, vi, ef, segs, zones, cells, ref_length, lookahead_brake, i)
+def move_all(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, dt, lookahead_brake, count):
+    """Apply vf[F_ACCEL, i] for one step of dt [s] to every slot i < count: speed, arc length (wrapped),
+    distance, lateral motion, refresh (lookahead_brake [m/s2]: params.zone_lookahead_brake).
+
+    The loop is inside the kernel and the per-vehicle work written out in it: a call per vehicle to a kernel
+    that takes these seven arrays costs about as much as the work itself (hwysim.benchmarks.kernels, stage
+    kinematics).
+    """
+    for i in range(count):
+        v_new, distance = ballistic_update(vf[F_V, i], vf[F_ACCEL, i], dt)
+        ds_ref = distance / (1.0 - vf[F_KAPPA, i] * vf[F_D, i])
+        s = vf[F_S, i] + ds_ref
+        if s >= ref_length:
+            s -= ref_length
+        vf[F_S, i] = s
+        vf[F_V, i] = v_new
+        vf[F_TRAVELLED, i] += ds_ref
+        if vf[F_LC_COOLDOWN, i] > 0.0:
+            vf[F_LC_COOLDOWN, i] -= dt
+        if vf[F_LC_DURATION, i] > 0.0:
+            vf[F_LC_ELAPSED, i] += dt
+            if vf[F_LC_ELAPSED, i] >= vf[F_LC_DURATION, i] - 1e-9:
+                vi[I_LANE_FROM, i] = vi[I_LANE, i]
+                vf[F_LC_ELAPSED, i] = 0.0
+                vf[F_LC_DURATION, i] = 0.0
+        vf[F_D, i] = lateral_offset(vf, vi, lane_offset, i)
+        refresh_vehicle(vf, vi, ef, segs, zones, cells, ref_length, lookahead_brake, i)
 
 
 @hot_kernel
@@ -161,9 +167,7 @@ def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, p
 
     occupied_lane_leaders(vf, vi, lane_offset, ref_length, count, lane_last, leader, gap, left_leader, left_gap)
     accelerate_all(vf, vi, params, count, leader, gap, left_leader, left_gap)
-    dt, lookahead_brake = params.dt, params.zone_lookahead_brake
-    for i in range(count):
-        move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, dt, lookahead_brake, i)
+    move_all(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params.dt, params.zone_lookahead_brake, count)
     resort(vf, vi, count)
 
     other, kind, new_traffic = detect_collisions(vf, vi, ref_length, count,

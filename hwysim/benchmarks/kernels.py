@@ -48,7 +48,7 @@ from hwysim.state import (
     EI_DONE_REASON, EI_EVENTS, EI_STEP, EI_TRAFFIC_COLLISIONS, EV_COLLISION, EV_LAP, EV_TIMEOUT,
     F_LC_COOLDOWN, F_LC_DURATION, F_LC_ELAPSED, F_TRAVELLED, F_V_DESIRED, I_LANE, I_LANE_FROM,
 )
-from hwysim.step import accelerate_all, apply_incident, contested_lane, move_vehicle, step_batch
+from hwysim.step import accelerate_all, apply_incident, contested_lane, move_all, step_batch
 from hwysim.track import load_track
 from hwysim.travel_assist import travel_assist_step
 
@@ -153,14 +153,12 @@ def stage_idm(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane
 @njit(cache=True)
 def stage_kinematics(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length,
                      params, decision_steps, events, contested, lane_last, leader, gap, left_leader, left_gap):
-    dt, lookahead_brake = params.dt, params.zone_lookahead_brake
     for e in range(env_i.shape[0]):
         ei = env_i[e]
         if ei[EI_DONE] != 0:
             continue
-        vf, vi, ef = vehicle_f[e], vehicle_i[e], env_f[e]
-        for i in range(ei[EI_COUNT]):
-            move_vehicle(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, dt, lookahead_brake, i)
+        move_all(vehicle_f[e], vehicle_i[e], env_f[e], segs, zones, cells, lane_offset, ref_length, params.dt,
+                 params.zone_lookahead_brake, ei[EI_COUNT])
 
 
 @njit(cache=True)
