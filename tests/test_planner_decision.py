@@ -225,3 +225,24 @@ def test_record_drives_with_the_decision_layer_and_reports_it(planner_tiny_check
                  str(tmp_path / "rec"), "--decision-cooldown", "1.5", "--json"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["decision"] == {**DecisionSettings().to_dict(), "cooldown_s": 1.5} and len(result["files"]) == 1
+
+
+def test_closed_loop_sweep_drives_every_setting_on_the_training_track(planner_tiny_checkpoint, tmp_path, capsys):
+    import json
+
+    from planner.diagnostics.closed_loop_sweep import main as sweep_main
+
+    out = tmp_path / "closed.json"
+    assert sweep_main(["--checkpoint", f"tiny={planner_tiny_checkpoint}", "--setting", "argmax",
+                       "--setting", "hold=100000", "--densities", "15", "--episodes", "2", "--max-steps", "600",
+                       "--out", str(out)]) == 0
+    rows = json.loads(out.read_text())["rows"]
+    assert [(r["policy"], r["setting"]) for r in rows] == [("expert", "-"), ("tiny", "argmax"),
+                                                         ("tiny", "hold=100000")]
+    assert len(capsys.readouterr().out.splitlines()) == 2 + 3
+    # a hold longer than the episode: the model never requests a change, so it neither changes nor is refused
+    assert rows[2]["lane_changes"] == 0 and rows[2]["ta_failures"] == 0
+    assert sweep_main(["--checkpoint", str(planner_tiny_checkpoint), "--track", "eval"]) == 2
+    assert "eval" in capsys.readouterr().err
+    assert sweep_main(["--checkpoint", str(planner_tiny_checkpoint), "--setting", "hold=2,speed=3"]) == 2
+    assert "speed" in capsys.readouterr().err
