@@ -1,14 +1,14 @@
 """The planner's training throughput on a GPU (bf16 autocast, DataLoader workers): one short run for a lent device.
 
     python -m hwysim.benchmarks.gpu_throughput [--device cuda] [--preset paper] [--workers 0,4,8] [--steps 300]
-                                      [--episodes 48] [--steps-per-episode 2000] [--out DIR]
+                                      [--batch 256] [--episodes 48] [--steps-per-episode 2000] [--out DIR]
 
 1. Collects an expert dataset into OUT/data (--episodes x --steps-per-episode on the train track; 48 x 2000:
    about 94 k samples).
 2. The optimiser step alone (hwysim.benchmarks.training.measure_train_samples_per_s, as `hwysim bench` measures it on
-   the CPU): swap_aux of --preset, batch 256, fp32 and bf16, median of 10 steps after 5 warm-up steps.
+   the CPU): swap_aux of --preset, batch --batch (256), fp32 and bf16, median of 10 steps after 5 warm-up steps.
 3. End to end, for each --workers W: `hwysim train`'s training loop (planner/train.train) with --precision bf16,
-   batch 256, --steps steps, validated every steps / 3 on 2 batches. Each of the three segments between
+   batch --batch, --steps steps, validated every steps / 3 on 2 batches. Each of the three segments between
    validations reports its own samples/s (the loader's workers restart at each); the first holds the
    warm-up, so the figure is the median of the other two.
 
@@ -36,7 +36,7 @@ from hwysim.errors import ConfigError
 from planner.precision import check_precision
 from planner.train import TrainOptions, train
 
-BATCH = 256
+BATCH = 256  # the paper's per-device batch and `hwysim bench`'s
 
 
 def collect_data(out: Path, episodes: int, steps_per_episode: int) -> int:
@@ -45,12 +45,12 @@ def collect_data(out: Path, episodes: int, steps_per_episode: int) -> int:
     return int(summary["samples"])
 
 
-def model_step_rates(data: Path, preset: str, device: str) -> dict:
+def model_step_rates(data: Path, preset: str, device: str, batch: int = BATCH) -> dict:
     """Samples/s of the optimiser step alone, fp32 and bf16 (None where bf16 is not native)."""
     rates = {}
     for precision in ("fp32", "bf16"):
         try:
-            rates[precision] = measure_train_samples_per_s(data, preset, batch_size=BATCH, steps=10, warmup=5,
+            rates[precision] = measure_train_samples_per_s(data, preset, batch_size=batch, steps=10, warmup=5,
                                                            device=device, precision=precision)
         except ConfigError as error:
             rates[precision] = None
@@ -59,13 +59,13 @@ def model_step_rates(data: Path, preset: str, device: str) -> dict:
 
 
 def end_to_end_rate(data: Path, out: Path, preset: str, device: str, workers: int, steps: int,
-                    precision: str) -> dict:
+                    precision: str, batch: int = BATCH) -> dict:
     """`hwysim train`'s loop with `workers` loader processes: samples/s of each segment between validations."""
     segment = max(1, steps // 3)
     shutil.rmtree(out, ignore_errors=True)  # this script's own run folder from an earlier call
     started = time.perf_counter()
     summary = train(TrainOptions(data=str(data), out=str(out), model="swap_aux", preset=preset, epochs=1000,
-                                 batch_size=BATCH, seed=0, workers=workers, max_steps=3 * segment,
+                                 batch_size=batch, seed=0, workers=workers, max_steps=3 * segment,
                                  val_every=segment, limit_val_batches=2, precision=precision, device=device,
                                  progress=False, rerun=False))
     rates = [float(record["samples_per_s"]) for record in summary["history"]]
@@ -81,6 +81,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--preset", default="paper", choices=("paper", "small"), help="model preset (default: paper)")
     parser.add_argument("--workers", default="0,4,8", help="comma-separated DataLoader worker counts (default: 0,4,8)")
     parser.add_argument("--steps", type=int, default=300, help="optimiser steps per end-to-end run (default: 300)")
+    parser.add_argument("--batch", type=int, default=BATCH, help=f"samples per step (default: {BATCH})")
     parser.add_argument("--episodes", type=int, default=48, help="expert episodes to collect (default: 48)")
     parser.add_argument("--steps-per-episode", type=int, default=2000, help="steps per episode (default: 2000)")
     parser.add_argument("--out", default="gpu-throughput", help="output directory (default: gpu-throughput)")
@@ -89,8 +90,10 @@ def main(argv=None) -> dict:
         workers = [int(w) for w in args.workers.split(",")]
     except ValueError:
         parser.error(f"--workers must be comma-separated whole numbers, got {args.workers!r}")
-    if any(w < 0 for w in workers) or args.steps < 3 or args.episodes < 2 or args.steps_per_episode < 700:
-        parser.error("--workers must be >= 0, --steps >= 3, --episodes >= 2 and --steps-per-episode >= 700")
+    if any(w < 0 for w in workers) or args.steps < 3 or args.batch < 2 or args.episodes < 2 \
+            or args.steps_per_episode < 700:
+        parser.error("--workers must be >= 0, --steps >= 3, --batch >= 2, --episodes >= 2 and "
+                     "--steps-per-episode >= 700")
     if args.device == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda, but torch sees no CUDA device (use --device cpu)")
     out = Path(args.out)
@@ -104,10 +107,10 @@ def main(argv=None) -> dict:
         precision = "fp32"  # a device without native bf16: the end-to-end runs in fp32
     result = {
         "device": torch.cuda.get_device_name(0) if args.device == "cuda" else "cpu",
-        "torch": str(torch.__version__), "preset": args.preset, "batch": BATCH,
-        "model_step_samples_per_s": model_step_rates(data, args.preset, args.device),
-        "end_to_end": [end_to_end_rate(data, out / f"run-w{w}", args.preset, args.device, w, args.steps, precision)
-                       for w in workers],
+        "torch": str(torch.__version__), "preset": args.preset, "batch": args.batch,
+        "model_step_samples_per_s": model_step_rates(data, args.preset, args.device, args.batch),
+        "end_to_end": [end_to_end_rate(data, out / f"run-w{w}", args.preset, args.device, w, args.steps, precision,
+                                       args.batch) for w in workers],
     }
     text = json.dumps(result, indent=1)
     write_text_atomic(out / "gpu_throughput.json", text + "\n")

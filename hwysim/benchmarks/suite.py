@@ -237,10 +237,11 @@ def measure_planner(quick: bool) -> dict:
         # warm-up: oneDNN builds its kernels for each new shape and precision in the first steps (with one
         # warm-up step the paper preset's bf16 figure read 96 samples/s, against 135-144 from the third step on)
         warmup = 1 if quick else 3
+        paper_batch = 64 if quick else 256  # --quick: a ResNet-18 step of 256 samples alone takes ~10 s on 2 cores
         results["train_samples_per_s_small_cpu"] = measure_train_samples_per_s(
             data, "small", batch_size=256, steps=3 if quick else 6, warmup=warmup)
         results["train_samples_per_s_paper_cpu"] = measure_train_samples_per_s(
-            data, "paper", batch_size=256, steps=1 if quick else 4, warmup=warmup)
+            data, "paper", batch_size=paper_batch, steps=1 if quick else 4, warmup=warmup)
         step = breakdown_train_step(data, "small", "swap_aux", batch_size=256, steps=3 if quick else 6, warmup=warmup)
         results.update({f"train_step_ms_{key}_small_cpu": 1e3 * value for key, value in step["parts_s"].items()})
         results["train_step_ms_total_small_cpu"] = 1e3 * step["step_s"]
@@ -248,7 +249,7 @@ def measure_planner(quick: bool) -> dict:
             results["train_samples_per_s_small_cpu_bf16"] = measure_train_samples_per_s(
                 data, "small", batch_size=256, steps=3 if quick else 6, warmup=warmup, precision="bf16")
             results["train_samples_per_s_paper_cpu_bf16"] = measure_train_samples_per_s(
-                data, "paper", batch_size=256, steps=1 if quick else 4, warmup=warmup, precision="bf16")
+                data, "paper", batch_size=paper_batch, steps=1 if quick else 4, warmup=warmup, precision="bf16")
         else:
             print("bench: this CPU has no native bf16 (AVX512-BF16/AMX): no train_*_cpu_bf16 keys", file=sys.stderr)
     results["eval_policy_decisions_per_s_small"] = measure_eval_decisions_per_s(model, normaliser,
