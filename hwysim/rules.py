@@ -59,33 +59,6 @@ def signed_ahead(vf, ref_length, j):
 
 
 @hot_kernel
-def right_lane_free(vf, vi, lane_offset, ref_length, count, horizon, rear_gap, rear_ttc):
-    """True when the ego is left of the rightmost lane and the lane to its right is free (module docstring)."""
-    ego_lane = centre_lane(lane_offset, vf[F_D, EGO])
-    if ego_lane == 0:
-        return False
-    k = ego_lane - 1
-    v_ego = vf[F_V, EGO]
-    scale = 1.0 - vf[F_KAPPA, EGO] * lane_offset[k]  # reference -> lane k distance near the ego
-    for j in range(1, count):
-        if centre_lane(lane_offset, vf[F_D, j]) != k and vi[I_LANE, j] != k:
-            continue
-        centre = signed_ahead(vf, ref_length, j) * scale
-        half_lengths = 0.5 * (vf[F_LENGTH, EGO] + vf[F_LENGTH, j])
-        if centre >= 0.0:
-            if centre - half_lengths < v_ego * horizon:
-                return False
-        else:
-            gap = -centre - half_lengths
-            if gap < rear_gap:
-                return False
-            closing = vf[F_V, j] - v_ego
-            if closing > 0.0 and gap < rear_ttc * closing:
-                return False
-    return True
-
-
-@hot_kernel
 def rules_step_env(vf, vi, lane_offset, ref_length, count, prev_delta, followed_lane, congestion_speed,
                    follow_range, horizon, rear_gap, rear_ttc, counts):
     """One step of the rule measures for one environment, after the simulator step.
@@ -94,11 +67,17 @@ def rules_step_env(vf, vi, lane_offset, ref_length, count, prev_delta, followed_
     lane when it last followed each slot, NO_LANE if it has not since the last pass (updated here).
     counts (N_COUNTS,) int64 += this step's [overtakes, right passes, keep-right violation (0/1), ego in the
     rightmost lane (0/1)] (columns C_*).
+
+    One pass over the vehicles: the passes, the ego's leader and the keep-right test share each vehicle's
+    distance and lane (tests/rules_reference.py holds the obvious form of each measure).
     """
     ego_lane = centre_lane(lane_offset, vf[F_D, EGO])
     v_ego = vf[F_V, EGO]
     quarter = 0.25 * ref_length
     leader, leader_gap = -1, follow_range
+    right = ego_lane - 1  # the lane to the ego's right, -1 in the rightmost lane
+    right_free = right >= 0
+    scale = 1.0 - vf[F_KAPPA, EGO] * lane_offset[right] if right_free else 1.0  # reference -> lane `right`
     for j in range(1, count):
         delta = signed_ahead(vf, ref_length, j)
         lane_j = centre_lane(lane_offset, vf[F_D, j])
@@ -114,9 +93,20 @@ def rules_step_env(vf, vi, lane_offset, ref_length, count, prev_delta, followed_
             gap = delta - 0.5 * (vf[F_LENGTH, EGO] + vf[F_LENGTH, j])
             if gap < leader_gap:
                 leader, leader_gap = j, gap
+        if right_free and (lane_j == right or vi[I_LANE, j] == right):
+            centre = delta * scale
+            half_lengths = 0.5 * (vf[F_LENGTH, EGO] + vf[F_LENGTH, j])
+            if centre >= 0.0:
+                if centre - half_lengths < v_ego * horizon:
+                    right_free = False
+            else:
+                rear = -centre - half_lengths
+                closing = vf[F_V, j] - v_ego
+                if rear < rear_gap or (closing > 0.0 and rear < rear_ttc * closing):
+                    right_free = False
     if leader >= 0:
         followed_lane[leader] = ego_lane
-    if right_lane_free(vf, vi, lane_offset, ref_length, count, horizon, rear_gap, rear_ttc):
+    if right_free:
         counts[C_KEEP_RIGHT] += 1
     if ego_lane == 0:
         counts[C_RIGHTMOST] += 1
