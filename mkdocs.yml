@@ -94,3 +94,4 @@ nav:
   - Results:
       - Performance: results/performance.md
       - Ablation: results/ablation.md
+      - Decisions: results/decisions.md

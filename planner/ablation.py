@@ -114,6 +114,8 @@ class AblationSettings:
 
     @classmethod
     def from_dict(cls, data: dict) -> "AblationSettings":
+        if "decision" not in data:  # an ablation.json from before the decision layer: its models ran the argmax
+            data = {**data, "decision": DecisionSettings.argmax().to_dict()}
         return cls(**data)
 
 

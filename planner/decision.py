@@ -22,8 +22,11 @@ inside ModelPolicy, so eval, record and collect use the same rule. At every deci
                           after a request toward a lane the observation marks missing (refused outright). The
                           vote keeps counting; the request waits.
 
-Defaults (bias 0, tau 0, hold 1, threshold 0, cool-down 0) are the plain argmax bit for bit: no arithmetic
-touches the logits, every vote is sent at once and nothing blocks. All state is per environment and reset at
+Defaults: hold 5 decisions and a 3 s cool-down, nothing else (the choice measured in closed loop on the
+training track against the plain argmax and the other settings, at four training budgets:
+docs/results/decisions.md). DecisionSettings.argmax() (bias 0, tau 0, hold 1, threshold 0, cool-down 0) is the
+paper's plain argmax bit for bit: no arithmetic touches the logits, every vote is sent at once and nothing
+blocks. All state is per environment and reset at
 episode start (`reset`). Times are counted in simulator steps since the episode start (the policy's clock).
 """
 from __future__ import annotations
@@ -43,9 +46,14 @@ class DecisionSettings:
     bias_left: float = 0.0  # added to the left logit
     bias_right: float = 0.0  # added to the right logit
     prior_tau: float = 0.0  # tau of the logit adjustment: tau * log(prior) is subtracted
-    hold: int = 1  # decisions in a row (threshold 0) or the probability window (threshold > 0)
+    hold: int = 5  # decisions in a row (threshold 0) or the probability window (threshold > 0)
     threshold: float = 0.0  # 0: argmax votes; in (0, 1]: windowed mean probability of a change
-    cooldown_s: float = 0.0  # [s] no request after a refused or failed one
+    cooldown_s: float = 3.0  # [s] no request after a refused or failed one
+
+    @classmethod
+    def argmax(cls) -> "DecisionSettings":
+        """The paper's rule: every decision's argmax is the request (no hold, no cool-down)."""
+        return cls(hold=1, cooldown_s=0.0)
 
     def validate(self) -> None:
         """ValueError (one line) on a setting outside its range; the CLI checks the same in checks.py."""
@@ -61,7 +69,7 @@ class DecisionSettings:
 
     @property
     def is_plain_argmax(self) -> bool:
-        return self == DecisionSettings()
+        return self == DecisionSettings.argmax()
 
     def to_dict(self) -> dict:
         return asdict(self)

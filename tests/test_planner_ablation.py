@@ -15,6 +15,7 @@ import pytest
 from hwysim.cli import main
 from hwysim.eval_protocol import BUILTIN_POLICIES
 from planner.ablation_report import bootstrap_interval
+from planner.decision import DecisionSettings
 
 TINY = ["--variants", "mlp,transformer", "--seeds", "2", "--samples", "8", "--batch-size", "4", "--val-batches", "1",
         "--episodes", "1", "--densities", "5,15,25", "--eval-max-steps", "250", "--eval-envs", "3", "--no-progress"]
@@ -332,8 +333,10 @@ def test_old_settings_are_the_single_budget_ablation_they_ran():
     old = {k: v for k, v in asdict(new).items() if k not in ("class_weights", "decision", "decision_period",
                                                                "budgets")}
     settings = AblationSettings.from_dict(old)  # an ablation.json from before the flags
-    assert asdict(settings) == asdict(new) and budgets_of(settings) == []
+    assert {**asdict(settings), "decision": None} == {**asdict(new), "decision": None} and budgets_of(settings) == []
+    # its models ran the argmax (the decision layer came later); a new ablation gets the layer's defaults
     assert settings.class_weights == "inverse-frequency" and settings.decision_settings.is_plain_argmax
+    assert new.decision_settings == DecisionSettings()
 
 
 def test_curve_table_from_hand_made_episodes():

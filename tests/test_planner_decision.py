@@ -1,5 +1,7 @@
 """The decision layer (planner/decision.py): hand-made logit sequences, and once through the real rollout."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -8,6 +10,11 @@ from hwysim.state import CMD_KEEP, CMD_LEFT, CMD_RIGHT, TA_FAILED, TA_NONE
 from planner.decision import LABEL_TO_COMMAND, DecisionLayer, DecisionSettings, logit_offset
 
 K, L, R = int(CMD_KEEP), int(CMD_LEFT), int(CMD_RIGHT)
+ARGMAX = DecisionSettings.argmax()  # the paper's rule: the base that each unit test below changes one part of
+
+
+def setting(**changes) -> DecisionSettings:
+    return replace(ARGMAX, **changes)
 KEEP_LOGITS, LEFT_LOGITS, RIGHT_LOGITS = [3.0, 0.0, 0.0, 0.0], [0.0, 3.0, 0.0, 0.0], [0.0, 0.0, 3.0, 0.0]
 
 
@@ -21,14 +28,22 @@ def run(layer, sequence, env=0, start_step=0, every=5, available=True):
     return requests
 
 
-def test_defaults_are_the_plain_argmax_bit_for_bit():
+def test_the_defaults_hold_5_decisions_and_cool_down_3_s_and_the_flags_share_them():
+    from hwysim.commands.decision_flags import FLAGS
+
+    assert DecisionLayer(1).settings == DecisionSettings(hold=5, cooldown_s=3.0) == DecisionSettings()
+    assert not DecisionSettings().is_plain_argmax and DecisionSettings.argmax().is_plain_argmax
+    assert {field: default for field, _, default, _ in FLAGS.values()} == DecisionSettings().to_dict()
+
+
+def test_the_argmax_setting_is_the_plain_argmax_bit_for_bit():
     rng = np.random.default_rng(0)
     logits = np.round(rng.normal(size=(500, 3, 4)), 1).astype(np.float32)  # rounded: ties occur
-    layer = DecisionLayer(3)
+    layer = DecisionLayer(3, DecisionSettings.argmax())
     assert layer.settings.is_plain_argmax and layer.offset is None
     for k, batch in enumerate(logits):
         envs, steps = np.arange(3), np.full(3, 5 * k)
-        layer.observe(envs, np.full(3, TA_FAILED), steps)  # no cool-down by default
+        layer.observe(envs, np.full(3, TA_FAILED), steps)  # no cool-down in the argmax setting
         got = layer.decide(envs, batch, steps, np.zeros(3, bool), np.zeros(3, bool))
         want = LABEL_TO_COMMAND[torch.from_numpy(batch).argmax(dim=-1).numpy()]
         assert np.array_equal(got, want)
@@ -36,32 +51,32 @@ def test_defaults_are_the_plain_argmax_bit_for_bit():
 
 def test_a_bias_flips_the_argmax():
     logits = [2.0, 1.5, -5.0, 0.0]  # keep by 0.5
-    assert run(DecisionLayer(1), [logits]) == [K]
-    assert run(DecisionLayer(1, DecisionSettings(bias_left=0.6)), [logits]) == [L]
-    assert run(DecisionLayer(1, DecisionSettings(bias_left=0.4)), [logits]) == [K]
-    assert run(DecisionLayer(1, DecisionSettings(bias_right=7.1)), [logits]) == [R]
+    assert run(DecisionLayer(1, ARGMAX), [logits]) == [K]
+    assert run(DecisionLayer(1, setting(bias_left=0.6)), [logits]) == [L]
+    assert run(DecisionLayer(1, setting(bias_left=0.4)), [logits]) == [K]
+    assert run(DecisionLayer(1, setting(bias_right=7.1)), [logits]) == [R]
 
 
 def test_the_prior_adjustment_subtracts_tau_log_prior():
     counts = [900, 50, 50, 0]  # prior 0.9, 0.05, 0.05; the empty class borrows the smallest count
-    offset = logit_offset(DecisionSettings(prior_tau=1.0), counts)
+    offset = logit_offset(setting(prior_tau=1.0), counts)
     assert np.allclose(offset, -np.log([0.9, 0.05, 0.05, 0.05]))
     counts = [900, 50, 30, 20]  # offsets 0.105, 2.996, 3.507, 3.912
     logits = [2.0, -0.5, -1.5, -5.0]  # keep wins by 2.5; adjusted: 2.105, 2.496, 2.007, -1.088
-    assert run(DecisionLayer(1, DecisionSettings(prior_tau=1.0), counts), [logits]) == [L]
-    assert run(DecisionLayer(1, DecisionSettings(prior_tau=0.5), counts), [logits]) == [K]  # 2.053 vs 0.998
-    assert run(DecisionLayer(1, DecisionSettings(prior_tau=-1.0), counts), [[0.0, 2.0, 0.0, 0.0]]) == [K]
+    assert run(DecisionLayer(1, setting(prior_tau=1.0), counts), [logits]) == [L]
+    assert run(DecisionLayer(1, setting(prior_tau=0.5), counts), [logits]) == [K]  # 2.053 vs 0.998
+    assert run(DecisionLayer(1, setting(prior_tau=-1.0), counts), [[0.0, 2.0, 0.0, 0.0]]) == [K]
     with pytest.raises(ValueError, match="class counts"):
-        DecisionLayer(1, DecisionSettings(prior_tau=1.0))
+        DecisionLayer(1, setting(prior_tau=1.0))
 
 
 def test_hysteresis_needs_k_consecutive_votes_and_restarts_after_a_request():
-    layer = DecisionLayer(1, DecisionSettings(hold=3))
+    layer = DecisionLayer(1, setting(hold=3))
     votes = [LEFT_LOGITS, LEFT_LOGITS, KEEP_LOGITS, LEFT_LOGITS, LEFT_LOGITS, LEFT_LOGITS,  # request at the 6th
              LEFT_LOGITS, LEFT_LOGITS, RIGHT_LOGITS, RIGHT_LOGITS, RIGHT_LOGITS, LEFT_LOGITS]
     assert run(layer, votes) == [K, K, K, K, K, L, K, K, K, K, R, K]
     # a transition vote counts as keep and breaks the run
-    layer = DecisionLayer(1, DecisionSettings(hold=2))
+    layer = DecisionLayer(1, setting(hold=2))
     assert run(layer, [LEFT_LOGITS, [0, 0, 0, 5.0], LEFT_LOGITS, LEFT_LOGITS]) == [K, K, K, L]
 
 
@@ -70,15 +85,15 @@ def test_windowed_mean_probability_threshold():
     def logits(p_left):
         return [np.log(1.0 - p_left), np.log(p_left), -50.0, -50.0]
 
-    layer = DecisionLayer(1, DecisionSettings(hold=2, threshold=0.5))
+    layer = DecisionLayer(1, setting(hold=2, threshold=0.5))
     assert run(layer, [logits(0.7), logits(0.2), logits(0.9), logits(0.9), logits(0.9)]) == [K, K, L, K, L]
     # with a window of 1, p(left) 0.35 passes a threshold of 0.3 though keep is the argmax
-    layer = DecisionLayer(1, DecisionSettings(hold=1, threshold=0.3))
+    layer = DecisionLayer(1, setting(hold=1, threshold=0.3))
     assert run(layer, [logits(0.35), logits(0.25)]) == [L, K]
 
 
 def test_cool_down_after_a_failed_change_and_after_a_refused_request():
-    settings = DecisionSettings(cooldown_s=1.0)  # 50 steps at dt 0.02 s
+    settings = setting(cooldown_s=1.0)  # 50 steps at dt 0.02 s
     layer = DecisionLayer(2, settings, dt=0.02)
     envs = np.array([0, 1])
     layer.observe(envs, np.array([TA_FAILED, TA_NONE]), np.array([100, 100]))
@@ -143,14 +158,16 @@ def normaliser(planner_tiny_dataset):
     return Normaliser.fit(ds, np.arange(len(ds)))
 
 
-def test_in_the_rollout_defaults_are_the_argmax_and_a_cool_down_spaces_refused_requests(eval_track, normaliser):
-    _, _, seen = drive(eval_track, normaliser, None, steps=60)
+def test_in_the_rollout_the_argmax_setting_is_the_argmax_and_a_cool_down_spaces_refused_requests(eval_track,
+                                                                                               normaliser):
+    _, _, seen = drive(eval_track, normaliser, DecisionSettings.argmax(), steps=60)
     assert len(seen) == 12
     for logits, requests in seen:
         assert np.array_equal(requests, LABEL_TO_COMMAND[torch.from_numpy(logits).argmax(-1).numpy()])
     # a huge right bias: every decision votes right, and in the rightmost lane the request is refused
-    commands, _, _ = drive(eval_track, normaliser, DecisionSettings(bias_right=100.0), steps=400)
-    spaced, refused, _ = drive(eval_track, normaliser, DecisionSettings(bias_right=100.0, cooldown_s=2.0), steps=400)
+    always = DecisionSettings.argmax()
+    commands, _, _ = drive(eval_track, normaliser, replace(always, bias_right=100.0), steps=400)
+    spaced, refused, _ = drive(eval_track, normaliser, replace(always, bias_right=100.0, cooldown_s=2.0), steps=400)
     assert (commands == R).sum() > (spaced == R).sum() > 0
     assert refused.any()
     for env in range(spaced.shape[1]):
@@ -189,11 +206,11 @@ def test_offline_replay_of_the_decision_layer(planner_tiny_dataset):
     rows = np.arange(len(ds))
     logits = np.random.default_rng(1).normal(size=(rows.size, 4)).astype(np.float32)
     steps = ds.take("step", rows)
-    plain = offline_requests(ds, rows, logits, DecisionSettings())
+    plain = offline_requests(ds, rows, logits, setting())
     decided = steps % 5 == 0
     assert np.array_equal(plain[decided], LABEL_TO_COMMAND[logits[decided].argmax(-1)])
     assert not plain[~decided].any()
-    held = offline_requests(ds, rows, logits, DecisionSettings(hold=3))
+    held = offline_requests(ds, rows, logits, setting(hold=3))
     assert 0 < np.count_nonzero(held) < np.count_nonzero(plain)
     metrics = request_event_metrics(ds, rows, plain)
     assert metrics["event_both_expert"] == np.count_nonzero(ds.take("command", rows))

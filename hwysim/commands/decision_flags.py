@@ -1,7 +1,8 @@
 """The decision-layer flags shared by `hwysim eval`, `hwysim record` and `hwysim collect --policy`.
 
-They set planner.decision.DecisionSettings (what each part does is documented there); the defaults are the
-plain argmax of the step-0 lane-change logits. The values are range-checked in checks.py (RULES) like every
+They set planner.decision.DecisionSettings (what each part does is documented there); the defaults are its
+defaults, a change requested after 5 decisions in a row and a 3 s cool-down after a refused one;
+`--decision-hold 1 --decision-cooldown 0` is the paper's plain argmax of the step-0 lane-change logits. The values are range-checked in checks.py (RULES) like every
 flag, and stored with the results that used them.
 """
 from __future__ import annotations
@@ -11,13 +12,14 @@ FLAGS = {  # dest: (DecisionSettings field, type, default, help)
     "decision_bias_right": ("bias_right", float, 0.0, "added to the right logit before the vote (default: 0)"),
     "decision_prior_tau": ("prior_tau", float, 0.0,
                            "logit adjustment: subtract TAU x log(training label prior) from the logits (default: 0)"),
-    "decision_hold": ("hold", int, 1, "a change is requested only after K consecutive decisions vote for it; with "
-                                      "--decision-threshold, the window of the mean probability (default: 1)"),
+    "decision_hold": ("hold", int, 5, "a change is requested only after K consecutive decisions vote for it; with "
+                                      "--decision-threshold, the window of the mean probability (default: 5; "
+                                      "1 with --decision-cooldown 0: the paper's plain argmax)"),
     "decision_threshold": ("threshold", float, 0.0,
                            "vote left/right when its probability averaged over the last --decision-hold decisions "
                            "reaches P, instead of the argmax (default: 0 = argmax)"),
-    "decision_cooldown": ("cooldown_s", float, 0.0, "no change request for S seconds after the Travel Assist "
-                                                    "refused or aborted one (default: 0)"),
+    "decision_cooldown": ("cooldown_s", float, 3.0, "no change request for S seconds after the Travel Assist "
+                                                    "refused or aborted one (default: 3)"),
 }
 METAVARS = {"decision_hold": "K", "decision_threshold": "P", "decision_cooldown": "S", "decision_prior_tau": "TAU"}
 

@@ -4,8 +4,9 @@
         --setting argmax --setting hold=5,bias=-1 [--setting ...] [--track train] [--densities 5,15,25] \\
         [--episodes 6] [--seed 0] [--max-steps 20000] [--out sweep.json]
 
-A setting is `argmax` (the paper's rule) or comma-separated KEY=VALUE of planner.decision.DecisionSettings:
-bias (both change logits), bias_left, bias_right, tau (prior_tau), hold, threshold, cooldown (cooldown_s).
+A setting is `argmax` (the paper's rule), `default` (DecisionSettings(), what `hwysim eval` uses unless told
+otherwise) or comma-separated KEY=VALUE on top of the argmax (a part not named is off): bias (both change
+logits), bias_left, bias_right, tau (prior_tau), hold, threshold, cooldown (cooldown_s).
 Every checkpoint drives with every setting on the same episodes as the expert (hwysim.eval_protocol, the
 `hwysim eval` protocol), and one markdown table row per (checkpoint, setting) and density is printed: lane
 changes, refused or failed Travel Assist requests, time to finish and keep-right violation share per episode,
@@ -18,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 
 from hwysim.atomic import write_text_atomic
 from hwysim.errors import ConfigError
@@ -30,20 +32,22 @@ def parse_setting(text: str):
     """'argmax' or 'hold=5,bias=-1' -> planner.decision.DecisionSettings (ConfigError naming what is allowed)."""
     from planner.decision import DecisionSettings
 
+    if text.strip() == "default":
+        return DecisionSettings()
     values: dict = {}
     if text.strip() != "argmax":
         for part in filter(None, (p.strip() for p in text.split(","))):
             key, sep, value = part.partition("=")
             if not sep or key not in KEYS:
                 raise ConfigError(f"--setting {text!r}: {part!r} is not KEY=VALUE with KEY one of "
-                                  f"{', '.join(KEYS)} (or the whole setting 'argmax')")
+                                  f"{', '.join(KEYS)} (or the whole setting 'argmax' or 'default')")
             try:
                 number = int(value) if key == "hold" else float(value)
             except ValueError:
                 raise ConfigError(f"--setting {text!r}: {key} must be a number, got {value!r}") from None
             for field in KEYS[key]:
                 values[field] = number
-    settings = DecisionSettings(**values)
+    settings = replace(DecisionSettings.argmax(), **values)  # the parts named, on the plain argmax
     try:
         settings.validate()
     except ValueError as error:
@@ -104,7 +108,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m planner.diagnostics.closed_loop_sweep", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", action="append", required=True, help="[NAME=]PATH, repeatable")
-    p.add_argument("--setting", action="append", default=None, help="'argmax' or KEY=VALUE,... (repeatable)")
+    p.add_argument("--setting", action="append", default=None, help="'argmax', 'default' or KEY=VALUE,... (repeatable)")
     p.add_argument("--track", default="train", help="built-in track or TOML file; not 'eval' (default: train)")
     p.add_argument("--densities", default="5,15,25")
     p.add_argument("--episodes", type=int, default=6, help="episodes per density (default: 6)")
