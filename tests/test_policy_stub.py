@@ -2,7 +2,8 @@
 
 Four environments decide together, so the stub's batch row k is environment k: its lane-change argmax at
 future step 0 is class k (keep, left, right, transition) and its speed at step 0 is SPEEDS[k] m/s. Later
-future steps say something else, so reading the wrong step shows.
+future steps say something else, so reading the wrong step shows. The decision layer is set to the plain
+argmax (the paper's rule), so that every decision's class is its command.
 """
 
 import numpy as np
@@ -12,6 +13,7 @@ import torch
 from hwysim.observe import Observer
 from hwysim.sim import BatchSim
 from hwysim.state import CMD_KEEP, CMD_LEFT, CMD_RIGHT
+from planner.decision import DecisionSettings
 from planner.normalise import Normaliser, N_FEATURES
 from planner.policy import ModelPolicy
 
@@ -43,7 +45,7 @@ def rollout(train_track):
     sim = BatchSim(train_track, n)
     sim.reset(np.arange(n), 5.0, seed=1)
     model = FixedOutputs()
-    policy = ModelPolicy(model, NORMALISER, sim, decision_period=0.1)
+    policy = ModelPolicy(model, NORMALISER, sim, decision_period=0.1, decision=DecisionSettings.argmax())
     policy.reset(np.arange(n))
     initial_speed = sim.ego.cmd_speed.copy()
     observer = Observer(sim)
@@ -84,7 +86,7 @@ def test_decision_steps_count_from_each_episode_start(train_track):
     sim = BatchSim(train_track, n)
     sim.reset(np.arange(n), 5.0, seed=1)
     model = FixedOutputs()
-    policy = ModelPolicy(model, NORMALISER, sim, decision_period=0.1)
+    policy = ModelPolicy(model, NORMALISER, sim, decision_period=0.1, decision=DecisionSettings.argmax())
     policy.reset(np.arange(n))
     observer = Observer(sim)
     for t in range(18):
