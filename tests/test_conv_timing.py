@@ -12,7 +12,7 @@ from hwysim.benchmarks.flops import model_costs
 
 @pytest.mark.parametrize("preset", ["small", "paper"])
 def test_rows_cover_every_convolution_and_their_forward_flops_match_the_flop_counter(preset):
-    result = time_convolutions(preset, batch=2, repeats=1)
+    result = time_convolutions(preset, batch=2, repeats=1, matmul_size=256)
     from planner.model import Planner, make_config
 
     encoder = Planner(make_config("swap_aux", preset)).image_encoder
@@ -28,7 +28,7 @@ def test_rows_cover_every_convolution_and_their_forward_flops_match_the_flop_cou
 
 
 def test_paper_rows_use_the_cpu_layout_and_count_the_input_gradient_after_the_stem():
-    result = time_convolutions("paper", batch=2, repeats=1)
+    result = time_convolutions("paper", batch=2, repeats=1, matmul_size=256)
     layouts = [row["layout"] for row in result["rows"]]
     # planner/resnet.py, ResNet18.use_cpu_layout: stem and stages 1-2 in channels_last, stages 3-4 in NCHW
     assert layouts == ["NHWC"] * 10 + ["NCHW"] * 10
@@ -40,10 +40,11 @@ def test_paper_rows_use_the_cpu_layout_and_count_the_input_gradient_after_the_st
 
 
 def test_the_command_line_prints_the_table_and_refuses_a_zero_batch(capsys):
-    result = main(["--preset", "small", "--batch", "2", "--repeats", "1"])
+    result = main(["--preset", "small", "--batch", "2", "--repeats", "1", "--matmul-size", "256"])
     printed = capsys.readouterr().out
     assert "training rate the convolutions alone allow" in printed and len(result["rows"]) >= 1
+    assert "matrix multiply 256^3" in printed and result["matmul_gflops"] > 0
     with pytest.raises(SystemExit) as exit_info:
         main(["--batch", "0"])
     assert exit_info.value.code == 2
-    assert "--batch and --repeats must be at least 1" in capsys.readouterr().err
+    assert "--batch, --repeats and --matmul-size must be at least 1" in capsys.readouterr().err

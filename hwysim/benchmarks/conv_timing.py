@@ -9,7 +9,7 @@ convolution but the first (the images need none), with freed memory kept in the 
 it (planner/cpu_memory.py). Each row is the median of `repeats` calls after 2 warm-up
 calls, fp32, in this process's torch threads. The table ends with the sum over all convolutions, the
 training rate they alone would allow (batch / sum: every other part of the step free), and a large fp32 matrix
-multiply (4096^3) as the machine's practical peak.
+multiply (--matmul-size, 4096^3) as the machine's practical peak.
 
 FLOPs: 2 per multiply-add; forward = 2 x B x H_out x W_out x C_out x C_in x k_h x k_w, the input gradient and
 the weight gradient as much again each. The forward FLOPs summed over the rows are the encoder's forward FLOPs
@@ -66,7 +66,8 @@ def conv_forward_flops(conv: nn.Conv2d, output_shape: tuple) -> int:
     return 2 * b * h * w * c_out * (conv.in_channels // conv.groups) * k_h * k_w
 
 
-def time_convolutions(preset: str = "paper", batch: int = 256, repeats: int = 3, seed: int = 0) -> dict:
+def time_convolutions(preset: str = "paper", batch: int = 256, repeats: int = 3, seed: int = 0,
+                      matmul_size: int = 4096) -> dict:
     """{"rows": [...], "total_s", "total_flops", "forward_flops", "bound_samples_per_s", "matmul_gflops"}.
 
     Each row: {"input", "out_channels", "kernel", "stride", "layout", "seconds", "flops", "gflops"}; "flops"
@@ -99,11 +100,11 @@ def time_convolutions(preset: str = "paper", batch: int = 256, repeats: int = 3,
         total_s += seconds
         total_flops += flops
         forward_flops += forward
-    a, b = torch.randn(4096, 4096), torch.randn(4096, 4096)
+    a, b = torch.randn(matmul_size, matmul_size), torch.randn(matmul_size, matmul_size)
     matmul_s = _median_seconds(lambda: a @ b, repeats)
     return {"rows": rows, "total_s": total_s, "total_flops": total_flops, "forward_flops": forward_flops,
             "bound_samples_per_s": batch / total_s if total_s > 0 else float("inf"),
-            "matmul_gflops": 2 * 4096 ** 3 / matmul_s / 1e9, "batch": batch, "preset": preset,
+            "matmul_gflops": 2 * matmul_size ** 3 / matmul_s / 1e9, "matmul_size": matmul_size, "batch": batch, "preset": preset,
             "threads": torch.get_num_threads()}
 
 
@@ -118,7 +119,7 @@ def table(result: dict) -> str:
                   f"{result['total_flops'] / result['total_s'] / 1e9:.0f} GFLOP/s, "
                   f"{result['forward_flops'] / result['batch'] / 1e6:.0f} forward MFLOPs per sample",
               f"training rate the convolutions alone allow: {result['bound_samples_per_s']:.1f} samples/s",
-              f"fp32 matrix multiply 4096^3: {result['matmul_gflops']:.0f} GFLOP/s"]
+              f"fp32 matrix multiply {result['matmul_size']}^3: {result['matmul_gflops']:.0f} GFLOP/s"]
     return "\n".join(lines)
 
 
@@ -128,10 +129,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--preset", default="paper", choices=PRESETS, help="model preset (default: paper)")
     parser.add_argument("--batch", type=int, default=256, help="batch size (default: 256, the training default)")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per convolution (default: 3)")
+    parser.add_argument("--matmul-size", type=int, default=4096,
+                        help="N of the N x N x N reference matrix multiply (default: 4096)")
     args = parser.parse_args(argv)
-    if args.batch < 1 or args.repeats < 1:
-        parser.error("--batch and --repeats must be at least 1")
-    result = time_convolutions(args.preset, args.batch, args.repeats)
+    if args.batch < 1 or args.repeats < 1 or args.matmul_size < 1:
+        parser.error("--batch, --repeats and --matmul-size must be at least 1")
+    result = time_convolutions(args.preset, args.batch, args.repeats, matmul_size=args.matmul_size)
     print(table(result))
     return result
 
