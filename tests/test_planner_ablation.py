@@ -97,10 +97,17 @@ def test_print_commands_run_as_printed(planner_tiny_dataset, tmp_path, capsys):
     assert len(lines) == 1 + 1 + len(BUILTIN_POLICIES)  # train, eval, one eval per reference policy
     assert " train " in lines[0] and all(" eval " in line for line in lines[1:])
     assert not (out / "runs").exists()  # nothing run
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    for line in lines:  # as a scheduler would: each line on its own in a shell
-        done = subprocess.run(line, shell=True, capture_output=True, text=True, env=env, timeout=300)
-        assert done.returncode == 0, (line, done.stderr[-2000:])
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
+
+    def run_lines(batch):  # as a scheduler would: each line on its own in a shell, independent lines at once
+        started = [(line, subprocess.Popen(line, shell=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                           text=True, env=env)) for line in batch]
+        for line, process in started:
+            _, stderr = process.communicate(timeout=300)
+            assert process.returncode == 0, (line, stderr[-2000:])
+
+    run_lines(lines[:1])  # the training first: the model's evaluation reads its checkpoint
+    run_lines(lines[1:])  # then the evaluations, side by side
     assert main(["ablation", "--out", str(out)]) == 0
     results = json.loads((out / "results.json").read_text())
     assert [(r["variant"], r["seed"], r["steps"]) for r in results["runs"]] == [("transformer", 0, 2)]
