@@ -22,12 +22,12 @@ inside ModelPolicy, so eval, record and collect use the same rule. At every deci
                           after a request toward a lane the observation marks missing (refused outright). The
                           vote keeps counting; the request waits.
 
-Defaults: hold 5 decisions and a 3 s cool-down, nothing else (the choice measured in closed loop on the
-training track against the plain argmax and the other settings, at four training budgets:
-docs/results/decisions.md). DecisionSettings.argmax() (bias 0, tau 0, hold 1, threshold 0, cool-down 0) is the
-paper's plain argmax bit for bit: no arithmetic touches the logits, every vote is sent at once and nothing
-blocks. All state is per environment and reset at
-episode start (`reset`). Times are counted in simulator steps since the episode start (the policy's clock).
+Defaults: hold 5 decisions and a 3 s cool-down, nothing else (chosen in closed loop on the training track
+against the plain argmax and other settings, at four training budgets: docs/results/decisions.md).
+DecisionSettings.argmax() (bias 0, tau 0, hold 1, threshold 0, cool-down 0) is the paper's plain argmax bit for
+bit: no arithmetic touches the logits, every vote is sent at once and nothing blocks. All state is per
+environment and reset at episode start (`reset`). Times are counted in simulator steps since the episode start
+(the policy's clock).
 """
 from __future__ import annotations
 

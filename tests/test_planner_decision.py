@@ -10,12 +10,12 @@ from hwysim.state import CMD_KEEP, CMD_LEFT, CMD_RIGHT, TA_FAILED, TA_NONE
 from planner.decision import LABEL_TO_COMMAND, DecisionLayer, DecisionSettings, logit_offset
 
 K, L, R = int(CMD_KEEP), int(CMD_LEFT), int(CMD_RIGHT)
+KEEP_LOGITS, LEFT_LOGITS, RIGHT_LOGITS = [3.0, 0.0, 0.0, 0.0], [0.0, 3.0, 0.0, 0.0], [0.0, 0.0, 3.0, 0.0]
 ARGMAX = DecisionSettings.argmax()  # the paper's rule: the base that each unit test below changes one part of
 
 
 def setting(**changes) -> DecisionSettings:
     return replace(ARGMAX, **changes)
-KEEP_LOGITS, LEFT_LOGITS, RIGHT_LOGITS = [3.0, 0.0, 0.0, 0.0], [0.0, 3.0, 0.0, 0.0], [0.0, 0.0, 3.0, 0.0]
 
 
 def run(layer, sequence, env=0, start_step=0, every=5, available=True):

@@ -68,7 +68,7 @@ def conv_forward_flops(conv: nn.Conv2d, output_shape: tuple) -> int:
 
 def time_convolutions(preset: str = "paper", batch: int = 256, repeats: int = 3, seed: int = 0,
                       matmul_size: int = 4096) -> dict:
-    """{"rows": [...], "total_s", "total_flops", "forward_flops", "bound_samples_per_s", "matmul_gflops"}.
+    """{"rows": [...], "total_s", "total_flops", "forward_flops", "bound_samples_per_s", "matmul_gflops", ...}.
 
     Each row: {"input", "out_channels", "kernel", "stride", "layout", "seconds", "flops", "gflops"}; "flops"
     counts forward + backward (the input gradient left out for the first convolution).
@@ -104,8 +104,8 @@ def time_convolutions(preset: str = "paper", batch: int = 256, repeats: int = 3,
     matmul_s = _median_seconds(lambda: a @ b, repeats)
     return {"rows": rows, "total_s": total_s, "total_flops": total_flops, "forward_flops": forward_flops,
             "bound_samples_per_s": batch / total_s if total_s > 0 else float("inf"),
-            "matmul_gflops": 2 * matmul_size ** 3 / matmul_s / 1e9, "matmul_size": matmul_size, "batch": batch, "preset": preset,
-            "threads": torch.get_num_threads()}
+            "matmul_gflops": 2 * matmul_size ** 3 / matmul_s / 1e9, "matmul_size": matmul_size, "batch": batch,
+            "preset": preset, "threads": torch.get_num_threads()}
 
 
 def table(result: dict) -> str:

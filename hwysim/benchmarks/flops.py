@@ -10,10 +10,10 @@ scaled_dot_product_attention, so its two products are added by formula: 4 L^2 D 
 D = H (T + 1) for a feature block, which attends through its token width: planner/model.py,
 SwapBlock.attention_through_token_width). These are the FLOPs of the model's arithmetic: the CPU kernel runs
 the feature attention on queries, keys and values padded with zero columns to a width of 16 per head
-(ATTENTION_WIDTH_MULTIPLE, faster there than 7), and the products of those zeros, 16/7 of the counted ones,
-are not counted. The textbook form of the same feature attention would take 4 F^2 A + its (B, F, 3 A)
-projection. "torso" is the attention blocks alone
-(the object history), "image" the image encoder alone.
+(ATTENTION_WIDTH_MULTIPLE, faster there than 7), so it executes 16/7 of the counted products; those on the
+zero columns are not counted. The textbook form of the same feature attention would take 4 F^2 A + its
+(B, F, 3 A) projection. "torso" is the attention blocks alone (the object history), "image" the image encoder
+alone.
 """
 from __future__ import annotations
 

@@ -1,9 +1,9 @@
 """The decision-layer flags shared by `hwysim eval`, `hwysim record` and `hwysim collect --policy`.
 
-They set planner.decision.DecisionSettings (what each part does is documented there); the defaults are its
-defaults, a change requested after 5 decisions in a row and a 3 s cool-down after a refused one;
-`--decision-hold 1 --decision-cooldown 0` is the paper's plain argmax of the step-0 lane-change logits. The values are range-checked in checks.py (RULES) like every
-flag, and stored with the results that used them.
+They set planner.decision.DecisionSettings (what each part does is documented there) and default to its
+defaults: a change requested after 5 decisions in a row, a 3 s cool-down after a refused one.
+`--decision-hold 1 --decision-cooldown 0` is the paper's plain argmax of the step-0 lane-change logits. The
+values are range-checked in checks.py (RULES) like every flag, and stored with the results that used them.
 """
 from __future__ import annotations
 

@@ -29,7 +29,8 @@ KEYS = {"bias": ("bias_left", "bias_right"), "bias_left": ("bias_left",), "bias_
 
 
 def parse_setting(text: str):
-    """'argmax' or 'hold=5,bias=-1' -> planner.decision.DecisionSettings (ConfigError naming what is allowed)."""
+    """'argmax', 'default' or 'hold=5,bias=-1' (on the argmax) -> planner.decision.DecisionSettings; ConfigError
+    naming what is allowed."""
     from planner.decision import DecisionSettings
 
     if text.strip() == "default":
