@@ -18,6 +18,13 @@ CONFIG = EnvConfig(decision_period_s=0.5, episode_s=2.0, density_min=15.0, densi
 N_ENVS = 6
 
 
+@pytest.fixture(autouse=True)
+def sb3_logs_in_tmp_path(tmp_path, monkeypatch):
+    """SB3's learn() makes a log folder under the system temp folder unless SB3_LOGDIR names one: keep the
+    suite's runs (in process and in the example's subprocess, which inherits the variable) inside tmp_path."""
+    monkeypatch.setenv("SB3_LOGDIR", str(tmp_path / "sb3_logs"))
+
+
 def _actions(rng, n_steps):
     return rng.integers(0, 5, size=(n_steps, N_ENVS))
 
