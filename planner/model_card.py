@@ -12,18 +12,24 @@ command (from its manifest), the `hwysim train` command, the validation record o
 row of that seed's evaluation (per density, the mean per episode of every metric `hwysim eval` reported) with
 the `hwysim eval` command that reproduces it on best_model/best.pt. model_card.json holds the same as data
 (tests/model_card_check.py reruns the command and compares).
+
+Shipping a model (the repository's models/small) copies such a folder and points its card's command there:
+
+    python -m planner.model_card ABLATION/best_model models/small
 """
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
 import shlex
+import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from hwysim.atomic import write_text_atomic
+from hwysim.atomic import write_bytes_atomic, write_text_atomic
 from planner.ablation import _decision_argv, _eval_common, run_name, runs_of, train_argv
 from planner.checkpoint import save_checkpoint
 
@@ -152,3 +158,47 @@ def card_md(card: dict) -> str:
         row = card["closed_loop"][density]
         lines.append(f"| {density} | " + " | ".join(_fmt(row[m]) for m in metrics) + " |")
     return "\n".join(lines) + "\n"
+
+
+def ship_best_model(source: Path, dest: Path) -> dict:
+    """Copy SOURCE/{best.pt, model_card.json} (an ablation's best_model) to DEST and rewrite the card's
+    `hwysim eval` command to evaluate DEST/best.pt (the card's figures and the checkpoint's bytes unchanged);
+    writes DEST/model_card.md anew and returns the card. Refuses a source whose best.pt is not the card's."""
+    source, dest = Path(source), Path(dest)
+    card = json.loads((source / "model_card.json").read_text())
+    data = (source / card["checkpoint"]["file"]).read_bytes()
+    if hashlib.sha256(data).hexdigest() != card["checkpoint"]["sha256"]:
+        raise ValueError(f"{source / card['checkpoint']['file']} is not the checkpoint its card describes "
+                         "(sha256 differs)")
+    argv = shlex.split(card["eval_command"])
+    argv[argv.index("--checkpoint") + 1] = str(dest / card["checkpoint"]["file"])
+    card["eval_command"] = shlex.join(argv)
+    dest.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(dest / card["checkpoint"]["file"], data)
+    write_text_atomic(dest / "model_card.json", json.dumps(card, indent=1, sort_keys=True) + "\n")
+    write_text_atomic(dest / "model_card.md", card_md(card))
+    return card
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m planner.model_card",
+                                     description="Ship an ablation's best model: copy SOURCE (OUT/best_model) to "
+                                                 "DEST with its card's eval command pointing at DEST/best.pt.")
+    parser.add_argument("source", type=Path, help="an ablation's best_model folder")
+    parser.add_argument("dest", type=Path, help="where to ship it (e.g. models/small)")
+    args = parser.parse_args(argv)
+    try:
+        card = ship_best_model(args.source, args.dest)
+    except KeyError as error:
+        print(f"model_card: {args.source / 'model_card.json'} lacks the key {error}; is it an ablation's "
+              "best_model folder?", file=sys.stderr)
+        return 2
+    except (OSError, ValueError) as error:
+        print(f"model_card: {error}", file=sys.stderr)
+        return 2
+    print(f"shipped {card['variant']} seed {card['seed']} to {args.dest}; reproduce: {card['eval_command']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -280,7 +280,20 @@ def test_learning_curve_ablation_killed_and_resumed(planner_tiny_dataset, tmp_pa
     assert "--episodes 4" in card["data_command"]
     markdown = (out / "best_model" / "model_card.md").read_text()
     assert card["train_command"] in markdown and card["eval_command"] in markdown
-    assert_card_reproduces(out / "best_model" / "best.pt", card, tmp_path / "card-eval")
+    # shipped elsewhere (as models/small is): the same bytes and figures, the command pointing at the copy,
+    # and that command reproduces the row
+    from planner.model_card import main as ship
+
+    shipped_dir = tmp_path / "shipped"
+    assert ship([str(out / "best_model"), str(shipped_dir)]) == 0
+    shipped_card = json.loads((shipped_dir / "model_card.json").read_text())
+    assert (shipped_dir / "best.pt").read_bytes() == (out / "best_model" / "best.pt").read_bytes()
+    assert shipped_card["eval_command"] == card["eval_command"].replace(str(out / "best_model" / "best.pt"),
+                                                                        str(shipped_dir / "best.pt"))
+    assert {k: v for k, v in shipped_card.items() if k != "eval_command"} == \
+        {k: v for k, v in card.items() if k != "eval_command"}
+    assert shipped_card["eval_command"] in (shipped_dir / "model_card.md").read_text()
+    assert_card_reproduces(shipped_dir / "best.pt", shipped_card, tmp_path / "card-eval")
 
 
 @pytest.mark.slow
@@ -365,6 +378,24 @@ def test_curve_table_from_hand_made_episodes():
     rows = [[c.strip() for c in line.strip("|").split("|")] for line in table[4:]]
     assert rows == [["mlp", "250,000", "206.0 [201.0, 211.0]", "4.0 [3.0, 5.0]", "1.00 [1.00, 1.00]"],
                     ["mlp", "1,000,000", "190.0", "0.0", "0.00"]]  # one seed: no interval
+
+
+def test_shipping_a_model_whose_bytes_are_not_its_cards_is_refused_in_one_line(tmp_path, capsys):
+    """Guards against shipping a best.pt that was retrained or edited after its card was written."""
+    import hashlib
+
+    from planner.model_card import main as ship
+
+    source = tmp_path / "best_model"
+    source.mkdir()
+    (source / "best.pt").write_bytes(b"retrained")
+    card = {"checkpoint": {"file": "best.pt", "sha256": hashlib.sha256(b"original").hexdigest()},
+            "eval_command": "hwysim eval --checkpoint best_model/best.pt"}
+    (source / "model_card.json").write_text(json.dumps(card))
+    assert ship([str(source), str(tmp_path / "dest")]) == 2
+    err = capsys.readouterr().err
+    assert "is not the checkpoint its card describes" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "dest").exists()  # nothing half-shipped
 
 
 def test_best_model_selection_rule():
