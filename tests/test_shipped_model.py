@@ -42,9 +42,9 @@ def test_the_files_are_the_cards_and_load_without_pickle():
 
 
 def test_it_drives_the_evaluation_track_with_its_cards_decision_layer(tmp_path):
-    """One episode per density of the card's protocol, cut to 3,000 steps (60 s): a trained model changes
-    lanes, passes nobody on the right at speed and causes no collision (a keep-lane or an untrained model
-    fails the first)."""
+    """One episode per density of the card's protocol, cut to 3,000 steps (60 s): the model changes lanes
+    and causes no collision (guards against shipping a model that never asks for a change, as the paper's
+    unweighted loss gives at these budgets, or one that crashes)."""
     protocol, decision = CARD["protocol"], CARD["protocol"]["decision"]
     out = tmp_path / "eval"
     assert main(["eval", "--checkpoint", str(MODEL / "best.pt"), "--out", str(out), "--episodes", "1",
