@@ -8,7 +8,7 @@ exclude_docs: |
 # the ablation's own outputs (hwysim ablation writes them); results/ablation.md includes them
 not_in_nav: |
   results/ablation/*.md
-  results/ablation-curves/*.md
+  results/ablation-curves/*/*.md
 
 theme:
   name: material
