@@ -1,7 +1,7 @@
 """The shipped model, models/small (best.pt with model_card.json and model_card.md, written by
 `python -m planner.model_card ABLATION/best_model models/small`).
 
-What CI checks here: the files are the card's (sha256, variant, preset), the checkpoint loads without pickle
+What CI checks here: the files are the card's (sha256, size, variant, step), the checkpoint loads without pickle
 into the model class its config names, the card's commands point at the shipped file, and the model drives
 closed loop on the evaluation track with the card's decision layer. The card's full row (150 one-lap
 episodes, about 2 minutes) is reproduced by the card's `hwysim eval` command; it matches to float rounding only
@@ -18,6 +18,7 @@ from pathlib import Path
 import torch
 
 from hwysim.cli import main
+from model_card_check import card_eval_argv
 from planner.checkpoint import load_planner
 
 MODEL = Path(__file__).resolve().parent.parent / "models" / "small"
@@ -43,17 +44,13 @@ def test_the_files_are_the_cards_and_load_without_pickle():
 
 def test_it_drives_the_evaluation_track_with_its_cards_decision_layer(tmp_path):
     """One episode per density of the card's protocol, cut to 3,000 steps (60 s): the model changes lanes
-    and causes no collision (guards against shipping a model that never asks for a change, as the paper's
-    unweighted loss gives at these budgets, or one that crashes)."""
-    protocol, decision = CARD["protocol"], CARD["protocol"]["decision"]
-    out = tmp_path / "eval"
-    assert main(["eval", "--checkpoint", str(MODEL / "best.pt"), "--out", str(out), "--episodes", "1",
-                 "--densities", ",".join(f"{d:g}" for d in protocol["densities"]), "--seed", str(protocol["seed"]),
-                 "--max-steps", "3000", "--track", protocol["track"],
-                 "--decision-period", repr(float(protocol["decision_period"])),
-                 "--decision-hold", str(int(decision["hold"])),
-                 "--decision-cooldown", repr(float(decision["cooldown_s"])), "--no-progress"]) == 0
-    rows = json.loads((out / "results.json").read_text())["episodes"]
-    assert len(rows) == len(protocol["densities"])
+    and causes no ego-fault collision (guards against shipping a model that never asks for a change, as the
+    paper's unweighted loss gives at these budgets, or one that crashes)."""
+    argv = card_eval_argv(CARD, MODEL / "best.pt", tmp_path / "eval")  # the card's protocol and decision layer
+    argv[argv.index("--episodes") + 1] = "1"
+    argv[argv.index("--max-steps") + 1] = "3000"
+    assert main(argv) == 0
+    rows = json.loads((tmp_path / "eval" / "results.json").read_text())["episodes"]
+    assert len(rows) == len(CARD["protocol"]["densities"])
     assert sum(r["left_lane_changes"] + r["right_lane_changes"] for r in rows) > 0
     assert all(not r["ego_fault"] for r in rows)
