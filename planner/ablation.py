@@ -95,7 +95,9 @@ class AblationSettings:
     budgets: list = None  # samples seen at which every run is evaluated (learning curves); None: only --samples
 
     def __post_init__(self) -> None:
-        self.decision = DecisionSettings(**(self.decision or {})).to_dict()  # every field, the defaults filled in
+        # every field filled in: a new ablation's defaults, or a stored one's parts (those added later: off)
+        stored = self.decision
+        self.decision = (DecisionSettings.from_dict(stored) if stored else DecisionSettings()).to_dict()
         if self.budgets is not None:
             self.budgets = [int(b) for b in self.budgets]
             self.samples = max(self.budgets)  # the runs train to the largest budget
@@ -186,7 +188,11 @@ def _decision_argv(settings: AblationSettings) -> list[str]:
     """--decision-period and every --decision-* flag with the settings' value (hwysim/commands/decision_flags.py)."""
     argv = ["--decision-period", repr(float(settings.decision_period))]
     for dest, (field, kind, _, _) in DECISION_FLAGS.items():
-        argv += ["--" + dest.replace("_", "-"), str(kind(settings.decision[field]))]
+        flag = dest.replace("_", "-")
+        if kind is bool:  # --decision-gap-check / --no-decision-gap-check
+            argv.append(("--" if settings.decision[field] else "--no-") + flag)
+        else:
+            argv += ["--" + flag, str(kind(settings.decision[field]))]
     return argv
 
 

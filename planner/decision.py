@@ -21,11 +21,18 @@ inside ModelPolicy, so eval, record and collect use the same rule. At every deci
                           Travel Assist Interrupted or Failed (the change was refused by its safety check), or
                           after a request toward a lane the observation marks missing (refused outright). The
                           vote keeps counting; the request waits.
+    5. interval           no change is requested within min_interval_s seconds of the previous request (the
+                          expert's own rule: ExpertParams.min_time_between_changes, 10 s). The expert's timer is
+                          not in the model's inputs, yet it decides when many of the expert's changes come.
+    6. gap check          with gap_check on, a change is requested only when the ego's lane and the target lane
+                          pass the expert's safety condition on the ego's object list (planner/gap_check.py).
+                          Parts 4-6 hold a ready vote back; it is sent at the first decision they all allow.
 
-Defaults: hold 5 decisions and a 3 s cool-down, nothing else (chosen in closed loop on the training track
-against the plain argmax and other settings, at four training budgets: docs/results/decisions.md).
-DecisionSettings.argmax() (bias 0, tau 0, hold 1, threshold 0, cool-down 0) is the paper's plain argmax bit for
-bit: no arithmetic touches the logits, every vote is sent at once and nothing blocks. All state is per
+Defaults: hold 5 decisions, a 3 s cool-down and the gap check, nothing else (chosen in closed loop on the
+training track against the plain argmax and other settings: docs/results/decisions.md).
+DecisionSettings.argmax() (bias 0, tau 0, hold 1, threshold 0, cool-down 0, no interval, no gap check) is the
+paper's plain argmax bit for bit: no arithmetic touches the logits, every vote is sent at once and nothing
+blocks. All state is per
 environment and reset at episode start (`reset`). Times are counted in simulator steps since the episode start
 (the policy's clock).
 """
@@ -41,6 +48,9 @@ LABEL_TO_COMMAND = np.array([CMD_KEEP, CMD_LEFT, CMD_RIGHT, CMD_KEEP])  # keep, 
 N_CLASSES = 4
 
 
+ADDED_LATER_OFF = {"min_interval_s": 0.0, "gap_check": False}  # parts added after settings were first stored
+
+
 @dataclass(frozen=True)
 class DecisionSettings:
     bias_left: float = 0.0  # added to the left logit
@@ -49,15 +59,23 @@ class DecisionSettings:
     hold: int = 5  # decisions in a row (threshold 0) or the probability window (threshold > 0)
     threshold: float = 0.0  # 0: argmax votes; in (0, 1]: windowed mean probability of a change
     cooldown_s: float = 3.0  # [s] no request after a refused or failed one
+    min_interval_s: float = 0.0  # [s] no request within this of the previous request
+    gap_check: bool = True  # request only when the expert's safety condition holds on the object list
 
     @classmethod
     def argmax(cls) -> "DecisionSettings":
-        """The paper's rule: every decision's argmax is the request (no hold, no cool-down)."""
-        return cls(hold=1, cooldown_s=0.0)
+        """The paper's rule: every decision's argmax is the request (no hold, no cool-down, no gap check)."""
+        return cls(hold=1, cooldown_s=0.0, gap_check=False)
+
+    @classmethod
+    def from_dict(cls, stored: dict) -> "DecisionSettings":
+        """Settings stored with results (results.json, ablation.json, a manifest): a part added after they were
+        written is off there (it did not exist), not at today's default."""
+        return cls(**{**ADDED_LATER_OFF, **stored})
 
     def validate(self) -> None:
         """ValueError (one line) on a setting outside its range; the CLI checks the same in checks.py."""
-        for name in ("bias_left", "bias_right", "prior_tau", "threshold", "cooldown_s"):
+        for name in ("bias_left", "bias_right", "prior_tau", "threshold", "cooldown_s", "min_interval_s"):
             if not np.isfinite(getattr(self, name)):
                 raise ValueError(f"decision {name} must be finite, got {getattr(self, name)}")
         if int(self.hold) != self.hold or self.hold < 1:
@@ -66,6 +84,10 @@ class DecisionSettings:
             raise ValueError(f"decision threshold must be in [0, 1], got {self.threshold}")
         if self.cooldown_s < 0.0:
             raise ValueError(f"decision cool-down must be >= 0 s, got {self.cooldown_s}")
+        if self.min_interval_s < 0.0:
+            raise ValueError(f"decision min interval must be >= 0 s, got {self.min_interval_s}")
+        if not isinstance(self.gap_check, (bool, np.bool_)):
+            raise ValueError(f"decision gap_check must be true or false, got {self.gap_check!r}")
 
     @property
     def is_plain_argmax(self) -> bool:
@@ -110,11 +132,13 @@ class DecisionLayer:
         self.offset = logit_offset(self.settings, class_counts)  # (4,) or None
         self.hold = int(self.settings.hold)
         self.cooldown_steps = int(round(self.settings.cooldown_s / dt))
+        self.interval_steps = int(round(self.settings.min_interval_s / dt))
         self.run_command = np.zeros(n_envs, np.int64)  # CMD_* of the current run of votes
         self.run_length = np.zeros(n_envs, np.int64)  # consecutive decisions with that vote
         self.window = np.zeros((n_envs, self.hold, 2))  # last `hold` p(left), p(right) (threshold mode)
         self.window_filled = np.zeros(n_envs, np.int64)  # decisions in the window since the last reset
         self.blocked_until = np.zeros(n_envs, np.int64)  # step (since the episode start) the cool-down ends
+        self.next_request_at = np.zeros(n_envs, np.int64)  # step the min interval after the last request ends
 
     def reset(self, env_ids) -> None:
         self.run_command[env_ids] = CMD_KEEP
@@ -122,6 +146,7 @@ class DecisionLayer:
         self.window[env_ids] = 0.0
         self.window_filled[env_ids] = 0
         self.blocked_until[env_ids] = 0
+        self.next_request_at[env_ids] = 0
 
     def observe(self, envs: np.ndarray, ta_state: np.ndarray, steps: np.ndarray) -> None:
         """Every step, for the running environments: the Travel Assist state they observe, (B,) TA_*, at their
@@ -132,9 +157,12 @@ class DecisionLayer:
         self.blocked_until[envs[refused]] = steps[refused] + self.cooldown_steps
 
     def decide(self, envs: np.ndarray, logits: np.ndarray, steps: np.ndarray, left_available: np.ndarray,
-               right_available: np.ndarray) -> np.ndarray:
+               right_available: np.ndarray, is_clear=None) -> np.ndarray:
         """(B,) CMD_* requests of the deciding environments envs (B,) from their step-0 logits (B, 4), at their
-        steps since the episode start (B,); left/right_available (B,) bool from their observation."""
+        steps since the episode start (B,); left/right_available (B,) bool from their observation.
+
+        is_clear: with gap_check on, a function (B,) CMD_* -> (B,) bool, the gap check of those directions in
+        these environments (ModelPolicy passes planner.gap_check.change_is_clear on the observation)."""
         logits = np.asarray(logits)
         if self.offset is not None:
             logits = logits + self.offset
@@ -146,8 +174,14 @@ class DecisionLayer:
         self.run_length[envs] = np.where(same, self.run_length[envs] + 1, 1)
         self.run_command[envs] = vote
         ready = (vote != CMD_KEEP) & (self.run_length[envs] >= (1 if self.settings.threshold > 0 else self.hold))
-        request = np.where(ready & (steps >= self.blocked_until[envs]), vote, CMD_KEEP)
+        allowed = ready & (steps >= self.blocked_until[envs]) & (steps >= self.next_request_at[envs])
+        if self.settings.gap_check and allowed.any():
+            if is_clear is None:
+                raise ValueError("decision gap_check needs is_clear (the observation's gap check)")
+            allowed &= is_clear(vote)
+        request = np.where(allowed, vote, CMD_KEEP)
         sent = envs[request != CMD_KEEP]
+        self.next_request_at[sent] = steps[request != CMD_KEEP] + self.interval_steps
         self.run_length[sent] = 0  # the next request needs fresh votes
         self.window_filled[sent] = 0
         if self.cooldown_steps:

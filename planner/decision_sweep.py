@@ -1,8 +1,8 @@
 """Offline sweep of the decision layer on a checkpoint's validation split (never the eval track).
 
     python -m planner.decision_sweep --checkpoint RUN/best.pt --data DATA [--data DATA2 ...] \\
-        [--bias 0,1,2] [--prior-tau 0] [--hold 1,2,3] [--threshold 0] [--cooldown 0,2] [--decision-period 0.1] \\
-        [--out sweep.json]
+        [--bias 0,1,2] [--prior-tau 0] [--hold 1,2,3] [--threshold 0] [--cooldown 0,2] [--min-interval 0,10] \\
+        [--gap-check 0,1] [--decision-period 0.1] [--out sweep.json]
 
 The model runs once over the validation episodes of its own split (the checkpoint's --data, in the order
 given to `hwysim train`; the split is checked against the checkpoint's), giving every sample's step-0 logits.
@@ -25,6 +25,13 @@ import torch
 
 from hwysim.dataset.storage import DatasetError
 from hwysim.errors import ConfigError
+
+
+def _switches(text: str) -> list:
+    values = _grid(text, int)
+    if any(v not in (0, 1) for v in values):
+        raise ConfigError(f"--gap-check {text!r}: 0, 1 or 0,1 allowed")
+    return [bool(v) for v in values]
 
 
 def _grid(text: str, kind=float) -> list:
@@ -64,15 +71,17 @@ def validation_logits(checkpoint_path, data_paths, batch_size: int = 256):
 
 
 def sweep(dataset, rows, logits, class_counts, grids: dict, decision_steps: int) -> list[dict]:
-    """One result per combination of grids (bias, prior_tau, hold, threshold, cooldown_s), best F1 first."""
+    """One result per combination of grids (bias, prior_tau, hold, threshold, cooldown_s, min_interval_s,
+    gap_check), best F1 first."""
     from planner.decision import DecisionSettings
     from planner.event_metrics import offline_requests, request_event_metrics
 
     results = []
-    for bias, tau, hold, threshold, cooldown in itertools.product(
-            grids["bias"], grids["prior_tau"], grids["hold"], grids["threshold"], grids["cooldown_s"]):
+    for bias, tau, hold, threshold, cooldown, interval, gap in itertools.product(
+            grids["bias"], grids["prior_tau"], grids["hold"], grids["threshold"], grids["cooldown_s"],
+            grids["min_interval_s"], grids["gap_check"]):
         settings = DecisionSettings(bias_left=bias, bias_right=bias, prior_tau=tau, hold=hold, threshold=threshold,
-                                    cooldown_s=cooldown)
+                                    cooldown_s=cooldown, min_interval_s=interval, gap_check=gap)
         requests = offline_requests(dataset, rows, logits, settings, class_counts, decision_steps)
         metrics = request_event_metrics(dataset, rows, requests)
         expert = metrics["event_both_expert"]
@@ -91,12 +100,16 @@ def main(argv=None) -> int:
     p.add_argument("--hold", default="1", help="comma-separated K (consecutive decisions / window)")
     p.add_argument("--threshold", default="0", help="comma-separated windowed probability thresholds (0: argmax)")
     p.add_argument("--cooldown", default="0", help="comma-separated cool-downs, s")
+    p.add_argument("--min-interval", default="0", help="comma-separated minimum intervals between requests, s")
+    p.add_argument("--gap-check", default="0", help="0 (off), 1 (on) or 0,1: the gap check on the recorded object "
+                                                    "lists")
     p.add_argument("--decision-period", type=float, default=0.1, help="s (default: 0.1)")
     p.add_argument("--out", default=None, help="write every result as JSON here")
     args = p.parse_args(argv)
     try:
         grids = {"bias": _grid(args.bias), "prior_tau": _grid(args.prior_tau), "hold": _grid(args.hold, int),
-                 "threshold": _grid(args.threshold), "cooldown_s": _grid(args.cooldown)}
+                 "threshold": _grid(args.threshold), "cooldown_s": _grid(args.cooldown),
+                 "min_interval_s": _grid(args.min_interval), "gap_check": _switches(args.gap_check)}
         from planner.decision import DecisionSettings
 
         for values in itertools.product(*grids.values()):
@@ -117,7 +130,8 @@ def main(argv=None) -> int:
     for r in results:
         d = r["decision"]
         print(f"bias {d['bias_left']:g} tau {d['prior_tau']:g} hold {d['hold']} threshold {d['threshold']:g} "
-              f"cooldown {d['cooldown_s']:g} s: event F1 {shown(r['event_both_f1'])} (left "
+              f"cooldown {d['cooldown_s']:g} s interval {d['min_interval_s']:g} s gap check "
+              f"{'on' if d['gap_check'] else 'off'}: event F1 {shown(r['event_both_f1'])} (left "
               f"{shown(r['event_left_f1'])}, right {shown(r['event_right_f1'])}), requests per expert command "
               f"{shown(r['requests_per_expert_command'], 2)}")
     if args.out:

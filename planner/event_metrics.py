@@ -16,10 +16,14 @@ when one process validated every validation sample (None otherwise).
 """
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 
 from hwysim.lane_change_events import DIRECTIONS, TOLERANCE_S, add_episode, empty_counts, event_scores, onsets
+from hwysim.params import SimParams
 from hwysim.state import CMD_LEFT, CMD_RIGHT
+from planner.gap_check import change_is_clear
 
 DT_S = 0.02  # [s] one dataset sample = one simulator step
 EVENT_KEYS = tuple(f"event_{d}_{m}" for d in DIRECTIONS + ("both",)
@@ -60,7 +64,8 @@ def offline_requests(dataset, rows: np.ndarray, logits: np.ndarray, settings, cl
     """(n,) CMD_* the decision layer (planner/decision.py) would request at dataset rows (n,) from their
     step-0 logits (n, 4), replayed per episode in time order as ModelPolicy runs it: a decision every
     decision_steps steps from the episode start, the cool-down fed the recorded Travel Assist states, keep
-    between decisions. The states are the expert's (the layer does not change them offline)."""
+    between decisions, the gap check (when on) fed the recorded object lists. The states are the expert's (the
+    layer does not change them offline)."""
     from planner.decision import DecisionLayer
 
     rows = np.asarray(rows, np.int64)
@@ -71,14 +76,32 @@ def offline_requests(dataset, rows: np.ndarray, logits: np.ndarray, settings, cl
     ta_state = dataset.take("ta_state", rows).astype(np.int64)
     left, right = dataset.take("left_available", rows), dataset.take("right_available", rows)
     layer = DecisionLayer(ids.size, settings, class_counts)
+    objects = recorded_observation(dataset, rows) if layer.settings.gap_check else None
     requests = np.zeros(rows.size, np.int64)
     for step in range(grid.shape[1]):
         envs = np.flatnonzero(grid[:, step] >= 0)
         at = grid[envs, step]
         layer.observe(envs, ta_state[at], np.full(envs.size, step))
         if step % decision_steps == 0 and envs.size:
-            requests[at] = layer.decide(envs, logits[at], np.full(envs.size, step), left[at], right[at])
+            clear = None if objects is None else (lambda command, at=at: change_is_clear(command, objects, at,
+                                                                                        EGO_LENGTH_M))
+            requests[at] = layer.decide(envs, logits[at], np.full(envs.size, step), left[at], right[at],
+                                        is_clear=clear)
     return requests
+
+
+EGO_LENGTH_M = SimParams().ego_length  # [m] the ego of every collected dataset
+
+
+def recorded_observation(dataset, rows: np.ndarray) -> SimpleNamespace:
+    """What planner.gap_check.change_is_clear reads, at dataset rows (n,): ego speed and lane (n,), the object
+    list (n, 20); an object slot is valid where its lane ID is > 0 (hwysim/dataset/schema.py)."""
+    take = lambda name: dataset.take(name, rows)  # noqa: E731
+    lane_id = take("obj_lane_id").astype(np.int64)
+    return SimpleNamespace(ego_speed=take("ego_speed").astype(np.float64), lane_id=take("lane_id").astype(np.int64),
+                           obj_x=take("obj_x").astype(np.float64), obj_speed=take("obj_speed").astype(np.float64),
+                           obj_lane_id=lane_id, obj_length=take("obj_length").astype(np.float64),
+                           obj_valid=lane_id > 0)
 
 
 def request_event_metrics(dataset, rows: np.ndarray, requests: np.ndarray) -> dict:

@@ -24,6 +24,7 @@ import hashlib
 import json
 import shlex
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -77,10 +78,20 @@ def select_best(settings, episodes: dict) -> tuple[str, int]:
     return variant, seed
 
 
+def shown_path(path) -> str:
+    """`path` as a card shows it: relative to the working directory when it lies inside it (the ablation keeps
+    its dataset's path absolute, so that it resumes from anywhere; a card is read on other machines)."""
+    path = Path(path)
+    try:
+        return str(path.resolve().relative_to(Path.cwd().resolve()))
+    except ValueError:
+        return str(path)
+
+
 def collect_command(data: Path) -> str:
     """The `hwysim collect` command of the dataset, rebuilt from its manifest's config."""
     config = json.loads((Path(data) / "manifest.json").read_text())["config"]
-    argv = ["hwysim", "collect", "--out", str(data)]
+    argv = ["hwysim", "collect", "--out", shown_path(data)]
     for key in ("track", "episodes", "steps_per_episode", "seed", "density_min", "density_max",
                 "episodes_per_shard", "augment_steps"):
         if key in config:
@@ -118,7 +129,8 @@ def write_best_model(settings, out: Path, episodes: dict) -> dict:
                        "bytes": (folder / "best.pt").stat().st_size, "step": int(payload["global_step"]),
                        "source": str(run / "best.pt")},
         "data_command": collect_command(Path(settings.data)),
-        "train_command": shlex.join(["hwysim", *train_argv(settings, out, variant, seed)]),
+        "train_command": shlex.join(["hwysim", *train_argv(replace(settings, data=shown_path(settings.data)), out,
+                                                          variant, seed)]),
         "validation": {k: record.get(k) for k in VALIDATION_KEYS if k in record},
         "protocol": {"track": settings.track, "episodes": settings.episodes,
                      "densities": [float(d) for d in settings.densities], "seed": settings.eval_seed,

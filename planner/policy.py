@@ -22,6 +22,7 @@ from hwysim.raster import IMAGE_COLS, IMAGE_ROWS, render_lane_images
 from hwysim.state import CMD_KEEP
 from planner.checkpoint import checkpoint_label, load_planner
 from planner.decision import DecisionLayer, DecisionSettings
+from planner.gap_check import change_is_clear
 from planner.image_layout import gather_images
 from planner.inference import inference_network
 from planner.losses import bezier_points, bezier_times
@@ -146,8 +147,9 @@ class ModelPolicy:
         }
         out = self.network(**batch)
         logits = out["lane_change"][:, 0, :].cpu().numpy()  # (B, 4) step 0
+        clear = lambda command: change_is_clear(command, obs, envs, self.sim.params.ego_length)  # noqa: E731
         self.cmd_lane[envs] = self.decision.decide(envs, logits, t, obs.left_available[envs],
-                                                   obs.right_available[envs])
+                                                   obs.right_available[envs], is_clear=clear)
         speed = self.normaliser.speed_to_ms(out["speed"][:, 0]).cpu().numpy()
         self.cmd_speed[envs] = np.maximum(speed, 0.0)
         points = bezier_points(self.normaliser.points_to_m(out["bezier"]), self._times)  # (B, 5, 2) [m]

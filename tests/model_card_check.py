@@ -26,7 +26,9 @@ def card_eval_argv(card: dict, checkpoint: Path, out: Path) -> list[str]:
             "--decision-prior-tau", repr(float(decision["prior_tau"])),
             "--decision-hold", str(int(decision["hold"])),
             "--decision-threshold", repr(float(decision["threshold"])),
-            "--decision-cooldown", repr(float(decision["cooldown_s"])), "--no-progress"]
+            "--decision-cooldown", repr(float(decision["cooldown_s"])),
+            "--decision-min-interval", repr(float(decision.get("min_interval_s", 0.0))),
+            "--decision-gap-check" if decision.get("gap_check", False) else "--no-decision-gap-check", "--no-progress"]
 
 
 def assert_card_reproduces(checkpoint: Path, card: dict, out: Path) -> None:

@@ -413,3 +413,14 @@ def test_best_model_selection_rule():
     assert select_best(settings, episodes) == ("transformer", 1)
     episodes[("swap_aux", 0)] = runs((200, 220))
     assert select_best(settings, episodes) == ("swap_aux", 0)  # a tie between seeds: the lower one
+
+
+def test_a_cards_paths_are_relative_to_the_working_directory_when_inside_it(tmp_path, monkeypatch):
+    """The ablation keeps --data absolute (it resumes from anywhere); a card is read on other machines."""
+    from planner.model_card import shown_path
+
+    (tmp_path / "work" / "data400").mkdir(parents=True)
+    monkeypatch.chdir(tmp_path / "work")
+    assert shown_path(tmp_path / "work" / "data400") == "data400"
+    assert shown_path("data400") == "data400"
+    assert shown_path(tmp_path / "elsewhere") == str(tmp_path / "elsewhere")

@@ -28,10 +28,10 @@ def run(layer, sequence, env=0, start_step=0, every=5, available=True):
     return requests
 
 
-def test_the_defaults_hold_5_decisions_and_cool_down_3_s_and_the_flags_share_them():
+def test_the_defaults_hold_5_decisions_cool_down_3_s_check_gaps_and_the_flags_share_them():
     from hwysim.commands.decision_flags import FLAGS
 
-    assert DecisionLayer(1).settings == DecisionSettings(hold=5, cooldown_s=3.0) == DecisionSettings()
+    assert DecisionLayer(1).settings == DecisionSettings(hold=5, cooldown_s=3.0, gap_check=True) == DecisionSettings()
     assert not DecisionSettings().is_plain_argmax and DecisionSettings.argmax().is_plain_argmax
     assert {field: default for field, _, default, _ in FLAGS.values()} == DecisionSettings().to_dict()
 
@@ -108,33 +108,85 @@ def test_cool_down_after_a_failed_change_and_after_a_refused_request():
     assert run(layer, [LEFT_LOGITS], env=1, start_step=310) == [K]
 
 
+def test_min_interval_spaces_every_request_and_a_held_vote_goes_out_when_it_ends():
+    layer = DecisionLayer(2, setting(min_interval_s=1.0), dt=0.02)  # 50 steps
+    # a request at step 0; votes at 10, 20, 40 wait; at 50 the interval is over and the held vote is sent
+    assert run(layer, [LEFT_LOGITS, RIGHT_LOGITS, RIGHT_LOGITS], every=10) == [L, K, K]
+    assert run(layer, [RIGHT_LOGITS, RIGHT_LOGITS], start_step=40, every=10) == [K, R]
+    assert run(layer, [LEFT_LOGITS], start_step=70) == [K]  # 20 steps after the last request
+    assert run(layer, [LEFT_LOGITS], env=1, start_step=70) == [L]  # the other environment is free
+    layer.reset(np.array([0]))
+    assert run(layer, [LEFT_LOGITS], start_step=0) == [L]
+    # with hold: the vote keeps its run while the interval blocks it (no fresh votes needed afterwards)
+    layer = DecisionLayer(1, setting(hold=2, min_interval_s=1.0), dt=0.02)
+    assert run(layer, [LEFT_LOGITS] * 8, every=10) == [K, L, K, K, K, K, L, K]
+
+
+def test_gap_check_holds_a_ready_vote_until_the_lanes_are_clear():
+    layer = DecisionLayer(2, setting(hold=2, gap_check=True), dt=0.02)
+    clear = {"left": False}
+
+    def is_clear(command):
+        assert command.shape == (1,)
+        return np.where(command == L, clear["left"], True)
+
+    def decide(logits, step, env=0):
+        flag = np.array([True])
+        return int(layer.decide(np.array([env]), np.array([logits], np.float32), np.array([step]), flag, flag,
+                                is_clear=is_clear)[0])
+
+    assert [decide(LEFT_LOGITS, 5 * k) for k in range(4)] == [K, K, K, K]  # ready from the 2nd vote, not clear
+    clear["left"] = True
+    assert decide(LEFT_LOGITS, 20) == L  # sent at once: the run of votes was kept
+    assert [decide(RIGHT_LOGITS, 25), decide(RIGHT_LOGITS, 30)] == [K, R]  # right is clear throughout
+    with pytest.raises(ValueError, match="is_clear"):
+        DecisionLayer(1, setting(gap_check=True)).decide(np.array([0]), np.array([LEFT_LOGITS], np.float32),
+                                                         np.array([0]), np.array([True]), np.array([True]))
+    # off, the check is never asked
+    assert run(DecisionLayer(1, ARGMAX), [LEFT_LOGITS]) == [L]
+
+
+def test_stored_settings_without_a_later_part_have_it_off():
+    stored = {"bias_left": 0.0, "bias_right": 0.0, "prior_tau": 0.0, "hold": 5, "threshold": 0.0, "cooldown_s": 3.0}
+    assert DecisionSettings.from_dict(stored) == DecisionSettings(gap_check=False, min_interval_s=0.0)
+    assert DecisionSettings.from_dict(DecisionSettings().to_dict()) == DecisionSettings()
+
+
 def test_bad_settings_are_refused():
     for settings, fragment in ((DecisionSettings(hold=0), "hold"), (DecisionSettings(threshold=1.5), "threshold"),
                                (DecisionSettings(cooldown_s=-1.0), "cool-down"),
+                               (DecisionSettings(min_interval_s=-0.5), "min interval"),
+                               (DecisionSettings(min_interval_s=float("inf")), "min_interval_s"),
+                               (DecisionSettings(gap_check=1), "gap_check"),
                                (DecisionSettings(bias_left=float("nan")), "bias_left")):
         with pytest.raises(ValueError, match=fragment):
             DecisionLayer(1, settings)
 
 
 # ---------------------------------------------------------------------------------------------- closed loop
-def drive(track, normaliser, decision, steps=300, n_envs=2):
+def drive(track, normaliser, decision, steps=300, n_envs=2, density=10.0, interrupted=False):
+    """Drive a random small model with `decision`; (commands (steps, E), refused (steps, E), decisions seen).
+    refused: a request refused outright (no lane there), or with interrupted=True, one the Travel Assist's safety
+    check interrupted."""
     from hwysim.observe import Observer
     from hwysim.sim import BatchSim
-    from hwysim.state import EV_LC_REFUSED
+    from hwysim.state import EV_LC_INTERRUPTED, EV_LC_REFUSED
     from planner.model import Planner, make_config
+
+    refusal_bits = EV_LC_INTERRUPTED if interrupted else EV_LC_REFUSED
     from planner.policy import ModelPolicy
 
     torch.manual_seed(0)
     model = Planner(make_config("mlp", "small"))
-    sim = BatchSim(track, n_envs, max_density_per_km=15.0)
-    sim.reset(np.arange(n_envs), np.full(n_envs, 10.0), seed=4)
+    sim = BatchSim(track, n_envs, max_density_per_km=max(15.0, density))
+    sim.reset(np.arange(n_envs), np.full(n_envs, density), seed=4)
     policy = ModelPolicy(model, normaliser, sim, decision_period=0.1, decision=decision)
     policy.reset(np.arange(n_envs))
     seen = []  # (logits, requests) of every decision
     original = policy.decision.decide
 
-    def spy(envs, logits, *rest):
-        requests = original(envs, logits, *rest)
+    def spy(envs, logits, *rest, **options):
+        requests = original(envs, logits, *rest, **options)
         seen.append((logits.copy(), requests.copy()))
         return requests
 
@@ -145,7 +197,7 @@ def drive(track, normaliser, decision, steps=300, n_envs=2):
         cmd_lane, cmd_speed = policy.act(observer.observe())
         commands.append(cmd_lane.copy())
         sim.step(cmd_lane, cmd_speed)
-        refused.append((sim.episodes.events & EV_LC_REFUSED) != 0)
+        refused.append((sim.episodes.events & refusal_bits) != 0)
     return np.array(commands), np.array(refused), seen
 
 
@@ -192,7 +244,14 @@ def test_eval_stores_the_decision_settings_and_refuses_bad_ones(planner_tiny_che
     assert [a["episodes"] for a in result["agreement"]] == [1]  # the model's calls against the expert's
     assert all(k in result["episodes"][0] for k in ("agree_left_hits", "agree_right_predicted", "agree_left_expert"))
     assert config["decision"] == {**DecisionSettings().to_dict(), "hold": 3, "cooldown_s": 2.5, "bias_left": -1.0}
-    for flag, value in (("--decision-hold", "0"), ("--decision-threshold", "1.5"), ("--decision-cooldown", "nan")):
+    out = tmp_path / "eval-gap"
+    assert main(["eval", "--checkpoint", str(planner_tiny_checkpoint), "--episodes", "1", "--densities", "15",
+                 "--max-steps", "200", "--out", str(out), "--no-progress", "--decision-gap-check",
+                 "--decision-min-interval", "10"]) == 0
+    config = json.loads((out / "results.json").read_text())["config"]
+    assert config["decision"] == {**DecisionSettings().to_dict(), "gap_check": True, "min_interval_s": 10.0}
+    for flag, value in (("--decision-hold", "0"), ("--decision-threshold", "1.5"), ("--decision-cooldown", "nan"),
+                        ("--decision-min-interval", "-1")):
         assert_one_line_error(hwysim("eval", "--checkpoint", str(planner_tiny_checkpoint), flag, value,
                                      "--out", str(tmp_path / "never"), "--no-progress"), flag)
     assert not (tmp_path / "never").exists()
@@ -217,6 +276,21 @@ def test_offline_replay_of_the_decision_layer(planner_tiny_dataset):
     assert 0 < metrics["event_both_predicted"] <= np.count_nonzero(plain)
 
 
+def test_offline_replay_applies_the_gap_check_to_the_recorded_object_lists(planner_tiny_dataset):
+    from hwysim.dataset.reader import Dataset
+    from planner.event_metrics import EGO_LENGTH_M, offline_requests, recorded_observation
+    from planner.gap_check import change_is_clear
+
+    ds = Dataset(planner_tiny_dataset)
+    rows = np.arange(len(ds))
+    left = np.tile(np.float32(LEFT_LOGITS), (rows.size, 1))  # every decision votes left
+    plain = offline_requests(ds, rows, left, setting())
+    gated = offline_requests(ds, rows, left, setting(gap_check=True))
+    clear = change_is_clear(np.full(rows.size, L), recorded_observation(ds, rows), rows, EGO_LENGTH_M)
+    assert np.array_equal(gated, np.where(clear, plain, K))  # no hold: each decision's vote goes out when clear
+    assert 0 < np.count_nonzero(gated) < np.count_nonzero(plain)
+
+
 def test_decision_sweep_on_the_validation_split(planner_tiny_checkpoint, planner_tiny_dataset, tmp_path, capsys):
     import json
 
@@ -229,8 +303,16 @@ def test_decision_sweep_on_the_validation_split(planner_tiny_checkpoint, planner
     assert len(results) == 8 and len(capsys.readouterr().out.splitlines()) == 8
     assert {r["decision"]["hold"] for r in results} == {1, 3}
     assert sweep_main(["--checkpoint", str(planner_tiny_checkpoint), "--data", str(planner_tiny_dataset),
-                       "--hold", "0"]) == 2
-    assert "hold" in capsys.readouterr().err
+                       "--gap-check", "0,1", "--min-interval", "0,10", "--out", str(out)]) == 0
+    results = json.loads(out.read_text())["results"]
+    assert {(r["decision"]["gap_check"], r["decision"]["min_interval_s"]) for r in results} == {
+        (False, 0.0), (True, 0.0), (False, 10.0), (True, 10.0)}
+    capsys.readouterr()
+    for flag, value, named in (("--hold", "0", "hold"), ("--gap-check", "2", "gap-check"),
+                               ("--min-interval", "-1", "min interval")):
+        assert sweep_main(["--checkpoint", str(planner_tiny_checkpoint), "--data", str(planner_tiny_dataset),
+                           flag, value]) == 2
+        assert named in capsys.readouterr().err
 
 
 def test_record_drives_with_the_decision_layer_and_reports_it(planner_tiny_checkpoint, tmp_path, capsys):
@@ -263,3 +345,43 @@ def test_closed_loop_sweep_drives_every_setting_on_the_training_track(planner_ti
     assert "eval" in capsys.readouterr().err
     assert sweep_main(["--checkpoint", str(planner_tiny_checkpoint), "--setting", "hold=2,speed=3"]) == 2
     assert "speed" in capsys.readouterr().err
+    assert sweep_main(["--checkpoint", str(planner_tiny_checkpoint), "--setting", "gap=2"]) == 2
+    assert "0 or 1" in capsys.readouterr().err
+
+
+def test_closed_loop_settings_name_their_parts_on_the_argmax():
+    from planner.diagnostics.closed_loop_sweep import parse_setting
+
+    assert parse_setting("argmax") == DecisionSettings.argmax()
+    assert parse_setting("default") == DecisionSettings()
+    assert parse_setting("hold=5,cooldown=3,gap=1") == DecisionSettings()
+    assert parse_setting("interval=10,gap=0") == setting(min_interval_s=10.0)
+
+
+def test_in_the_rollout_the_gap_check_holds_a_change_while_a_car_is_alongside(train_track, normaliser):
+    """The ego (middle lane, 25 m/s) with a car alongside in the left lane at its speed, and a model whose every
+    decision votes left: without the gap check the request goes out and the Travel Assist's safety check
+    interrupts it; with the check nothing is requested while the car is there, so nothing is interrupted."""
+    from hwysim.observe import Observer
+    from hwysim.sim import BatchSim
+    from hwysim.state import EV_LC_INTERRUPTED, EV_LC_REQUESTED
+    from planner.model import Planner, make_config
+    from planner.policy import ModelPolicy
+
+    def interrupted_and_requested(decision):
+        torch.manual_seed(0)
+        sim = BatchSim(train_track, 1)
+        sim.set_vehicles(0, s=[100.0, 100.5], lane=[1, 2], v=[25.0, 25.0], length=[4.7, 4.5])
+        policy = ModelPolicy(Planner(make_config("mlp", "small")), normaliser, sim, decision=decision)
+        policy.reset(np.arange(1))
+        observer = Observer(sim)
+        events = 0
+        for _ in range(150):  # 3 s: the car stays alongside
+            cmd_lane, cmd_speed = policy.act(observer.observe())
+            sim.step(cmd_lane, cmd_speed)
+            events |= int(sim.episodes.events[0])
+        return bool(events & EV_LC_INTERRUPTED), bool(events & EV_LC_REQUESTED)
+
+    always_left = replace(DecisionSettings.argmax(), bias_left=100.0)
+    assert interrupted_and_requested(always_left) == (True, True)
+    assert interrupted_and_requested(replace(always_left, gap_check=True)) == (False, False)

@@ -42,6 +42,23 @@ def test_the_files_are_the_cards_and_load_without_pickle():
     assert CARD["protocol"]["track"] == "eval" and CARD["protocol"]["episodes"] == 50
 
 
+def test_the_cards_eval_command_spells_out_its_whole_decision_layer():
+    """Guards against a card whose command leans on today's defaults: when a default changes (the gap check was
+    turned on after this card was made), the command must still run the layer that made its row."""
+    from hwysim.cli import build_parser
+    from hwysim.commands.decision_flags import FLAGS, decision_settings
+    from planner.decision import DecisionSettings
+
+    stored = CARD["protocol"]["decision"]
+    assert set(stored) == set(DecisionSettings().to_dict())  # every part named
+    args = build_parser().parse_args(shlex.split(CARD["eval_command"])[1:])
+    assert decision_settings(args) == DecisionSettings(**stored)
+    argv = shlex.split(CARD["eval_command"])
+    for dest in FLAGS:  # each flag given explicitly, so that no default decides it
+        flag = "--" + dest.replace("_", "-")
+        assert flag in argv or "--no-" + flag[2:] in argv, flag
+
+
 def test_it_drives_the_evaluation_track_with_its_cards_decision_layer(tmp_path):
     """One episode per density of the card's protocol, cut to 3,000 steps (60 s): the model changes lanes
     and causes no ego-fault collision (guards against shipping a model that never asks for a change, as the

@@ -127,6 +127,7 @@ RULES = {
     "decision_hold": Int(1, 1000),
     "decision_threshold": Float(0.0, 1.0),
     "decision_cooldown": Float(0.0, 600.0, "s"),
+    "decision_min_interval": Float(0.0, 600.0, "s"),
     "cut_in_share": Float(0.0, 1.0),
     "lr": Float(0.0, 10.0, low_open=True),
     "val_fraction": Float(0.0, 1.0, high_open=True),

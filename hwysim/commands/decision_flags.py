@@ -1,11 +1,13 @@
 """The decision-layer flags shared by `hwysim eval`, `hwysim record` and `hwysim collect --policy`.
 
 They set planner.decision.DecisionSettings (what each part does is documented there) and default to its
-defaults: a change requested after 5 decisions in a row, a 3 s cool-down after a refused one.
+defaults.
 `--decision-hold 1 --decision-cooldown 0` is the paper's plain argmax of the step-0 lane-change logits. The
 values are range-checked in checks.py (RULES) like every flag, and stored with the results that used them.
 """
 from __future__ import annotations
+
+import argparse
 
 FLAGS = {  # dest: (DecisionSettings field, type, default, help)
     "decision_bias_left": ("bias_left", float, 0.0, "added to the model's left logit before the vote (default: 0)"),
@@ -14,20 +16,32 @@ FLAGS = {  # dest: (DecisionSettings field, type, default, help)
                            "logit adjustment: subtract TAU x log(training label prior) from the logits (default: 0)"),
     "decision_hold": ("hold", int, 5, "a change is requested only after K consecutive decisions vote for it; with "
                                       "--decision-threshold, the window of the mean probability (default: 5; "
-                                      "1 with --decision-cooldown 0: the paper's plain argmax)"),
+                                      "1 with --decision-cooldown 0 --no-decision-gap-check: the paper's plain "
+                                      "argmax)"),
     "decision_threshold": ("threshold", float, 0.0,
                            "vote left/right when its probability averaged over the last --decision-hold decisions "
                            "reaches P, instead of the argmax (default: 0 = argmax)"),
     "decision_cooldown": ("cooldown_s", float, 3.0, "no change request for S seconds after the Travel Assist "
                                                     "refused or aborted one (default: 3)"),
+    "decision_min_interval": ("min_interval_s", float, 0.0, "no change request within S seconds of the previous "
+                                                            "one; the expert waits 10 (default: 0)"),
+    "decision_gap_check": ("gap_check", bool, True, "request a change only when the ego's lane and the target "
+                                                    "lane pass the expert's gap and time-to-collision check on "
+                                                    "the object list (default: on; --no-decision-gap-check "
+                                                    "with --decision-hold 1 --decision-cooldown 0: the paper's "
+                                                    "plain argmax)"),
 }
-METAVARS = {"decision_hold": "K", "decision_threshold": "P", "decision_cooldown": "S", "decision_prior_tau": "TAU"}
+METAVARS = {"decision_hold": "K", "decision_threshold": "P", "decision_cooldown": "S", "decision_prior_tau": "TAU",
+            "decision_min_interval": "S"}
 
 
 def add_decision_flags(p) -> None:
     for dest, (_, kind, default, text) in FLAGS.items():
-        p.add_argument("--" + dest.replace("_", "-"), dest=dest, type=kind, default=default,
-                       metavar=METAVARS.get(dest, "B"), help=text)
+        flag = "--" + dest.replace("_", "-")
+        if kind is bool:  # --decision-gap-check / --no-decision-gap-check
+            p.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=default, help=text)
+        else:
+            p.add_argument(flag, dest=dest, type=kind, default=default, metavar=METAVARS.get(dest, "B"), help=text)
 
 
 def decision_settings(args):

@@ -240,7 +240,7 @@ class DaggerPolicy:
         self.expert = ExpertPolicy(sim)
         from planner.decision import DecisionSettings
 
-        decision = DecisionSettings(**config.decision) if config.decision else None
+        decision = DecisionSettings.from_dict(config.decision) if config.decision else None
         self.model = ModelPolicy.from_checkpoint(config.policy, sim, decision_period=config.decision_period,
                                                  decision=decision)
         self.by_expert = np.zeros(sim.n_envs, bool)  # (E,) who drives each environment's episode

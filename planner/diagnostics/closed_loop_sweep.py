@@ -6,7 +6,8 @@
 
 A setting is `argmax` (the paper's rule), `default` (DecisionSettings(), what `hwysim eval` uses unless told
 otherwise) or comma-separated KEY=VALUE on top of the argmax (a part not named is off): bias (both change
-logits), bias_left, bias_right, tau (prior_tau), hold, threshold, cooldown (cooldown_s).
+logits), bias_left, bias_right, tau (prior_tau), hold, threshold, cooldown (cooldown_s), interval
+(min_interval_s) and gap (gap_check, 1 = on, 0 = off).
 Every checkpoint drives with every setting on the same episodes as the expert (hwysim.eval_protocol, the
 `hwysim eval` protocol), and one markdown table row per (checkpoint, setting) and density is printed: lane
 changes, refused or failed Travel Assist requests, time to finish and keep-right violation share per episode,
@@ -25,7 +26,8 @@ from hwysim.atomic import write_text_atomic
 from hwysim.errors import ConfigError
 
 KEYS = {"bias": ("bias_left", "bias_right"), "bias_left": ("bias_left",), "bias_right": ("bias_right",),
-        "tau": ("prior_tau",), "hold": ("hold",), "threshold": ("threshold",), "cooldown": ("cooldown_s",)}
+        "tau": ("prior_tau",), "hold": ("hold",), "threshold": ("threshold",), "cooldown": ("cooldown_s",),
+        "interval": ("min_interval_s",), "gap": ("gap_check",)}
 
 
 def parse_setting(text: str):
@@ -43,9 +45,13 @@ def parse_setting(text: str):
                 raise ConfigError(f"--setting {text!r}: {part!r} is not KEY=VALUE with KEY one of "
                                   f"{', '.join(KEYS)} (or the whole setting 'argmax' or 'default')")
             try:
-                number = int(value) if key == "hold" else float(value)
+                number = int(value) if key in ("hold", "gap") else float(value)
+                if key == "gap" and number not in (0, 1):
+                    raise ValueError
+                number = bool(number) if key == "gap" else number
             except ValueError:
-                raise ConfigError(f"--setting {text!r}: {key} must be a number, got {value!r}") from None
+                raise ConfigError(f"--setting {text!r}: {key} must be a number{' (0 or 1)' if key == 'gap' else ''}, "
+                                  f"got {value!r}") from None
             for field in KEYS[key]:
                 values[field] = number
     settings = replace(DecisionSettings.argmax(), **values)  # the parts named, on the plain argmax
@@ -85,6 +91,7 @@ def sweep(track, checkpoints: list[str], settings: list[str], densities, episode
                          "ta_failures": _mean(s, "ta_failures"), "completed": _mean(s, "completed"),
                          "time_to_finish_s": _mean(s, "time_to_finish_s"),
                          "keep_right_violation_share": _mean(s, "keep_right_violation_share"),
+                         "right_passes": _mean(s, "right_passes"),
                          "ego_fault_collisions": _mean(s, "ego_fault") * s["episodes"],
                          "event_f1": a.get("both_f1"), "episodes": s["episodes"]})
     return rows
@@ -92,12 +99,14 @@ def sweep(track, checkpoints: list[str], settings: list[str], densities, episode
 
 def format_rows(rows: list[dict]) -> str:
     lines = ["| policy | setting | density (veh/km) | lane changes / ep | failed requests / ep | completed "
-             "| time to finish (s) | keep-right violation share | event F1 | ego-fault collisions |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| time to finish (s) | keep-right violation share | right passes / ep | event F1 "
+             "| ego-fault collisions |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['policy']} | {r['setting']} | {r['density']:g} | {r['lane_changes']:.1f} | "
                      f"{r['ta_failures']:.1f} | {r['completed']:.0%} | {_text(r['time_to_finish_s'], '{:.1f}')} | "
-                     f"{r['keep_right_violation_share']:.3f} | {_text(r['event_f1'], '{:.3f}')} | "
+                     f"{r['keep_right_violation_share']:.3f} | {r['right_passes']:.2f} | "
+                     f"{_text(r['event_f1'], '{:.3f}')} | "
                      f"{r['ego_fault_collisions']:g} |")
     return "\n".join(lines)
 
