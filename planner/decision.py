@@ -32,9 +32,8 @@ Defaults: hold 5 decisions, a 3 s cool-down and the gap check, nothing else (cho
 training track against the plain argmax and other settings: docs/results/decisions.md).
 DecisionSettings.argmax() (bias 0, tau 0, hold 1, threshold 0, cool-down 0, no interval, no gap check) is the
 paper's plain argmax bit for bit: no arithmetic touches the logits, every vote is sent at once and nothing
-blocks. All state is per
-environment and reset at episode start (`reset`). Times are counted in simulator steps since the episode start
-(the policy's clock).
+blocks. All state is per environment and reset at episode start (`reset`). Times are counted in simulator steps
+since the episode start (the policy's clock).
 """
 from __future__ import annotations
 
