@@ -424,3 +424,18 @@ def test_a_cards_paths_are_relative_to_the_working_directory_when_inside_it(tmp_
     assert shown_path(tmp_path / "work" / "data400") == "data400"
     assert shown_path("data400") == "data400"
     assert shown_path(tmp_path / "elsewhere") == str(tmp_path / "elsewhere")
+
+
+def test_a_folder_begun_before_the_gap_check_resumes_with_it_off(planner_tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "abl"
+    argv = ["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *TINY, "--print-commands"]
+    assert main(argv) == 0
+    stored = json.loads((out / "ablation.json").read_text())
+    for later in ("gap_check", "min_interval_s"):  # as an ablation.json written before those parts existed
+        del stored["decision"][later]
+    (out / "ablation.json").write_text(json.dumps(stored))
+    capsys.readouterr()
+    assert main(argv) == 2
+    assert "other settings (decision)" in capsys.readouterr().err
+    assert main([*argv, "--no-decision-gap-check"]) == 0
+    assert "--no-decision-gap-check" in capsys.readouterr().out  # its evaluations run the layer it began with
