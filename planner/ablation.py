@@ -47,7 +47,7 @@ import torch
 from tqdm import tqdm
 
 from hwysim.atomic import remove_stale_temporaries, write_text_atomic
-from hwysim.commands.decision_flags import FLAGS as DECISION_FLAGS
+from hwysim.commands.decision_flags import decision_argv
 from hwysim.commands.estimates import ESTIMATES
 from hwysim.errors import ConfigError
 from hwysim.eval_protocol import BUILTIN_POLICIES, evaluate_into
@@ -186,14 +186,7 @@ def _eval_common(settings: AblationSettings) -> list[str]:
 
 def _decision_argv(settings: AblationSettings) -> list[str]:
     """--decision-period and every --decision-* flag with the settings' value (hwysim/commands/decision_flags.py)."""
-    argv = ["--decision-period", repr(float(settings.decision_period))]
-    for dest, (field, kind, _, _) in DECISION_FLAGS.items():
-        flag = dest.replace("_", "-")
-        if kind is bool:  # --decision-gap-check / --no-decision-gap-check
-            argv.append(("--" if settings.decision[field] else "--no-") + flag)
-        else:
-            argv += ["--" + flag, str(kind(settings.decision[field]))]
-    return argv
+    return ["--decision-period", repr(float(settings.decision_period)), *decision_argv(settings.decision)]
 
 
 def eval_argv(settings: AblationSettings, out: Path, variant: str, seed: int, progress: bool = False) -> list[str]:

@@ -10,6 +10,8 @@ from pathlib import Path
 import pytest
 
 from hwysim.cli import main
+from hwysim.commands.decision_flags import decision_argv
+from planner.decision import DecisionSettings
 from planner.model_card import closed_loop_row
 
 
@@ -21,14 +23,7 @@ def card_eval_argv(card: dict, checkpoint: Path, out: Path) -> list[str]:
             "--densities", ",".join(f"{d:g}" for d in protocol["densities"]), "--seed", str(protocol["seed"]),
             "--envs", str(protocol["envs"]), "--max-steps", str(protocol["max_steps"]), "--track",
             protocol["track"], "--decision-period", repr(float(protocol["decision_period"])),
-            "--decision-bias-left", repr(float(decision["bias_left"])),
-            "--decision-bias-right", repr(float(decision["bias_right"])),
-            "--decision-prior-tau", repr(float(decision["prior_tau"])),
-            "--decision-hold", str(int(decision["hold"])),
-            "--decision-threshold", repr(float(decision["threshold"])),
-            "--decision-cooldown", repr(float(decision["cooldown_s"])),
-            "--decision-min-interval", repr(float(decision.get("min_interval_s", 0.0))),
-            "--decision-gap-check" if decision.get("gap_check", False) else "--no-decision-gap-check", "--no-progress"]
+            *decision_argv(DecisionSettings.from_dict(decision).to_dict()), "--no-progress"]
 
 
 def assert_card_reproduces(checkpoint: Path, card: dict, out: Path) -> None:

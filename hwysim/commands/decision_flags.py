@@ -2,8 +2,8 @@
 
 They set planner.decision.DecisionSettings (what each part does is documented there) and default to its
 defaults.
-`--decision-hold 1 --decision-cooldown 0` is the paper's plain argmax of the step-0 lane-change logits. The
-values are range-checked in checks.py (RULES) like every flag, and stored with the results that used them.
+`--decision-hold 1 --decision-cooldown 0 --no-decision-gap-check` is the paper's plain argmax of the step-0
+lane-change logits. The values are range-checked in checks.py (RULES) like every flag, and stored with the results that used them.
 """
 from __future__ import annotations
 
@@ -42,6 +42,19 @@ def add_decision_flags(p) -> None:
             p.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=default, help=text)
         else:
             p.add_argument(flag, dest=dest, type=kind, default=default, metavar=METAVARS.get(dest, "B"), help=text)
+
+
+def decision_argv(decision: dict) -> list[str]:
+    """Every --decision-* flag with the value of `decision` (DecisionSettings.to_dict()), so that a command
+    built from it runs that layer whatever today's defaults are."""
+    argv = []
+    for dest, (field, kind, _, _) in FLAGS.items():
+        flag = dest.replace("_", "-")
+        if kind is bool:  # --decision-gap-check / --no-decision-gap-check
+            argv.append(("--" if decision[field] else "--no-") + flag)
+        else:
+            argv += ["--" + flag, str(kind(decision[field]))]
+    return argv
 
 
 def decision_settings(args):
