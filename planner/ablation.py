@@ -29,7 +29,8 @@ Resume. A run is finished when its checkpoint.pt has reached the step budget (an
 snapshot exists); an unfinished one continues with `--resume` (exact, planner/train.py); a folder without
 checkpoint.pt starts afresh. An evaluation is finished
 when its results.json exists. So a killed ablation, started again with the same command, redoes only what
-was not finished.
+was not finished. The same command with more --variants or --seeds (every other setting the same) grows the
+folder: its finished runs are kept and only the new ones trained and evaluated.
 """
 from __future__ import annotations
 
@@ -253,8 +254,16 @@ def _write_json(path: Path, data) -> None:
     write_text_atomic(path, json.dumps(data, indent=1, sort_keys=True) + "\n")
 
 
+def _only_grows(stored: AblationSettings, given: AblationSettings, changed: list[str]) -> bool:
+    """True when `given` only adds variants or seeds to `stored`: every stored run (variant x seed) stays one of
+    its runs with the same settings, so what the folder holds is kept and only the new runs are trained."""
+    return (set(changed) <= {"variants", "seeds"} and set(stored.variants) <= set(given.variants)
+            and given.seeds >= stored.seeds)
+
+
 def load_or_store_settings(out: Path, given: AblationSettings | None) -> AblationSettings:
-    """The folder's settings: stored on the first call; a later call must give the same ones (or none)."""
+    """The folder's settings: stored on the first call; a later call must give the same ones (or none), or the
+    same with variants or seeds added (an ablation grown a variant at a time: the full grid over several days)."""
     path = out / SETTINGS_NAME
     remove_stale_temporaries(out)  # what a killed ablation of this host left half-written
     stored = None
@@ -269,8 +278,9 @@ def load_or_store_settings(out: Path, given: AblationSettings | None) -> Ablatio
         return stored
     if stored is not None and asdict(stored) != asdict(given):
         changed = sorted(k for k in asdict(given) if asdict(given)[k] != asdict(stored)[k])
-        raise ConfigError(f"--out {out} holds an ablation with other settings ({', '.join(changed)}); use "
-                          f"another --out or the same flags")
+        if not _only_grows(stored, given, changed):
+            raise ConfigError(f"--out {out} holds an ablation with other settings ({', '.join(changed)}); use "
+                              f"another --out or the same flags (more --variants or --seeds may be added)")
     out.mkdir(parents=True, exist_ok=True)
     _write_json(path, asdict(given))
     return given

@@ -125,10 +125,35 @@ def test_assembling_an_unfinished_folder_is_one_error_line(planner_tiny_dataset,
     assert len(err) == 1 and "not finished (train mlp-seed0" in err[0]
     assert main(["ablation", "--out", str(tmp_path / "empty")]) == 2
     assert "holds no ablation" in capsys.readouterr().err
-    # other settings for the same folder are refused, naming what changed
-    assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *TINY, "--seeds", "3",
+    # other settings for the same folder are refused, naming what changed; fewer seeds or variants too
+    assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *TINY, "--seeds", "1",
                  "--print-commands"]) == 2
     assert "other settings (seeds)" in capsys.readouterr().err
+    assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *TINY, "--variants", "mlp",
+                 "--print-commands"]) == 2
+    assert "other settings (variants)" in capsys.readouterr().err
+    assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *TINY, "--variants",
+                 "swap_aux,mlp", "--lr", "0.01", "--print-commands"]) == 2
+    assert "other settings (lr, variants)" in capsys.readouterr().err
+    assert json.loads((out / "ablation.json").read_text())["variants"] == ["mlp", "transformer"]  # left as it was
+
+
+@pytest.mark.slow
+def test_an_ablation_grows_by_variants_and_seeds_keeping_its_runs(planner_tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "grown"
+    common = ["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *TINY]
+    assert main([*common, "--variants", "mlp", "--seeds", "1"]) == 0
+    capsys.readouterr()
+    first = (out / "runs" / "mlp-seed0" / "best.pt").read_bytes()
+    assert main([*common, "--variants", "mlp,transformer", "--seeds", "2"]) == 0
+    settings = json.loads((out / "ablation.json").read_text())
+    assert settings["variants"] == ["mlp", "transformer"] and settings["seeds"] == 2
+    assert (out / "runs" / "mlp-seed0" / "best.pt").read_bytes() == first  # kept, not trained again
+    assert sorted(p.name for p in (out / "runs").iterdir()) == sorted(RUNS)
+    results = json.loads((out / "results.json").read_text())
+    assert sorted((r["variant"], r["seed"]) for r in results["runs"]) == [
+        ("mlp", 0), ("mlp", 1), ("transformer", 0), ("transformer", 1)]
+    assert main(["ablation", "--out", str(out)]) == 0  # the grown folder assembles from its settings alone
     assert main(["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), "--variants", "mlp,lstm"]) == 2
     assert "unknown lstm" in capsys.readouterr().err
 
