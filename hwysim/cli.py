@@ -6,7 +6,7 @@ import os
 import sys
 
 from hwysim.commands import (
-    ablation, bench, checks, collect, demo, eval as eval_command, record, simulate, stats, track, train, view,
+    ablation, bench, calibrate, checks, collect, demo, eval as eval_command, record, simulate, stats, track, train, view,
 )
 from hwysim.errors import ConfigError
 
@@ -22,7 +22,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(prog="hwysim", description="Fast vectorised highway traffic simulator and learned "
                                                       "tactical planner (the SwapTransformer pipeline).")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
-    for module in (demo, collect, stats, train, eval_command, ablation, record, view, simulate, bench, track):
+    for module in (demo, collect, stats, train, eval_command, calibrate, ablation, record, view, simulate, bench, track):
         module.register(sub)
     return parser
 

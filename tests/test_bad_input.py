@@ -93,7 +93,7 @@ def inputs(planner_tiny_dataset, tmp_path_factory):
     huge.write_text(STRAIGHT_1E12)
     return {"data": data, "truncated": truncated, "totals": totals, "entry": entry, "forged": forged,
             "incomplete": incomplete, "lost": lost,
-            "ckpt": garbage_ckpt, "file": blocker, "huge": huge}
+            "ckpt": garbage_ckpt, "file": blocker, "huge": huge, "model": REPO / "models" / "small" / "best.pt"}
 
 
 # ---------------------------------------------------------------------------------------------- the table
@@ -186,6 +186,19 @@ CASES = [
     ("eval rrd -1", "eval --out {out} --rrd -1", "--rrd must be non-negative", {}),
     ("collect num-shards 0", "collect --out {out} --num-shards 0", "--num-shards must be at least 1", {}),
     ("eval episodes not int", "eval --out {out} --episodes 1e3", "invalid int value", {}),
+    ("calibrate on the eval track", "calibrate --out {out} --checkpoint {model} --track eval",
+     "--track eval: the bias is tuned where the evaluation track is never seen", {}),
+    ("calibrate min bias 0", "calibrate --out {out} --checkpoint {model} --min-bias 0",
+     "--min-bias must be a number in [-50, 0), got 0", {}),
+    ("calibrate target ratio nan", "calibrate --out {out} --checkpoint {model} --target-ratio nan",
+     "--target-ratio", {}),
+    ("calibrate rounds 0", "calibrate --out {out} --checkpoint {model} --rounds 0",
+     "--rounds must be at least 1", {}),
+    ("calibrate bad checkpoint", "calibrate --out {out} --checkpoint {ckpt}", "unreadable or truncated checkpoint",
+     {}),
+    ("calibrate missing checkpoint", "calibrate --out {out} --checkpoint {out}/none.pt", "no such file", {}),
+    ("calibrate bias flag", "calibrate --out {out} --checkpoint {model} --decision-bias-left -1",
+     "unrecognized arguments: --decision-bias-left", {}),
 ]
 SUBPROCESS = {"eval decision period nan", "stats truncated column", "collect out is a file",
               "train out below a file"}

@@ -1,4 +1,5 @@
-"""The decision-layer flags shared by `hwysim eval`, `hwysim record` and `hwysim collect --policy`.
+"""The decision-layer flags shared by `hwysim eval`, `hwysim record`, `hwysim collect --policy` and
+`hwysim calibrate` (all but the bias, which it searches).
 
 They set planner.decision.DecisionSettings (what each part does is documented there) and default to its
 defaults.
@@ -35,8 +36,11 @@ METAVARS = {"decision_hold": "K", "decision_threshold": "P", "decision_cooldown"
             "decision_min_interval": "S"}
 
 
-def add_decision_flags(p) -> None:
+def add_decision_flags(p, skip: tuple = ()) -> None:
+    """Every flag of FLAGS but those whose dest is in `skip` (a command that sets that part itself)."""
     for dest, (_, kind, default, text) in FLAGS.items():
+        if dest in skip:
+            continue
         flag = "--" + dest.replace("_", "-")
         if kind is bool:  # --decision-gap-check / --no-decision-gap-check
             p.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=default, help=text)
@@ -58,7 +62,7 @@ def decision_argv(decision: dict) -> list[str]:
 
 
 def decision_settings(args):
-    """The DecisionSettings of the parsed flags (numpy only: no torch is imported)."""
+    """The DecisionSettings of the parsed flags, a skipped flag at its default (numpy only: no torch is imported)."""
     from planner.decision import DecisionSettings
 
-    return DecisionSettings(**{field: getattr(args, dest) for dest, (field, *_) in FLAGS.items()})
+    return DecisionSettings(**{field: getattr(args, dest, default) for dest, (field, _, default, _) in FLAGS.items()})

@@ -6,6 +6,8 @@ imports numba or torch: the estimates come from hwysim/limits.py's formulas.
 """
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 from hwysim import limits
 from hwysim.errors import ConfigError
 from hwysim.eval_defaults import EVAL_STEPS
@@ -51,6 +53,13 @@ def _estimate_eval(args) -> None:
     check_estimate(f"--envs {args.envs} on track {args.track}", limits.sim_bytes(args.envs, DENSITY_MAX, length))
 
 
+def _estimate_calibrate(args) -> None:
+    """Every episode of a candidate at once: episodes x densities environments on the calibration track."""
+    n_densities = max(1, len([part for part in str(args.densities or "").split(",") if part.strip()]))
+    _estimate_eval(SimpleNamespace(episodes=args.episodes, densities=args.densities, track=args.track,
+                                   envs=args.episodes * n_densities))
+
+
 def _estimate_record(args) -> None:
     if getattr(args, "dataset", None) is not None:
         return
@@ -77,4 +86,5 @@ def _estimate_train(args) -> None:
 
 
 ESTIMATES = {"simulate": _estimate_simulate, "collect": _estimate_collect, "eval": _estimate_eval,
+             "calibrate": _estimate_calibrate,
              "record": _estimate_record, "train": _estimate_train}

@@ -1,0 +1,149 @@
+"""Calibrating a model's lane-change rate in closed loop: the bias on its change logits that brings its lane
+changes to the expert's, found on a training track (never the evaluation track).
+
+    hwysim calibrate --checkpoint RUN/best.pt --out DIR [--track train] [--episodes 10] [--target-ratio 1.0]
+
+Why closed loop: the decision layer's bias (planner/decision.py, part 1) sets how often a model asks for a
+change, and the rate that results depends on the model (a bias of -1 brings one model to the expert's rate and
+halves another's). Offline, on the expert's recorded states, a request changes nothing, so the model asks again
+and again and the rate says little; in closed loop a granted request changes what the model sees next.
+
+The search. The same episodes (hwysim.eval_protocol, the `hwysim eval` protocol on the given track) are driven by
+the expert once and by the model under each candidate bias b (the same b on the left and the right logit, every
+other part of the layer as given). The ratio r(b) = the model's lane changes (left + right, all densities
+pooled) / the expert's rises with b. If r(0) <= target, b = 0 (a bias never raises the rate). Otherwise the
+search keeps a bracket [low, high] with r(low) <= target < r(high), starting from [min_bias, 0], and halves it
+`rounds` times; the answer is the bracket's low end, the largest bias measured to meet the target. If even
+r(min_bias) > target, min_bias is the answer and `reached` is False. Every candidate's figures are kept, so
+the trade-off (failed requests, time to finish, right passes) is in the result, not only the rate.
+"""
+from __future__ import annotations
+
+from dataclasses import replace
+
+from hwysim.errors import ConfigError
+from hwysim.eval_protocol import evaluate_policies
+
+MEASURES = ("lane_changes", "ta_failures", "time_to_finish_s", "right_passes", "keep_right_violation_share",
+            "completed", "ego_fault")
+
+
+def _per_density(result: dict, label: str) -> dict:
+    """{density: {measure: episodes' mean}} of one policy row set of evaluate_policies' JSON."""
+    rows = {}
+    for s in result["summary"]:
+        if s["policy"] != label:
+            continue
+        mean = {key: (None if s[key]["mean"] is None else float(s[key]["mean"]))
+                for key in ("left_lane_changes", "right_lane_changes", "ta_failures", "time_to_finish_s",
+                            "right_passes", "keep_right_violation_share", "completed", "ego_fault")}
+        rows[f"{s['density']:g}"] = {"lane_changes": mean["left_lane_changes"] + mean["right_lane_changes"],
+                                     **{k: mean[k] for k in MEASURES[1:]}}
+    return rows
+
+
+def pooled_lane_changes(per_density: dict) -> float:
+    """Lane changes per episode averaged over the densities (every density has the same episode count)."""
+    return sum(row["lane_changes"] for row in per_density.values()) / len(per_density)
+
+
+class Calibration:
+    """Runs the episodes once per policy; `measure(bias)` is one candidate (cached by bias)."""
+
+    def __init__(self, track, checkpoint: str, base, densities, episodes: int, seed: int, max_steps: int,
+                 decision_period: float = 0.1):
+        self.track, self.checkpoint, self.base = track, checkpoint, base
+        self.densities, self.episodes, self.seed, self.max_steps = list(densities), episodes, seed, max_steps
+        self.decision_period = decision_period
+        self.n_envs = len(self.densities) * episodes  # every episode at once
+        self.expert = _per_density(self._run("expert", None), "expert")
+        self.expert_lane_changes = pooled_lane_changes(self.expert)
+        if self.expert_lane_changes <= 0.0:
+            raise ConfigError(f"the expert changed no lane in these {self.n_envs} episode(s) on {track.name}: "
+                              f"no rate to match; use more episodes, longer ones or higher densities")
+        self.candidates: dict[float, dict] = {}
+
+    def _run(self, policy: str, decision) -> dict:
+        return evaluate_policies(self.track, [policy], self.densities, self.episodes, self.seed, self.max_steps,
+                                 self.n_envs, decision_period=self.decision_period, decision=decision,
+                                 progress=False)["json"]
+
+    def measure(self, bias: float) -> dict:
+        bias = float(bias)
+        if bias not in self.candidates:
+            settings = replace(self.base, bias_left=bias, bias_right=bias)
+            result = self._run(f"model={self.checkpoint}", settings)
+            per_density = _per_density(result, "model")
+            lane_changes = pooled_lane_changes(per_density)
+            ratio = lane_changes / self.expert_lane_changes
+            self.candidates[bias] = {"bias": bias, "lane_changes": lane_changes, "ratio": ratio,
+                                     "densities": per_density}
+        return self.candidates[bias]
+
+
+def search_bias(ratio_at, target_ratio: float = 1.0, min_bias: float = -3.0, rounds: int = 5) -> tuple[float, bool]:
+    """(bias, reached) of the module docstring's search; ratio_at(bias) -> the model's lane changes / the expert's.
+    Measures 0 first, then min_bias, then `rounds` midpoints of the bracket."""
+    if not min_bias < 0.0:
+        raise ValueError(f"min_bias must be negative, got {min_bias}")
+    if ratio_at(0.0) <= target_ratio:
+        return 0.0, True
+    if ratio_at(min_bias) > target_ratio:
+        return min_bias, False
+    low, high = min_bias, 0.0  # ratio_at(low) <= target < ratio_at(high)
+    for _ in range(rounds):
+        middle = 0.5 * (low + high)
+        if ratio_at(middle) <= target_ratio:
+            low = middle
+        else:
+            high = middle
+    return low, True
+
+
+def calibrate_bias(track, checkpoint: str, base, densities, episodes: int, seed: int = 0, max_steps: int = 20_000,
+                   target_ratio: float = 1.0, min_bias: float = -3.0, rounds: int = 5,
+                   decision_period: float = 0.1, on_candidate=None) -> dict:
+    """search_bias on closed-loop episodes; returns the JSON-ready result (chosen bias, every candidate, the
+    expert's figures). base: the planner.decision.DecisionSettings whose bias is searched; on_candidate(row)
+    is called after each candidate (progress)."""
+    run = Calibration(track, checkpoint, base, densities, episodes, seed, max_steps, decision_period)
+
+    def ratio_at(bias: float) -> float:
+        row = run.measure(bias)
+        if on_candidate is not None:
+            on_candidate(row)
+        return row["ratio"]
+
+    chosen, reached = search_bias(ratio_at, target_ratio, min_bias, rounds)
+    return {"checkpoint": checkpoint, "track": track.name, "densities": run.densities,
+            "episodes_per_density": episodes, "seed": seed, "max_steps": max_steps,
+            "decision_period_s": decision_period, "target_ratio": target_ratio, "min_bias": min_bias,
+            "rounds": rounds, "base_decision": base.to_dict(),
+            "expert": {"lane_changes": run.expert_lane_changes, "densities": run.expert},
+            "candidates": sorted(run.candidates.values(), key=lambda row: row["bias"]),
+            "bias": chosen, "reached": reached,
+            "decision": replace(base, bias_left=chosen, bias_right=chosen).to_dict()}
+
+
+def _number(value, fmt: str) -> str:
+    return "-" if value is None else fmt.format(value)
+
+
+def format_table(result: dict) -> str:
+    """Markdown: the expert's row and one row per candidate bias, per density."""
+    lines = ["| policy | bias | density (veh/km) | lane changes / ep | ratio to expert (pooled) | failed requests / ep "
+             "| time to finish (s) | right passes / ep | keep-right violation share | ego-fault collisions / ep |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+
+    def add(name, bias, ratio, densities):
+        for density, row in densities.items():
+            lines.append(f"| {name} | {bias} | {density} | {row['lane_changes']:.2f} | {ratio} | "
+                         f"{row['ta_failures']:.2f} | {_number(row['time_to_finish_s'], '{:.1f}')} | "
+                         f"{row['right_passes']:.2f} | {row['keep_right_violation_share']:.3f} | "
+                         f"{row['ego_fault']:.2f} |")
+
+    add("expert", "-", "1.00", result["expert"]["densities"])
+    for candidate in result["candidates"]:
+        mark = " (chosen)" if candidate["bias"] == result["bias"] else ""
+        add("model", f"{candidate['bias']:g}{mark}", f"{candidate['ratio']:.2f}", candidate["densities"])
+    return "\n".join(lines)

@@ -1,0 +1,87 @@
+"""`hwysim calibrate` (planner/calibration.py): the bias search on made-up rate curves, and once in closed loop
+with the shipped model, where the printed flags must give `hwysim eval` the very figures the search measured."""
+from __future__ import annotations
+
+import json
+import math
+import shlex
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hwysim.cli import build_parser, main
+from hwysim.commands.decision_flags import decision_settings
+from planner.calibration import search_bias
+
+SHIPPED = Path(__file__).resolve().parents[1] / "models" / "small" / "best.pt"
+
+
+class Recorded:
+    """A ratio curve that remembers where it was measured."""
+
+    def __init__(self, curve):
+        self.curve, self.at = curve, []
+
+    def __call__(self, bias):
+        self.at.append(bias)
+        return self.curve(bias)
+
+
+def test_search_halves_the_bracket_to_the_largest_bias_meeting_the_target():
+    ratio = Recorded(lambda b: 2.0 * math.exp(b))  # 2x the expert's at bias 0; 1x at -ln 2
+    bias, reached = search_bias(ratio, target_ratio=1.0, min_bias=-3.0, rounds=5)
+    assert reached and ratio.curve(bias) <= 1.0
+    assert -math.log(2.0) - 3.0 / 2 ** 5 <= bias <= -math.log(2.0)  # within the last bracket's width
+    assert ratio.at[:2] == [0.0, -3.0] and len(ratio.at) == 2 + 5
+
+
+def test_search_never_raises_the_rate_and_says_when_the_bracket_cannot_reach_it():
+    low_rate = Recorded(lambda b: 0.8 + b)
+    assert search_bias(low_rate, 1.0) == (0.0, True) and low_rate.at == [0.0]  # already at or below: bias 0
+    stubborn = Recorded(lambda b: 5.0)
+    assert search_bias(stubborn, 1.0, min_bias=-2.0) == (-2.0, False) and stubborn.at == [0.0, -2.0]
+    with pytest.raises(ValueError, match="negative"):
+        search_bias(stubborn, 1.0, min_bias=0.0)
+
+
+def test_search_on_a_noisy_curve_returns_a_measured_bias_that_met_the_target():
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        noise = {}
+        curve = Recorded(lambda b: noise.setdefault(b, 1.5 * math.exp(b) + rng.normal(0.0, 0.2)))
+        bias, reached = search_bias(curve, target_ratio=1.0, rounds=4)
+        if reached:
+            assert bias in curve.at and noise[bias] <= 1.0
+        else:
+            assert bias == -3.0 and noise[-3.0] > 1.0
+
+
+@pytest.mark.slow
+def test_calibrate_closed_loop_and_its_flags_reproduce_its_figures(tmp_path, capsys):
+    out = tmp_path / "calibration"
+    argv = ["calibrate", "--checkpoint", str(SHIPPED), "--out", str(out), "--densities", "25", "--episodes", "2",
+            "--max-steps", "1500", "--rounds", "1", "--target-ratio", "0.5", "--no-progress"]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out.strip().splitlines()
+    result = json.loads((out / "calibration.json").read_text())
+    assert (out / "table.md").read_text().count("| model |") == len(result["candidates"])
+    biases = [c["bias"] for c in result["candidates"]]
+    assert 0.0 in biases and result["bias"] in biases
+    chosen = next(c for c in result["candidates"] if c["bias"] == result["bias"])
+    at_zero = next(c for c in result["candidates"] if c["bias"] == 0.0)
+    if at_zero["ratio"] > 0.5:  # the search went below 0: -3, then the midpoint
+        assert sorted(biases) == [-3.0, -1.5, 0.0] and (chosen["ratio"] <= 0.5) == result["reached"]
+    assert result["decision"]["bias_left"] == result["decision"]["bias_right"] == result["bias"]
+    assert result["decision"]["gap_check"] and result["decision"]["hold"] == 5  # the rest of the layer as given
+    # the printed eval command runs the calibrated layer, and gives the lane changes the search measured
+    command = shlex.split(printed[-1].removeprefix("evaluate with: "))
+    args = build_parser().parse_args(command[1:] + ["--out", str(tmp_path / "eval")])
+    assert decision_settings(args).to_dict() == result["decision"]
+    from hwysim.eval_protocol import evaluate_policies
+    from hwysim.track import load_track
+
+    rows = evaluate_policies(load_track("train"), [f"model={SHIPPED}"], [25.0], 2, 0, 1500, 2,
+                             decision=decision_settings(args), progress=False)["json"]["summary"]
+    lane_changes = rows[0]["left_lane_changes"]["mean"] + rows[0]["right_lane_changes"]["mean"]
+    assert lane_changes == chosen["lane_changes"]
