@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit, prange
 
 from hwysim.jit import hot_kernel
-from hwysim.state import EGO, EI_COUNT, F_D, F_KAPPA, F_LENGTH, F_S, F_V, I_LANE
+from hwysim.state import EGO, EI_COUNT, F_D, F_KAPPA, F_LC_DURATION, F_LENGTH, F_S, F_V, I_LANE
 
 NO_LANE = np.int64(-1)
 FOLLOW_RANGE_M = 100.0  # [m] a leader farther than this (bumper to bumper) is not "followed" (the sensor range)
@@ -80,7 +80,9 @@ def rules_step_env(vf, vi, lane_offset, ref_length, count, prev_delta, followed_
     scale = 1.0 - vf[F_KAPPA, EGO] * lane_offset[right] if right_free else 1.0  # reference -> lane `right`
     for j in range(1, count):
         delta = signed_ahead(vf, ref_length, j)
-        lane_j = centre_lane(lane_offset, vf[F_D, j])
+        # not changing lanes, a vehicle is on its lane's centre line (kinematics.lateral_offset), so that lane
+        # is the nearest centre: the search only for vehicles between two lanes (the same lane, bit for bit)
+        lane_j = vi[I_LANE, j] if vf[F_LC_DURATION, j] <= 0.0 else centre_lane(lane_offset, vf[F_D, j])
         before = prev_delta[j]
         if before > 0.0 and delta <= 0.0 and before - delta < quarter:  # the ego got ahead of j
             if ego_lane > lane_j and followed_lane[j] != NO_LANE and ego_lane > followed_lane[j]:

@@ -211,3 +211,42 @@ def test_gymnasium_vector_wrappers_see_the_episodes(mode):
         total += rewards
     assert infos["episode"]["l"].tolist() == [5, 5, 5]
     np.testing.assert_allclose(infos["episode"]["r"], total, rtol=1e-6)
+
+
+
+@pytest.mark.parametrize("action", ["discrete", "box"])
+def test_one_call_decision_is_the_per_step_form_bit_for_bit(action):
+    """HighwayCore's fused decision (hwysim/gym/decision_kernel.py) against its one-call-per-step form (the
+    recorder's): observations, rewards, terminations, infos and the simulator state over episodes that end
+    (short episodes and NEXT_STEP autoresets), with lane changes asked for often."""
+    from hwysim.state import EF_CMD_SPEED, EI_CMD_LANE, EI_EVENTS
+
+    config = EnvConfig(action=action, episode_s=6.0, density_min=10.0, density_max=45.0)
+    fused, plain = HighwayVectorEnv(5, config), HighwayVectorEnv(5, config)
+    plain.core.fused = False
+    fused.action_space.seed(3)
+    for env in (fused, plain):
+        env.reset(seed=11)
+    unread = {"env_i": [EI_CMD_LANE, EI_EVENTS], "env_f": [EF_CMD_SPEED]}  # of finished environments only
+    ends = 0
+    for k in range(150):
+        actions = fused.action_space.sample()
+        (obs_a, rew_a, term_a, trunc_a, info_a), (obs_b, rew_b, term_b, trunc_b, info_b) = (
+            fused.step(actions), plain.step(actions))
+        assert rew_a.tobytes() == rew_b.tobytes(), k
+        assert np.array_equal(term_a, term_b) and np.array_equal(trunc_a, trunc_b), k
+        ends += int((term_a | trunc_a).sum())
+        for key in obs_a:
+            assert obs_a[key].tobytes() == obs_b[key].tobytes(), (k, key)
+        for key in info_a:
+            assert np.array_equal(info_a[key], info_b[key]), (k, key)
+        state_a, state_b = fused.sim.snapshot(), plain.sim.snapshot()
+        finished = fused.sim.episodes.done != 0
+        for name, columns in unread.items():
+            for state in (state_a, state_b):
+                state[name][np.ix_(finished, columns)] = 0
+        for name in state_a:
+            assert state_a[name].tobytes() == state_b[name].tobytes(), (k, name)
+    assert ends >= 5 and fused.core.steps_taken.max() == config.decision_steps
+    fused.close()
+    plain.close()

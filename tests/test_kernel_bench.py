@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hwysim.benchmarks.kernels import (
-    GYM_PARTS, STAGES, Scratch, benchmark_sim, compiled, main, stage_args, state_arrays,
+    GYM_ROWS, STAGES, Scratch, benchmark_sim, compiled, main, stage_args, state_arrays,
 )
 from hwysim.params import SimParams
 from hwysim.sim import BatchSim
@@ -70,10 +70,12 @@ def test_gym_overhead_gives_every_part():
     from hwysim.benchmarks.kernels import benchmark_gym
 
     results = benchmark_gym(n_envs=2, decisions=2, repeats=1)
-    for name in (*GYM_PARTS, "other", "total"):
+    for name in GYM_ROWS:
         key = f"gym_overhead_ns_per_env_{name}"
         assert key in results and results[key] >= 0.0, key
     assert results["gym_sim_ns_per_env_substeps"] > 0.0
+    env, sim = results["gym_env_ns_per_env_decision"], results["gym_sim_ns_per_env_substeps"]
+    assert results["gym_overhead_ns_per_env_total"] == pytest.approx(max(env - sim, 0.0))
 
 
 def test_command_line(capsys):

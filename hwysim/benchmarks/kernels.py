@@ -21,8 +21,10 @@ Keys (`hwysim bench`):
                                     at their compiled entry, `compiled`, so that they do not include it)
   sim_ns_per_vehicle_observation    hwysim.observe.Observer.observe() after the step (the policy's input)
   gym_overhead_ns_per_env_<part>    HighwayVectorEnv.step's own work per environment and decision (0.1 s,
-                                    5 steps of 20 ms), per part (`GYM_PARTS`); `_total` is all but the
-                                    simulator's steps, `gym_sim_ns_per_env_substeps` those 5 steps
+                                    5 steps of 20 ms), per part (`GYM_ROWS`); `_total` is the env's step less
+                                    `gym_sim_ns_per_env_substeps`, the bare simulator's 5 steps (one
+                                    BatchSim.step(n_substeps=5) call on a copy of the env's state);
+                                    gym_overhead_fraction_of_sim = total / those steps
 """
 from __future__ import annotations
 
@@ -318,7 +320,7 @@ def benchmark_sim(n_envs: int = 64, vehicles: int = 51, rounds: int = 20, repeat
 # ---------------------------------------------------------------------- the Gymnasium vector env
 GYM_PARTS = {  # key suffix -> (object path on the env, attribute): what HighwayVectorEnv.step calls
     "decode": ("core", "decode"),
-    "rule_kernels": ("core.rules", "after_step"),
+    "advance": ("core", "advance"),  # the simulator's steps and the reward's per-step rule terms, one call
     "reward": ("core", "outcome"),
     "autoreset": ("", "_autoreset"),
     "observe": ("core", "observe"),
@@ -335,17 +337,29 @@ def _owner(env, path: str):
 
 def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, track_name: str = "train") -> dict:
     """gym_overhead_ns_per_env_* of HighwayVectorEnv (the `hwysim bench` configuration: 0.1 s decisions,
-    ~50 vehicles, ego + objects observation, random discrete actions) on numba's thread count as the env
-    sets it. Each part is timed around its call in step() (a wrapper on the instance, the code unchanged);
-    `other` is step()'s time less the simulator's steps and the parts."""
+    ~50 vehicles, ego + objects observation, random discrete actions) against the bare simulator, on numba's
+    thread count as the env sets it.
+
+    Each part is timed around its call in step() (a wrapper on the instance, the code unchanged). The bare
+    simulator is a BatchSim of the env's configuration given a copy of the env's state at the start of each
+    round and advanced the same number of decisions, each one `step(n_substeps=decision_steps)` call (the
+    simulator's fastest form: no observation, no reward); rounds of the env and of the bare simulator alternate.
+    `rule_kernels` is the env's advance less the bare simulator's steps (the reward's rule terms inside the
+    decision kernel), `other` step()'s time less the parts, `total` step()'s time less the bare simulator's."""
     from hwysim.benchmarks.gym import _config
     from hwysim.gym import HighwayVectorEnv
+    from hwysim.sim import BatchSim
+    from hwysim.state import CMD_KEEP
 
-    envs = HighwayVectorEnv(n_envs, _config(track_name))
+    config = _config(track_name)
+    envs = HighwayVectorEnv(n_envs, config)
     envs.reset(seed=0)
     envs.action_space.seed(0)
     actions = [envs.action_space.sample() for _ in range(8)]
-    spent = {name: 0.0 for name in (*GYM_PARTS, "substeps")}
+    spent = {name: 0.0 for name in GYM_PARTS}
+    bare = BatchSim(envs.sim.track, n_envs, max_density_per_km=max(config.density_max, 1.0),
+                    params=config.sim_params())  # the env's own construction (hwysim/gym/core.py)
+    keep = np.full(n_envs, CMD_KEEP, np.int64)
 
     def wrap(owner, attribute: str, name: str):
         inner = getattr(owner, attribute)
@@ -357,12 +371,21 @@ def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, trac
             return out
         setattr(owner, attribute, timed)
 
+    def bare_round() -> float:
+        for name, array in envs.sim.state._asdict().items():
+            getattr(bare.state, name)[...] = array
+        speed = envs.core.cmd_speed.copy()
+        bare.step(keep, speed, n_substeps=config.decision_steps)  # warm (and compiled) before the timer
+        t0 = time.perf_counter()
+        for _ in range(decisions):
+            bare.step(keep, speed, n_substeps=config.decision_steps)
+        return time.perf_counter() - t0
+
     for name, (path, attribute) in GYM_PARTS.items():
         wrap(_owner(envs, path), attribute, name)
-    wrap(envs.sim, "step", "substeps")
     for k in range(5):  # warm-up (compiles on a cold cache)
         envs.step(actions[k % 8])
-    per_round = []
+    per_round, bare_rounds = [], []
     k = 0
     for _ in range(repeats):
         for name in spent:
@@ -373,18 +396,24 @@ def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, trac
             k += 1
         total = time.perf_counter() - t0
         per_round.append((total, dict(spent)))
+        bare_rounds.append(bare_round())
     envs.close()
     per_env = 1e9 / (decisions * n_envs)  # seconds of a round -> ns per environment and decision
-    results = {}
-    for name in (*GYM_PARTS, "substeps"):
-        results[name] = statistics.median(parts[name] for _, parts in per_round) * per_env
+    results = {name: statistics.median(parts[name] for _, parts in per_round) * per_env for name in GYM_PARTS}
     total = statistics.median(t for t, _ in per_round) * per_env
-    out = {f"gym_overhead_ns_per_env_{name}": results[name] for name in GYM_PARTS}
+    sim = statistics.median(bare_rounds) * per_env
+    out = {f"gym_overhead_ns_per_env_{name}": results[name] for name in GYM_PARTS if name != "advance"}
+    out["gym_overhead_ns_per_env_rule_kernels"] = max(results["advance"] - sim, 0.0)
     out["gym_overhead_ns_per_env_other"] = max(total - sum(results.values()), 0.0)
-    out["gym_overhead_ns_per_env_total"] = max(total - results["substeps"], 0.0)
-    out["gym_sim_ns_per_env_substeps"] = results["substeps"]
-    out["gym_overhead_fraction_of_sim"] = out["gym_overhead_ns_per_env_total"] / max(results["substeps"], 1e-9)
+    out["gym_overhead_ns_per_env_total"] = max(total - sim, 0.0)
+    out["gym_env_ns_per_env_decision"] = total
+    out["gym_sim_ns_per_env_substeps"] = sim
+    out["gym_overhead_fraction_of_sim"] = out["gym_overhead_ns_per_env_total"] / max(sim, 1e-9)
     return out
+
+
+GYM_ROWS = ("decode", "rule_kernels", "reward", "autoreset", "observe", "observation_dict", "infos", "other",
+            "total")  # gym_overhead_ns_per_env_<row>
 
 
 def format_table(results: dict) -> str:
@@ -397,7 +426,7 @@ def format_table(results: dict) -> str:
         sim = results["gym_sim_ns_per_env_substeps"]
         lines.append("")
         lines.append("vector env part       ns/env/decision   share of the 5 substeps")
-        for name in (*GYM_PARTS, "other", "total"):
+        for name in GYM_ROWS:
             value = results[f"gym_overhead_ns_per_env_{name}"]
             lines.append(f"{name:<22}{value:>12.0f}{100.0 * value / sim:>16.1f} %")
         lines.append(f"{'simulator (5 steps)':<22}{sim:>12.0f}{100.0:>16.1f} %")

@@ -27,11 +27,13 @@ from numba import njit
 from hwysim.cpu import numba_thread_tuner
 from hwysim.errors import ConfigError
 from hwysim.gym.config import EnvConfig
+from hwysim.gym.decision_kernel import advance_decision
 from hwysim.gym.observation import ObservationBuilder
 from hwysim.gym.rules_reward import RuleMeasures
 from hwysim.observe import Observer
 from hwysim.rng import episode_key, splitmix64
 from hwysim.rollout import EpisodeSpec
+from hwysim.rules import FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S
 from hwysim.sim import DEFAULT_BEHAVIOUR_MIX, BatchSim
 from hwysim.state import (
     CMD_KEEP, CMD_LEFT, CMD_RIGHT, DONE_COLLISION, DONE_LAP, DONE_TIMEOUT, EGO_FAULT_KINDS,
@@ -89,6 +91,8 @@ class HighwayCore:
         self.cmd_speed = np.zeros(e)
         self.keep = np.full(e, CMD_KEEP, np.int64)
         self.events = np.zeros(e, np.int64)
+        self.steps_taken = np.zeros(e, np.int64)  # simulator steps of each environment in the last decision
+        self.fused = True  # advance in one numba call (False: one call per step, the recorder's form)
         self.seed = 0
         self.specs: list[EpisodeSpec | None] = [None] * e
         self.obs = None  # the simulator's Observation after the last reset / step
@@ -181,6 +185,25 @@ class HighwayCore:
         self.events[:] = 0
         stepped = np.flatnonzero(ep.done == 0)
         self.travelled0 = sim.vehicles.travelled[:, 0].copy()
+        if self.recorder is None and self.fused:
+            self._advance_fused()
+        else:
+            self._advance_per_step(stepped)
+        return stepped, self.rules.terms()
+
+    def _advance_fused(self) -> None:
+        """The decision in one call (hwysim/gym/decision_kernel.py): the same state and terms as _advance_per_step."""
+        sim, rules = self.sim, self.rules.rules
+        advance_decision(*sim._kernel_args(), sim.decision_steps, np.int64(self.config.decision_steps),
+                         self.cmd_lane, self.cmd_speed, rules.prev_delta, rules.followed_lane,
+                         rules.congestion_speed, FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M,
+                         KEEP_RIGHT_REAR_TTC_S, rules.counts, self.rules.dt, self.rules.acc, self.events,
+                         self.steps_taken)
+        self.tuner.tick(int(self.steps_taken.sum()))
+
+    def _advance_per_step(self, stepped: np.ndarray) -> None:
+        """The decision one simulator step per call, the rule terms and the recorder after each step."""
+        sim, ep = self.sim, self.sim.episodes
         running = stepped
         env_steps = 0
         for k in range(self.config.decision_steps):
@@ -196,7 +219,6 @@ class HighwayCore:
             if self.recorder is not None:
                 self.recorder.after_step(sim, running, steps)
         self.tuner.tick(env_steps)
-        return stepped, self.rules.terms()
 
     def observe(self):
         self.obs = self.observer.observe()

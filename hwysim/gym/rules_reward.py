@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from hwysim.jit import hot_kernel
 from hwysim.road import limit_ahead
 from hwysim.rules import C_KEEP_RIGHT, C_RIGHT_PASSES, RuleCounter
 from hwysim.state import EGO, EI_EVENTS, EV_LC_STARTED, F_S, F_V
@@ -29,16 +30,23 @@ T_LC_STARTED = 1  # [-] Travel Assist lane changes started
 N_TERMS = 2
 
 
+@hot_kernel
+def speed_and_lane_change_env(vf, ei, zones, cells, ref_length, dt, acc):
+    """After one step of one environment (vf = vehicle_f[e], ei = env_i[e]): add |v_ego - local limit| dt and
+    the lane change started (0/1) into acc (N_TERMS,) float64."""
+    limit, _, _ = limit_ahead(zones, cells, ref_length, vf[F_S, EGO])
+    acc[T_SPEED_ERROR] += abs(vf[F_V, EGO] - limit) * dt
+    if ei[EI_EVENTS] & EV_LC_STARTED:
+        acc[T_LC_STARTED] += 1.0
+
+
 @njit(cache=True)
 def speed_and_lane_change_step(vehicle_f, env_i, zones, cells, ref_length, dt, envs, acc):
-    """After one step: add |v_ego - local limit| dt and the lane change started (0/1) of environments envs (n,)
-    int64 into acc (E, N_TERMS) float64. Serial: a limit look-up per environment is no work for threads."""
+    """speed_and_lane_change_env for environments envs (n,) int64, acc (E, N_TERMS) float64. Serial: a limit
+    look-up per environment is no work for threads."""
     for k in range(envs.shape[0]):
         e = envs[k]
-        limit, _, _ = limit_ahead(zones, cells, ref_length, vehicle_f[e, F_S, EGO])
-        acc[e, T_SPEED_ERROR] += abs(vehicle_f[e, F_V, EGO] - limit) * dt
-        if env_i[e, EI_EVENTS] & EV_LC_STARTED:
-            acc[e, T_LC_STARTED] += 1.0
+        speed_and_lane_change_env(vehicle_f[e], env_i[e], zones, cells, ref_length, dt, acc[e])
 
 
 class RuleMeasures:
