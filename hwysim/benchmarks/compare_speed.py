@@ -4,10 +4,14 @@
 
 Settings (the same for every library): 50 Hz simulation, a decision every 0.1 s (5
 simulation steps per environment step), about 50 vehicles per environment, random discrete actions.
-hwysim: HighwayVectorEnv with 64 and 256 environments (object-list observation); EnvPool: `highway-v0`,
-64 environments on as many threads as numba uses; highway-env: one `highway-v0` (Python). Each library is
-measured only if it imports (envpool 1.2.5 and highway-env need their own environment: pip install
-envpool==1.2.5 highway-env). Prints environment-steps/s and vehicle-updates/s per library.
+hwysim: HighwayVectorEnv with 64 and 256 environments (object-list observation), and the bare simulator
+(BatchSim, 64 environments x 51 vehicles, one `step()` per 20 ms step as a policy loop calls it, no
+observation); EnvPool: `highway-v0`, 64 environments on as many threads as numba uses; highway-env: one
+`highway-v0` (Python). Each library is measured only if it imports (envpool 1.2.5 and highway-env need their
+own environment: pip install envpool==1.2.5 highway-env, with hwysim on PYTHONPATH). Prints
+environment-steps/s and vehicle-updates/s per library, then hwysim's ratios to EnvPool: the vector env's
+env-steps/s (`gym_vector_env_steps_per_s` against EnvPool's) and the bare simulator's vehicle-updates/s
+(`sim_vehicle_updates_per_s_one_step_calls` at 64 x 51 against EnvPool's 64 x 51).
 """
 from __future__ import annotations
 
@@ -38,6 +42,28 @@ def hwysim_rates(n_envs: int, seconds: float) -> dict:
     rate = _timed(lambda: envs.step(rng.integers(0, 5, n_envs)), seconds, n_envs)
     vehicles = float(envs.sim.episodes.count.mean())
     return {"env_steps_per_s": rate, "vehicle_updates_per_s": rate * 5 * vehicles, "vehicles": vehicles}
+
+
+def hwysim_sim_rates(seconds: float) -> dict:
+    from hwysim.benchmarks.sim_rate import measure_step_rate
+
+    steps = max(50, int(seconds * 50))  # about `seconds` per repeat at ~10 M vehicle-updates/s
+    rate = measure_step_rate("train", n_envs=64, vehicles=51, steps=steps, repeats=3, steps_per_call=1)
+    return {"env_steps_per_s": rate["env_steps_per_s"], "vehicle_updates_per_s": rate["updates_per_s"],
+            "vehicles": rate["vehicles_per_env"]}
+
+
+def ratios(results: dict) -> dict:
+    """hwysim's figures over EnvPool's of the same run (empty where either was not measured)."""
+    pool = next((v for k, v in results.items() if k.startswith("envpool") and "skipped" not in v), None)
+    if pool is None:
+        return {}
+    out = {}
+    for name, key in (("hwysim_64_envs", "env_steps_per_s"), ("hwysim_256_envs", "env_steps_per_s"),
+                      ("hwysim_sim_64x51_one_step_calls", "vehicle_updates_per_s")):
+        if "skipped" not in results.get(name, {"skipped": ""}):
+            out[f"{name}_over_envpool_{key}"] = results[name][key] / pool[key]
+    return out
 
 
 def envpool_rates(n_envs: int, threads: int, seconds: float) -> dict:
@@ -79,6 +105,7 @@ def main(argv=None) -> dict:
     threads = int(numba.config.NUMBA_NUM_THREADS)
     runs = {"hwysim_64_envs": lambda: hwysim_rates(64, args.seconds),
             "hwysim_256_envs": lambda: hwysim_rates(256, args.seconds),
+            "hwysim_sim_64x51_one_step_calls": lambda: hwysim_sim_rates(args.seconds),
             f"envpool_64_envs_{threads}_threads": lambda: envpool_rates(64, threads, args.seconds),
             "highway_env": lambda: highway_env_rates(args.seconds)}
     results = {}
@@ -88,6 +115,9 @@ def main(argv=None) -> dict:
         except ImportError as exc:
             results[name] = {"skipped": f"not installed ({exc.name})"}
         print(name, json.dumps(results[name]), flush=True)
+    for name, value in ratios(results).items():
+        print(f"{name}: {value:.2f}x")
+    results["ratios"] = ratios(results)
     if args.json:
         print(json.dumps(results))
     return results

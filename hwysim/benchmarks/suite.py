@@ -71,6 +71,7 @@ from expert.rule_based import ExpertPolicy
 from hwysim.benchmarks.contended import measure_contended
 from hwysim.benchmarks.kernels import benchmark_sim
 from hwysim.benchmarks.raster import measure_raster_images_per_s
+from hwysim.benchmarks.sim_rate import BENCH_ENVS, count_vehicle_steps, measure_step_rate
 from hwysim.benchmarks.train_breakdown import breakdown_eval_decisions, breakdown_train_step
 from hwysim.benchmarks.training import measure_loader_samples_per_s_per_worker, measure_train_samples_per_s
 from hwysim.benchmarks.viz import measure_rrd_logging_overhead
@@ -85,44 +86,6 @@ from hwysim.traffic_stats import CONGESTED_TIME, EpisodeStats, PassCounter
 from planner.policy import ModelPolicy
 from planner.precision import cpu_has_native_bf16
 
-BENCH_ENVS = 256
-BENCH_VEHICLES = 100  # per environment, ego included
-
-
-def _density_for(track, vehicles: int) -> float:
-    """Density [veh/km] that puts `vehicles` (ego included) on the track."""
-    return (vehicles - 1) / (track.ref_length_m / 1000.0)
-
-
-def _vehicle_steps(sim: BatchSim, steps_before: np.ndarray) -> int:
-    return int(((sim.episodes.step - steps_before) * sim.episodes.count).sum())
-
-
-def measure_step_rate(track_name: str = "train", n_envs: int = BENCH_ENVS, vehicles: int = BENCH_VEHICLES,
-                      steps: int = 200, repeats: int = 5, seed: int = 0, steps_per_call: int = 10) -> dict:
-    """Median vehicle-updates/s and env-steps/s over `repeats` runs of `steps` steps (after one warm-up run)."""
-    track = load_track(track_name)
-    density = _density_for(track, vehicles)
-    sim = BatchSim(track, n_envs, max_density_per_km=max(density, 35.0))
-    sim.reset(np.arange(n_envs), np.full(n_envs, density), seed=seed)
-    updates, env_steps = [], []
-    for rep in range(repeats + 1):
-        before = sim.episodes.step.copy()
-        t0 = time.perf_counter()
-        for _ in range(steps // steps_per_call):
-            sim.step(n_substeps=steps_per_call)
-        elapsed = time.perf_counter() - t0
-        if rep == 0:
-            continue  # warm-up
-        updates.append(_vehicle_steps(sim, before) / elapsed)
-        env_steps.append(float((sim.episodes.step - before).sum()) / elapsed)
-    return {
-        "updates_per_s": statistics.median(updates),
-        "env_steps_per_s": statistics.median(env_steps),
-        "vehicles_per_env": float(sim.episodes.count.mean()),
-    }
-
-
 def measure_traffic_collisions(track_name: str = "train", n_envs: int = 32, steps: int = 3000,
                                density: float = 35.0, seed: int = 1) -> dict:
     """Traffic-with-traffic collisions per 1e6 vehicle-steps at `density` with the default cut-in share."""
@@ -135,7 +98,7 @@ def measure_traffic_collisions(track_name: str = "train", n_envs: int = 32, step
     for _ in range(steps):
         before = sim.episodes.step.copy()
         sim.step()
-        vehicle_steps += _vehicle_steps(sim, before)
+        vehicle_steps += count_vehicle_steps(sim, before)
         finished = np.flatnonzero(sim.episodes.done)
         if finished.size:  # keep every environment running: fresh episodes where the ego's ended
             collisions += int(sim.episodes.traffic_collisions[finished].sum())

@@ -61,7 +61,9 @@ def run(args) -> int:
     flags = ["--decision-period", repr(float(args.decision_period)), *decision_argv(result["decision"])]
     result["eval_flags"] = shlex.join(flags)
     write_text_atomic(out / "calibration.json", json.dumps(result, indent=1) + "\n")
-    write_text_atomic(out / "table.md", format_table(result) + "\n")
+    table = format_table(result)
+    write_text_atomic(out / "table.md", table + "\n")
+    print(table + "\n")
     chosen = next(c for c in result["candidates"] if c["bias"] == result["bias"])
     verdict = "" if result["reached"] else f" (target {args.target_ratio:g} not reached at --min-bias)"
     print(f"bias {result['bias']:+.4g}: lane changes {chosen['ratio']:.2f}x the expert's on {track.name}{verdict}; "

@@ -1,9 +1,10 @@
 """`HighwayCore`: E environments in one BatchSim behind Gymnasium's step semantics (both env classes use it).
 
 One env step = one decision: the actions become the Travel Assist command (sent at the first 20 ms step only)
-and the ACC set speed, then the simulator runs `config.decision_steps` steps of 20 ms, one call per step,
-and after each step hwysim.gym.rules_reward adds that step's terms. Finished environments are left alone by
-the kernel, so an environment that ends early in a decision simply stops there.
+and the ACC set speed, then the simulator runs `config.decision_steps` steps of 20 ms and after each step
+hwysim.gym.rules_reward adds that step's terms, all in one numba call (hwysim/gym/decision_kernel.py; with a
+recorder, one call per step and the recorder after each). Finished environments are left alone by the
+kernel, so an environment that ends early in a decision simply stops there.
 
 Reward of a decision step (weights w = config.rewards, all >= 0):
     r =   w.progress   * progress_m            metres driven along the road (reference line) in the step

@@ -1,16 +1,18 @@
 """Per-step terms of the reward, accumulated over a decision for all environments.
 
-The rule terms are hwysim.rules' measures, the ones the evaluation's Table 2 counts (hwysim.rules.RuleCounter,
-one numba call per 20 ms step over all environments; definitions and constants in that module's docstring):
+The rule terms are hwysim.rules' measures, the ones the evaluation's Table 2 counts (hwysim.rules.RuleCounter's
+arrays and rules_step_env; definitions and constants in that module's docstring):
 - **right passes**: passes of a vehicle while the ego is in a lane to its right, faster than
   `params.congestion_speed` (60 km/h);
 - **keep-right violation** [s]: the steps the ego spends left of the rightmost lane while the lane to its right
   is free for the next KEEP_RIGHT_HORIZON_S at its speed (KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S behind),
   times the 20 ms step.
-The gym's own terms, one more numba call per step: |v_ego - local limit| x dt [m] and Travel Assist lane
+The gym's own terms (speed_and_lane_change_env): |v_ego - local limit| x dt [m] and Travel Assist lane
 changes started.
 
-`after_step` is called after each 20 ms step for the environments that were running before it; `start`
+Both run after every 20 ms step inside the decision kernel (hwysim/gym/decision_kernel.py, one call per
+decision); with a recorder, `after_step` runs them after each step for the environments that were running
+before it (two numba calls over all environments). `start`
 (re)initialises the measures of environments whose episode just started; `clear` zeroes the accumulators at
 the start of a decision and `terms` reads them.
 """
