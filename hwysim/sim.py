@@ -23,7 +23,7 @@ from hwysim.spawn import spawn_batch
 from hwysim.state import (
     BEHAVIOUR_EGO, BEHAVIOUR_NORMAL, DONE_RUNNING, allocate, ego_views, episode_views, vehicle_views,
 )
-from hwysim.step import step_batch
+from hwysim.step import leader_scratch, step_batch
 from hwysim.track import Track
 
 MAX_DENSITY_PER_KM = 60.0  # [veh/km] upper bound accepted anywhere
@@ -65,6 +65,7 @@ class BatchSim:
         self.capacity = int(np.floor(max_density_per_km * track.ref_length_m / 1000.0 + 0.5)) + 1
         self.decision_steps = np.int64(max(1, int(round(self.params.decision_period / self.params.dt))))
         self.state = allocate(self.n_envs, self.capacity)
+        self.scratch = leader_scratch(self.n_envs, self.road.lane_offset.shape[0], self.capacity)
         self.vehicles = vehicle_views(self.state)
         self.ego = ego_views(self.state)
         self.episodes = episode_views(self.state)
@@ -132,7 +133,7 @@ class BatchSim:
             self.ego.cmd_lane[:] = cmd_lane
         if cmd_speed is not None:
             self.ego.cmd_speed[:] = cmd_speed
-        step_batch(*self._kernel_args(), self.decision_steps, np.int64(n_substeps))
+        step_batch(*self._kernel_args(), self.decision_steps, np.int64(n_substeps), *self.scratch)
 
     # ------------------------------------------------------------------ views
     @property

@@ -193,22 +193,26 @@ def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, p
     ei[EI_EVENTS] |= events
 
 
+def leader_scratch(n_envs: int, n_lanes: int, capacity: int) -> tuple:
+    """step_batch's scratch: lane_last (E, L) int64, leader (E, N) int64, gap (E, N), left_leader (E, N)
+    int64, left_gap (E, N) float64 (contents undefined between calls)."""
+    return (np.zeros((n_envs, n_lanes), np.int64), np.zeros((n_envs, capacity), np.int64),
+            np.zeros((n_envs, capacity)), np.zeros((n_envs, capacity), np.int64), np.zeros((n_envs, capacity)))
+
+
 @njit(cache=True, parallel=True)
 def step_batch(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length, params,
-               decision_steps, n_substeps):
+               decision_steps, n_substeps, lane_last, leader, gap, left_leader, left_gap):
     """Advance every environment by n_substeps steps, environments in parallel (prange).
 
     The ego command is held over the substeps and `events` holds the OR of their bits; use n_substeps = 1
-    whenever each step is observed (collection, evaluation, recording).
+    whenever each step is observed (collection, evaluation, recording). lane_last (E, L) int64, leader /
+    left_leader (E, N) int64, gap / left_gap (E, N) float64: the leader sweep's scratch, a row per environment
+    (BatchSim.scratch, allocated once: allocating it per call and environment cost a few percent of a step).
     """
-    capacity = vehicle_f.shape[2]
     for e in prange(env_i.shape[0]):
         env_i[e, EI_EVENTS] = 0
-        lane_last = np.empty(lane_offset.shape[0], np.int64)  # scratch of the leader sweep
-        leader = np.empty(capacity, np.int64)
-        gap = np.empty(capacity, np.float64)
-        left_leader = np.empty(capacity, np.int64)
-        left_gap = np.empty(capacity, np.float64)
         for _ in range(n_substeps):
             step_env(vehicle_f[e], vehicle_i[e], env_f[e], env_i[e], keys[e], segs, zones, cells, lane_offset,
-                     ref_length, params, decision_steps, lane_last, leader, gap, left_leader, left_gap)
+                     ref_length, params, decision_steps, lane_last[e], leader[e], gap[e], left_leader[e],
+                     left_gap[e])

@@ -281,7 +281,7 @@ def benchmark_sim(n_envs: int = 64, vehicles: int = 51, rounds: int = 20, repeat
         work_args = stage_args(sim, work_state, work_scratch)
         r = sim.road
         full_args = (*work_state, sim.state.key, r.segs, r.zones, r.cells, r.lane_offset, r.ref_length, sim.params,
-                     sim.decision_steps, np.int64(1))
+                     sim.decision_steps, np.int64(1), *sim.scratch)
         step_entry = compiled(step_batch, full_args)
         entries = {name: compiled(stage, work_args) for name, stage in STAGES.items()}  # on the work copies
         seconds = {name: [] for name in (*STAGES, "full_step", "dispatch", "observation")}

@@ -199,7 +199,7 @@ class HighwayCore:
                          self.cmd_lane, self.cmd_speed, rules.prev_delta, rules.followed_lane,
                          rules.congestion_speed, FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M,
                          KEEP_RIGHT_REAR_TTC_S, rules.counts, self.rules.dt, self.rules.acc, self.events,
-                         self.steps_taken)
+                         self.steps_taken, *sim.scratch)
         self.tuner.tick(int(self.steps_taken.sum()))
 
     def _advance_per_step(self, stepped: np.ndarray) -> None:
