@@ -16,6 +16,12 @@ process, planner.train.train and hwysim.eval_protocol.evaluate_into, with the se
                                    --snapshot-samples B1,...,Bn`: one run per variant x seed, trained to Bn in
                                    stages with its exact resume; planner/train_snapshots.py)
     runs/<variant>-seed<s>/eval-samples-<B>/   `hwysim eval --checkpoint .../snapshots/samples-<B>.pt ...`
+    with --calibrate:
+    runs/<variant>-seed<s>/calibration/      `hwysim calibrate --checkpoint .../best.pt --track train ...`:
+                                   calibration.json, table.md (the bias that brings its lane changes to the
+                                   expert's on the training track; planner/calibration.py)
+    runs/<variant>-seed<s>/eval-calibrated/  `hwysim eval --checkpoint .../best.pt --decision-bias-from
+                                   .../calibration/calibration.json ...`
     reference/<policy>/            `hwysim eval --policy <policy> ...` for every built-in policy of `hwysim eval`
     table.md, offline.md, results.json, curves.png, curves.rrd   (planner/ablation_report.py)
     best_model/                    the best variant's best seed: best.pt without the optimiser state, and
@@ -40,7 +46,7 @@ import shlex
 import shutil
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -59,6 +65,7 @@ from planner.train_snapshots import snapshot_path, train_with_snapshots
 
 SETTINGS_NAME = "ablation.json"
 TIMING_NAME = "timing.json"
+CALIBRATION_TRACK = "train"  # --calibrate: where the bias is tuned (never the evaluation track)
 ALL_VARIANTS = ("mlp", "transformer", "transformer_aux", "transformer_swap", "swap_aux")  # planner.model.VARIANTS
 
 
@@ -94,6 +101,8 @@ class AblationSettings:
     decision_period: float = 0.1  # [s] hwysim eval --decision-period of every model evaluation
     decision: dict = None  # planner.decision.DecisionSettings fields (hwysim eval --decision-*); None: defaults
     budgets: list = None  # samples seen at which every run is evaluated (learning curves); None: only --samples
+    calibrate: bool = False  # hwysim ablation --calibrate: each best.pt also calibrated (planner/calibration.py)
+    calibration_episodes: int = 10  # per density and candidate bias, on CALIBRATION_TRACK
 
     def __post_init__(self) -> None:
         # every field filled in: a new ablation's defaults, or a stored one's parts (those added later: off)
@@ -167,16 +176,28 @@ def _train(settings: AblationSettings, out: Path, variant: str, seed: int, resum
         train_with_snapshots(options, settings.budgets)
 
 
-def _evaluate(settings: AblationSettings, folder: Path, policy: str, progress: bool) -> None:
+def _calibrate(settings: AblationSettings, out: Path, variant: str, seed: int) -> None:
+    """`hwysim calibrate` with calibrate_argv's settings (planner/calibration.py), in this process."""
+    from planner.calibration import calibrate_bias, write_calibration
+
+    base = replace(settings.decision_settings, bias_left=0.0, bias_right=0.0)
+    result = calibrate_bias(load_track(CALIBRATION_TRACK), str(out / "runs" / run_name(variant, seed) / "best.pt"),
+                            base, settings.densities, settings.calibration_episodes, settings.eval_seed,
+                            decision_period=float(settings.decision_period))
+    write_calibration(calibration_folder(out, variant, seed), result, float(settings.decision_period))
+
+
+def _evaluate(settings: AblationSettings, folder: Path, policy: str, progress: bool, bias: float | None = None) -> None:
     """`hwysim eval --policy POLICY --out FOLDER` (or --checkpoint PATH) with the settings' protocol (its episode
-    count and memory estimate first)."""
+    count and memory estimate first); bias: both change-logit biases instead of the settings' (a calibration's)."""
     densities = ",".join(f"{d:g}" for d in settings.densities)
     ESTIMATES["eval"](SimpleNamespace(episodes=settings.episodes, densities=densities, track=settings.track,
                                       envs=settings.eval_envs))
     evaluate_into(folder, load_track(settings.track), [policy], settings.densities, settings.episodes,
                   settings.eval_seed, settings.eval_max_steps, settings.eval_envs,
-                  decision_period=float(settings.decision_period), decision=settings.decision_settings,
-                  progress=progress)
+                  decision_period=float(settings.decision_period), progress=progress,
+                  decision=settings.decision_settings if bias is None else
+                  replace(settings.decision_settings, bias_left=bias, bias_right=bias))
 
 
 def _eval_common(settings: AblationSettings) -> list[str]:
@@ -215,6 +236,43 @@ def curve_eval_argv(settings: AblationSettings, out: Path, variant: str, seed: i
     return argv + ([] if progress else ["--no-progress"])
 
 
+def calibration_folder(out: Path, variant: str, seed: int) -> Path:
+    return out / "runs" / run_name(variant, seed) / "calibration"
+
+
+def calibrated_eval_folder(out: Path, variant: str, seed: int) -> Path:
+    return out / "runs" / run_name(variant, seed) / "eval-calibrated"
+
+
+def calibrate_argv(settings: AblationSettings, out: Path, variant: str, seed: int) -> list[str]:
+    """`hwysim calibrate` of the run's best.pt on CALIBRATION_TRACK with the settings' densities, seed, decision
+    period and decision layer (its bias is what is searched)."""
+    run = out / "runs" / run_name(variant, seed)
+    layer = list(decision_argv(settings.decision))
+    for flag in ("--decision-bias-left", "--decision-bias-right"):  # searched, not given
+        at = layer.index(flag)
+        del layer[at:at + 2]
+    return ["calibrate", "--checkpoint", str(run / "best.pt"), "--out", str(calibration_folder(out, variant, seed)),
+            "--track", CALIBRATION_TRACK, "--densities", ",".join(f"{d:g}" for d in settings.densities),
+            "--episodes", str(settings.calibration_episodes), "--seed", str(settings.eval_seed),
+            "--decision-period", repr(float(settings.decision_period)), *layer, "--no-progress"]
+
+
+def calibrated_eval_argv(settings: AblationSettings, out: Path, variant: str, seed: int,
+                         progress: bool = False) -> list[str]:
+    """`hwysim eval` of the run's best.pt with the bias its calibration found (the rest of the layer as the
+    settings say)."""
+    run = out / "runs" / run_name(variant, seed)
+    calibration = calibration_folder(out, variant, seed) / "calibration.json"
+    argv = ["eval", "--checkpoint", str(run / "best.pt"), "--out", str(calibrated_eval_folder(out, variant, seed)),
+            *_eval_common(settings), *_decision_argv(settings), "--decision-bias-from", str(calibration)]
+    return argv + ([] if progress else ["--no-progress"])
+
+
+def calibration_of(out: Path, variant: str, seed: int) -> dict:
+    return json.loads((calibration_folder(out, variant, seed) / "calibration.json").read_text())
+
+
 def reference_argv(settings: AblationSettings, out: Path, policy: str, progress: bool = False) -> list[str]:
     argv = ["eval", "--policy", policy, "--out", str(out / "reference" / policy), *_eval_common(settings)]
     return argv + ([] if progress else ["--no-progress"])
@@ -235,16 +293,24 @@ def eval_finished(folder: Path) -> bool:
     return (folder / "results.json").is_file()
 
 
+def calibration_finished(folder: Path) -> bool:
+    return (folder / "calibration.json").is_file()
+
+
 def commands(settings: AblationSettings, out: Path) -> list[str]:
     """Shell lines: every train command (with --budgets: to the largest budget, keeping a snapshot at each), then
     every evaluation of a best.pt, then (with --budgets) one per snapshot (each needs its run's train line
-    first), then the reference policies."""
+    first), then (with --calibrate) every calibration and the evaluation with its bias, then the reference
+    policies."""
     prog = [sys.executable, "-m", "hwysim.cli"]
     # --resume: a printed line run again after a kill continues its run (or starts it, if it never checkpointed)
     lines = [shlex.join(prog + train_argv(settings, out, v, s, resume=True)) for v, s in runs_of(settings)]
     lines += [shlex.join(prog + eval_argv(settings, out, v, s)) for v, s in runs_of(settings)]
     lines += [shlex.join(prog + curve_eval_argv(settings, out, v, s, b))
               for v, s in runs_of(settings) for b in budgets_of(settings)]
+    if settings.calibrate:  # each eval line needs its calibrate line first
+        lines += [shlex.join(prog + calibrate_argv(settings, out, v, s)) for v, s in runs_of(settings)]
+        lines += [shlex.join(prog + calibrated_eval_argv(settings, out, v, s)) for v, s in runs_of(settings)]
     lines += [shlex.join(prog + reference_argv(settings, out, p)) for p in reference_policies()]
     return lines
 
@@ -255,10 +321,13 @@ def _write_json(path: Path, data) -> None:
 
 
 def _only_grows(stored: AblationSettings, given: AblationSettings, changed: list[str]) -> bool:
-    """True when `given` only adds variants or seeds to `stored`: every stored run (variant x seed) stays one of
-    its runs with the same settings, so what the folder holds is kept and only the new runs are trained."""
-    return (set(changed) <= {"variants", "seeds"} and set(stored.variants) <= set(given.variants)
-            and given.seeds >= stored.seeds)
+    """True when `given` only adds variants, seeds or the calibration to `stored`: every stored run (variant x
+    seed) and evaluation stays one of its own with the same settings, so what the folder holds is kept and only
+    the new steps run."""
+    calibration_new = not stored.calibrate  # its episode count means nothing until the calibration is added
+    allowed = {"variants", "seeds", "calibrate"} | ({"calibration_episodes"} if calibration_new else set())
+    return (set(changed) <= allowed and set(stored.variants) <= set(given.variants)
+            and given.seeds >= stored.seeds and given.calibrate >= stored.calibrate)
 
 
 def load_or_store_settings(out: Path, given: AblationSettings | None) -> AblationSettings:
@@ -280,7 +349,7 @@ def load_or_store_settings(out: Path, given: AblationSettings | None) -> Ablatio
         changed = sorted(k for k in asdict(given) if asdict(given)[k] != asdict(stored)[k])
         if not _only_grows(stored, given, changed):
             raise ConfigError(f"--out {out} holds an ablation with other settings ({', '.join(changed)}); use "
-                              f"another --out or the same flags (more --variants or --seeds may be added)")
+                              f"another --out or the same flags (more --variants or --seeds, or --calibrate, may be added)")
     out.mkdir(parents=True, exist_ok=True)
     _write_json(path, asdict(given))
     return given
@@ -300,6 +369,8 @@ def run_all(settings: AblationSettings, out: Path, progress: bool = True) -> dic
     references = reference_policies()
     steps = [("train", v, s) for v, s in runs_of(settings)] + [("eval", v, s) for v, s in runs_of(settings)]
     steps += [("curve", (v, b), s) for v, s in runs_of(settings) for b in budgets_of(settings)]
+    if settings.calibrate:
+        steps += [(kind, v, s) for kind in ("calibrate", "calibrated") for v, s in runs_of(settings)]
     steps += [("reference", p, None) for p in references]
     bar = None
     if progress:
@@ -327,6 +398,17 @@ def run_all(settings: AblationSettings, out: Path, progress: bool = True) -> dic
                 snapshot = snapshot_path(out / "runs" / run_name(variant, seed), budget)
                 _timed(timing, f"eval/{run_name(variant, seed)}/samples-{budget}", out,
                        lambda: _evaluate(settings, folder, str(snapshot), progress))
+        elif kind == "calibrate":
+            if not calibration_finished(calibration_folder(out, name, seed)):
+                _timed(timing, f"calibrate/{run_name(name, seed)}", out,
+                       lambda: _calibrate(settings, out, name, seed))
+        elif kind == "calibrated":
+            folder = calibrated_eval_folder(out, name, seed)
+            if not eval_finished(folder):
+                bias = float(calibration_of(out, name, seed)["bias"])
+                _timed(timing, f"eval-calibrated/{run_name(name, seed)}", out,
+                       lambda: _evaluate(settings, folder, str(out / "runs" / run_name(name, seed) / "best.pt"),
+                                         progress, bias=bias))
         elif not eval_finished(out / "reference" / name):
             _timed(timing, f"reference/{name}", out,
                    lambda: _evaluate(settings, out / "reference" / name, name, progress))
@@ -349,5 +431,9 @@ def missing_steps(settings: AblationSettings, out: Path) -> list[str]:
         else:
             missing += [f"eval {run.name} at {b} samples" for b in budgets_of(settings)
                         if not eval_finished(curve_eval_folder(out, variant, seed, b))]
+            if settings.calibrate and not calibration_finished(calibration_folder(out, variant, seed)):
+                missing.append(f"calibrate {run.name}")
+            elif settings.calibrate and not eval_finished(calibrated_eval_folder(out, variant, seed)):
+                missing.append(f"eval {run.name} calibrated")
     missing += [f"reference {p}" for p in reference_policies() if not eval_finished(out / "reference" / p)]
     return missing

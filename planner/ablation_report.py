@@ -1,7 +1,9 @@
 """Assembling an ablation folder (planner/ablation.py) into table.md, offline.md, results.json and the curves.
 
 table.md    the paper's Table 2 layout: one row per variant (all seeds' episodes pooled: mean ± std over
-            episodes and seeds) and one per reference policy; speed difference, time to finish and left
+            episodes and seeds), with --calibrate one more per variant, "<variant> (calibrated)" (each seed's
+            best.pt with the bias its calibration found; the biases in results.json's runs), and one per
+            reference policy; speed difference, time to finish and left
             overtake ratio at every density; time to finish also with a 95 % bootstrap interval over seeds
             (10,000 resamples of the per-seed means, seeded); then the rules columns (completion, right
             passes, keep-right violations where `hwysim eval` reports them, collisions with ego fault); then
@@ -31,7 +33,9 @@ import numpy as np
 import torch
 
 from hwysim.atomic import write_text_atomic
-from planner.ablation import TIMING_NAME, reference_policies, run_name, runs_of
+from planner.ablation import (
+    TIMING_NAME, calibrated_eval_folder, calibration_of, reference_policies, run_name, runs_of,
+)
 from planner.ablation_curves import collect_curves, curve_table_md
 from planner.ablation_plots import write_curves_png, write_curves_rrd
 from planner.bootstrap import bootstrap_interval
@@ -53,6 +57,11 @@ OFFLINE_METRICS = (("val_lc0_macro_f1", "macro-F1 (step 0)", 3), ("val_lc_macro_
                    ("val_speed0_mae", "speed MAE step 0 (m/s)", 2), ("val_speed_mae", "speed MAE (m/s)", 2),
                    ("val_ade", "ADE (m)", 2), ("val_fde", "FDE (m)", 2),
                    ("val_car_network_mae", "car-network MAE (m)", 2))
+
+
+def calibrated_label(variant: str) -> str:
+    """The table row of a variant's runs evaluated with their calibrated biases (ablation --calibrate)."""
+    return f"{variant} (calibrated)"
 
 
 def _stats(values) -> dict:
@@ -86,6 +95,11 @@ def collect(settings, out: Path) -> dict:
                      "history": [dict(r) for r in last["history"]],
                      "curves": {k: v.tolist() for k, v in last.get("curves", {}).items()}})
         rows.setdefault(variant, {})[seed] = _episodes(folder / "eval")
+    if settings.calibrate:  # each best.pt again with its calibrated bias: a row per variant after the variants'
+        for (variant, seed), run in zip(runs_of(settings), runs):
+            run["calibrated_bias"] = float(calibration_of(out, variant, seed)["bias"])
+            rows.setdefault(calibrated_label(variant), {})[seed] = _episodes(
+                calibrated_eval_folder(out, variant, seed))
     for policy in reference_policies():
         rows.setdefault(policy, {})[None] = _episodes(out / "reference" / policy)
     summary = []

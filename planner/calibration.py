@@ -147,3 +147,23 @@ def format_table(result: dict) -> str:
         mark = " (chosen)" if candidate["bias"] == result["bias"] else ""
         add("model", f"{candidate['bias']:g}{mark}", f"{candidate['ratio']:.2f}", candidate["densities"])
     return "\n".join(lines)
+
+
+def write_calibration(out, result: dict, decision_period: float) -> str:
+    """OUT/calibration.json (with the eval flags of the calibrated layer under "eval_flags") and OUT/table.md,
+    each written atomically; returns the table."""
+    import json
+    import shlex
+    from pathlib import Path
+
+    from hwysim.atomic import write_text_atomic
+    from hwysim.commands.decision_flags import decision_argv
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    result["eval_flags"] = shlex.join(["--decision-period", repr(float(decision_period)),
+                                       *decision_argv(result["decision"])])
+    table = format_table(result)
+    write_text_atomic(out / "table.md", table + "\n")
+    write_text_atomic(out / "calibration.json", json.dumps(result, indent=1) + "\n")  # last: marks it finished
+    return table

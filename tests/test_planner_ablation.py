@@ -3,6 +3,7 @@
 import hashlib
 import json
 import os
+import shlex
 import shutil
 import signal
 import subprocess
@@ -464,3 +465,39 @@ def test_a_folder_begun_before_the_gap_check_resumes_with_it_off(planner_tiny_da
     assert "other settings (decision)" in capsys.readouterr().err
     assert main([*argv, "--no-decision-gap-check"]) == 0
     assert "--no-decision-gap-check" in capsys.readouterr().out  # its evaluations run the layer it began with
+
+
+@pytest.mark.slow
+def test_calibrate_adds_a_calibrated_row_per_variant_to_a_finished_folder(planner_tiny_dataset, tmp_path, capsys):
+    from hwysim.cli import build_parser
+    from hwysim.commands.decision_flags import decision_settings
+
+    out = tmp_path / "calibrated"
+    common = ["ablation", "--data", str(planner_tiny_dataset), "--out", str(out), *TINY, "--variants", "mlp",
+              "--seeds", "1"]
+    assert main(common) == 0
+    first = (out / "runs" / "mlp-seed0" / "best.pt").read_bytes()
+    capsys.readouterr()
+    assert main([*common, "--calibrate", "--calibration-episodes", "1", "--print-commands"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    calibrate_line = next(line for line in lines if " calibrate " in line)
+    eval_line = next(line for line in lines if "--decision-bias-from" in line)
+    assert "--track train" in calibrate_line and "--episodes 1" in calibrate_line
+    assert "--decision-bias-left" not in calibrate_line  # the bias is what it searches
+    parsed = build_parser().parse_args(shlex.split(calibrate_line)[3:])
+    stored = json.loads((out / "ablation.json").read_text())
+    assert decision_settings(parsed).to_dict() == {**stored["decision"], "bias_left": 0.0, "bias_right": 0.0}
+    assert main([*common, "--calibrate", "--calibration-episodes", "1"]) == 0  # the same folder, grown
+    assert (out / "runs" / "mlp-seed0" / "best.pt").read_bytes() == first  # not trained again
+    calibration = json.loads((out / "runs" / "mlp-seed0" / "calibration" / "calibration.json").read_text())
+    evaluated = json.loads((out / "runs" / "mlp-seed0" / "eval-calibrated" / "results.json").read_text())
+    assert evaluated["config"]["decision"]["bias_left"] == calibration["bias"]
+    assert evaluated["config"]["decision"]["hold"] == stored["decision"]["hold"]
+    parsed_eval = build_parser().parse_args(shlex.split(eval_line)[3:])
+    assert decision_settings(parsed_eval).to_dict() == evaluated["config"]["decision"]  # the printed line is it
+    assert "| mlp (calibrated) |" in (out / "table.md").read_text()
+    results = json.loads((out / "results.json").read_text())
+    assert results["runs"][0]["calibrated_bias"] == calibration["bias"]
+    assert results["settings"]["calibrate"] is True
+    assert main([*common, "--print-commands"]) == 2  # dropping the calibration again is another ablation
+    assert "other settings (calibrate, calibration_episodes)" in capsys.readouterr().err

@@ -64,7 +64,13 @@ def register(sub) -> None:
     p.add_argument("--track", default="eval", help="evaluation track (default: eval)")
     p.add_argument("--decision-period", type=float, default=0.1,
                    help="decision period of every model evaluation, s (hwysim eval --decision-period; default: 0.1)")
-    add_decision_flags(p)  # every model evaluation's decision layer (hwysim eval --decision-*)
+    add_decision_flags(p, skip=("decision_bias_from",))  # every model evaluation's layer (hwysim eval --decision-*)
+    p.add_argument("--calibrate", action="store_true",
+                   help="also `hwysim calibrate` every run's best.pt on the train track and evaluate it with that "
+                        "bias: a '<variant> (calibrated)' row beside each variant's (adding it to a finished "
+                        "folder runs only the new steps)")
+    p.add_argument("--calibration-episodes", type=int, default=10,
+                   help="episodes per density and candidate bias of each calibration (default: 10)")
     p.add_argument("--print-commands", action="store_true",
                    help="print the per-run commands (train lines first, then evaluations) and run nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -88,7 +94,7 @@ def run(args) -> int:
     if importlib.util.find_spec("torch") is None:
         raise ConfigError("hwysim ablation needs torch: pip install -e '.[planner]'")
     require_at_least(args, 1, "seeds", "samples", "batch_size", "val_every", "val_batches", "episodes",
-                     "eval_envs", "eval_max_steps")
+                     "eval_envs", "eval_max_steps", "calibration_episodes")
     require_at_least(args, 0, "workers", "eval_seed")
     from planner.train import check_loss_settings  # lazy: torch loads only when the command runs
 
@@ -112,7 +118,8 @@ def run(args) -> int:
             eval_envs=args.eval_envs, eval_max_steps=args.eval_max_steps, track=args.track,
             class_weights=args.class_weights, decision_period=args.decision_period,
             decision=decision_settings(args).to_dict(),
-            budgets=None if args.budgets is None else parse_sample_budgets(args.budgets, "--budgets"))
+            budgets=None if args.budgets is None else parse_sample_budgets(args.budgets, "--budgets"),
+            calibrate=args.calibrate, calibration_episodes=args.calibration_episodes)
     elif args.print_commands:
         raise ConfigError("--print-commands needs --data (the commands train on it)")
     settings = load_or_store_settings(out, given)

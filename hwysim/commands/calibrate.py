@@ -2,7 +2,6 @@
 loop on a training track (planner/calibration.py); the flags to evaluate with it are printed and stored."""
 from __future__ import annotations
 
-import json
 import shlex
 import sys
 
@@ -10,7 +9,7 @@ from hwysim.commands.checks import check_model_inputs, make_out_dir
 from hwysim.commands.decision_flags import add_decision_flags, decision_settings
 from hwysim.errors import ConfigError
 
-BIAS_FLAGS = ("decision_bias_left", "decision_bias_right")  # what the command searches
+BIAS_FLAGS = ("decision_bias_left", "decision_bias_right", "decision_bias_from")  # what it searches
 
 
 def register(sub) -> None:
@@ -36,11 +35,9 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from hwysim.atomic import write_text_atomic
-    from hwysim.commands.decision_flags import decision_argv
     from hwysim.commands.eval import parse_densities
     from hwysim.track import load_track
-    from planner.calibration import calibrate_bias, format_table
+    from planner.calibration import calibrate_bias, write_calibration
 
     if args.track == "eval":
         raise ConfigError("--track eval: the bias is tuned where the evaluation track is never seen; use the train "
@@ -58,11 +55,7 @@ def run(args) -> int:
     result = calibrate_bias(track, args.checkpoint, decision_settings(args), densities, args.episodes, args.seed,
                             args.max_steps, args.target_ratio, args.min_bias, args.rounds,
                             decision_period=args.decision_period, on_candidate=report)
-    flags = ["--decision-period", repr(float(args.decision_period)), *decision_argv(result["decision"])]
-    result["eval_flags"] = shlex.join(flags)
-    write_text_atomic(out / "calibration.json", json.dumps(result, indent=1) + "\n")
-    table = format_table(result)
-    write_text_atomic(out / "table.md", table + "\n")
+    table = write_calibration(out, result, args.decision_period)
     print(table + "\n")
     chosen = next(c for c in result["candidates"] if c["bias"] == result["bias"])
     verdict = "" if result["reached"] else f" (target {args.target_ratio:g} not reached at --min-bias)"

@@ -137,6 +137,7 @@ RULES = {
     "device": Device(),
     "out": OutDir(),
     "checkpoint": InFile(),
+    "decision_bias_from": InFile(),  # a `hwysim calibrate` result (hwysim/commands/decision_flags.py)
 }
 COMMAND_RULES = {  # exceptions: the same dest means something else in these commands
     "train": {"max_steps": Int(1, 10 ** 12), "log_every": Int(1, 10 ** 12)},

@@ -36,8 +36,13 @@ METAVARS = {"decision_hold": "K", "decision_threshold": "P", "decision_cooldown"
             "decision_min_interval": "S"}
 
 
+BIAS_FROM_HELP = ("both change-logit biases from a `hwysim calibrate` result (its calibration.json's bias) "
+                  "instead of --decision-bias-left / --decision-bias-right")
+
+
 def add_decision_flags(p, skip: tuple = ()) -> None:
-    """Every flag of FLAGS but those whose dest is in `skip` (a command that sets that part itself)."""
+    """Every flag of FLAGS and --decision-bias-from but those whose dest is in `skip` (a command that sets that
+    part itself)."""
     for dest, (_, kind, default, text) in FLAGS.items():
         if dest in skip:
             continue
@@ -46,6 +51,26 @@ def add_decision_flags(p, skip: tuple = ()) -> None:
             p.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=default, help=text)
         else:
             p.add_argument(flag, dest=dest, type=kind, default=default, metavar=METAVARS.get(dest, "B"), help=text)
+    if "decision_bias_from" not in skip:
+        p.add_argument("--decision-bias-from", dest="decision_bias_from", default=None,
+                       metavar="CALIBRATION.json", help=BIAS_FROM_HELP)
+
+
+def calibrated_bias(path) -> float:
+    """The bias of a `hwysim calibrate` result file; ConfigError naming the file and what is wrong."""
+    import json
+    import math
+
+    from hwysim.errors import ConfigError
+
+    try:
+        bias = json.loads(open(path).read())["bias"]
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise ConfigError(f"--decision-bias-from {path}: not a `hwysim calibrate` result "
+                          f"({type(error).__name__}: {error})") from None
+    if isinstance(bias, bool) or not isinstance(bias, (int, float)) or not math.isfinite(bias):
+        raise ConfigError(f"--decision-bias-from {path}: its bias must be a finite number, got {bias!r}")
+    return float(bias)
 
 
 def decision_argv(decision: dict) -> list[str]:
@@ -62,7 +87,16 @@ def decision_argv(decision: dict) -> list[str]:
 
 
 def decision_settings(args):
-    """The DecisionSettings of the parsed flags, a skipped flag at its default (numpy only: no torch is imported)."""
+    """The DecisionSettings of the parsed flags, a skipped flag at its default (numpy only: no torch is imported);
+    with --decision-bias-from, both biases from that file (refused beside a non-zero --decision-bias-*)."""
+    from hwysim.errors import ConfigError
     from planner.decision import DecisionSettings
 
-    return DecisionSettings(**{field: getattr(args, dest, default) for dest, (field, _, default, _) in FLAGS.items()})
+    values = {field: getattr(args, dest, default) for dest, (field, _, default, _) in FLAGS.items()}
+    source = getattr(args, "decision_bias_from", None)
+    if source is not None:
+        if values["bias_left"] != 0.0 or values["bias_right"] != 0.0:
+            raise ConfigError("--decision-bias-from sets both biases; leave out --decision-bias-left and "
+                              "--decision-bias-right (or give them as 0)")
+        values["bias_left"] = values["bias_right"] = calibrated_bias(source)
+    return DecisionSettings(**values)
