@@ -27,10 +27,12 @@ inside ModelPolicy, so eval, record and collect use the same rule. At every deci
     6. gap check          with gap_check on, a change is requested only when the ego's lane and the target lane
                           pass the expert's safety condition on the ego's object list (planner/gap_check.py).
                           Parts 4-6 hold a ready vote back; it is sent at the first decision they all allow.
+    7. right-pass cap     with right_pass_cap on, the set speed is at most the expert's no-passing-on-the-right
+                          cap on the object list (planner/right_pass_cap.py; ModelPolicy applies it).
 
 Defaults: hold 5 decisions, a 3 s cool-down and the gap check, nothing else (chosen in closed loop on the
 training track against the plain argmax and other settings: docs/results/decisions.md).
-DecisionSettings.argmax() (bias 0, tau 0, hold 1, threshold 0, cool-down 0, no interval, no gap check) is the
+DecisionSettings.argmax() (bias 0, tau 0, hold 1, threshold 0, cool-down 0, no interval, gap check or cap) is the
 paper's plain argmax bit for bit: no arithmetic touches the logits, every vote is sent at once and nothing
 blocks. All state is per environment and reset at episode start (`reset`). Times are counted in simulator steps
 since the episode start (the policy's clock).
@@ -47,7 +49,7 @@ LABEL_TO_COMMAND = np.array([CMD_KEEP, CMD_LEFT, CMD_RIGHT, CMD_KEEP])  # keep, 
 N_CLASSES = 4
 
 
-ADDED_LATER_OFF = {"min_interval_s": 0.0, "gap_check": False}  # parts added after settings were first stored
+ADDED_LATER_OFF = {"min_interval_s": 0.0, "gap_check": False, "right_pass_cap": False}  # parts added after settings were first stored
 
 
 @dataclass(frozen=True)
@@ -60,11 +62,12 @@ class DecisionSettings:
     cooldown_s: float = 3.0  # [s] no request after a refused or failed one
     min_interval_s: float = 0.0  # [s] no request within this of the previous request
     gap_check: bool = True  # request only when the expert's safety condition holds on the object list
+    right_pass_cap: bool = False  # cap the set speed by the expert's no-passing-on-the-right rule
 
     @classmethod
     def argmax(cls) -> "DecisionSettings":
         """The paper's rule: every decision's argmax is the request (no hold, no cool-down, no gap check)."""
-        return cls(hold=1, cooldown_s=0.0, gap_check=False)
+        return cls(hold=1, cooldown_s=0.0, gap_check=False, right_pass_cap=False)
 
     @classmethod
     def from_dict(cls, stored: dict) -> "DecisionSettings":

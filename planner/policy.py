@@ -23,6 +23,7 @@ from hwysim.state import CMD_KEEP
 from planner.checkpoint import checkpoint_label, load_planner
 from planner.decision import DecisionLayer, DecisionSettings
 from planner.gap_check import change_is_clear
+from planner.right_pass_cap import right_pass_cap
 from planner.image_layout import gather_images
 from planner.inference import inference_network
 from planner.losses import bezier_points, bezier_times
@@ -151,6 +152,10 @@ class ModelPolicy:
         self.cmd_lane[envs] = self.decision.decide(envs, logits, t, obs.left_available[envs],
                                                    obs.right_available[envs], is_clear=clear)
         speed = self.normaliser.speed_to_ms(out["speed"][:, 0]).cpu().numpy()
+        if self.decision.settings.right_pass_cap:
+            p = self.sim.params
+            speed = np.minimum(speed, right_pass_cap(obs, envs, p.ego_length, self.sim.track.n_lanes,
+                                                     p.congestion_speed, 1.0 / p.acc_speed_gain))
         self.cmd_speed[envs] = np.maximum(speed, 0.0)
         points = bezier_points(self.normaliser.points_to_m(out["bezier"]), self._times)  # (B, 5, 2) [m]
         self.last_future_xy[envs] = points.cpu().numpy()

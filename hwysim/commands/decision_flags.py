@@ -31,6 +31,9 @@ FLAGS = {  # dest: (DecisionSettings field, type, default, help)
                                                     "the object list (default: on; --no-decision-gap-check "
                                                     "with --decision-hold 1 --decision-cooldown 0: the paper's "
                                                     "plain argmax)"),
+    "decision_right_pass_cap": ("right_pass_cap", bool, False,
+                                "cap the set speed by the expert's no-passing-on-the-right rule on the object "
+                                "list (default: off)"),
 }
 METAVARS = {"decision_hold": "K", "decision_threshold": "P", "decision_cooldown": "S", "decision_prior_tau": "TAU",
             "decision_min_interval": "S"}
@@ -47,7 +50,7 @@ def add_decision_flags(p, skip: tuple = ()) -> None:
         if dest in skip:
             continue
         flag = "--" + dest.replace("_", "-")
-        if kind is bool:  # --decision-gap-check / --no-decision-gap-check
+        if kind is bool:  # --decision-gap-check / --no-decision-gap-check, and the same for the cap
             p.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=default, help=text)
         else:
             p.add_argument(flag, dest=dest, type=kind, default=default, metavar=METAVARS.get(dest, "B"), help=text)

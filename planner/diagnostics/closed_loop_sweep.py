@@ -7,7 +7,7 @@
 A setting is `argmax` (the paper's rule), `default` (DecisionSettings(), what `hwysim eval` uses unless told
 otherwise) or comma-separated KEY=VALUE on top of the argmax (a part not named is off): bias (both change
 logits), bias_left, bias_right, tau (prior_tau), hold, threshold, cooldown (cooldown_s), interval
-(min_interval_s) and gap (gap_check, 1 = on, 0 = off).
+(min_interval_s), gap (gap_check, 1 = on, 0 = off) and rpcap (right_pass_cap, 1 = on, 0 = off).
 Every checkpoint drives with every setting on the same episodes as the expert (hwysim.eval_protocol, the
 `hwysim eval` protocol), and one markdown table row per (checkpoint, setting) and density is printed: lane
 changes, refused or failed Travel Assist requests, time to finish and keep-right violation share per episode,
@@ -27,7 +27,7 @@ from hwysim.errors import ConfigError
 
 KEYS = {"bias": ("bias_left", "bias_right"), "bias_left": ("bias_left",), "bias_right": ("bias_right",),
         "tau": ("prior_tau",), "hold": ("hold",), "threshold": ("threshold",), "cooldown": ("cooldown_s",),
-        "interval": ("min_interval_s",), "gap": ("gap_check",)}
+        "interval": ("min_interval_s",), "gap": ("gap_check",), "rpcap": ("right_pass_cap",)}
 
 
 def parse_setting(text: str):
@@ -45,12 +45,13 @@ def parse_setting(text: str):
                 raise ConfigError(f"--setting {text!r}: {part!r} is not KEY=VALUE with KEY one of "
                                   f"{', '.join(KEYS)} (or the whole setting 'argmax' or 'default')")
             try:
-                number = int(value) if key in ("hold", "gap") else float(value)
-                if key == "gap" and number not in (0, 1):
+                flag = key in ("gap", "rpcap")  # 1 = on, 0 = off
+                number = int(value) if key == "hold" or flag else float(value)
+                if flag and number not in (0, 1):
                     raise ValueError
-                number = bool(number) if key == "gap" else number
+                number = bool(number) if flag else number
             except ValueError:
-                raise ConfigError(f"--setting {text!r}: {key} must be a number{' (0 or 1)' if key == 'gap' else ''}, "
+                raise ConfigError(f"--setting {text!r}: {key} must be a number{' (0 or 1)' if flag else ''}, "
                                   f"got {value!r}") from None
             for field in KEYS[key]:
                 values[field] = number
