@@ -30,8 +30,8 @@ inside ModelPolicy, so eval, record and collect use the same rule. At every deci
     7. right-pass cap     with right_pass_cap on, the set speed is at most the expert's no-passing-on-the-right
                           cap on the object list (planner/right_pass_cap.py; ModelPolicy applies it).
 
-Defaults: hold 5 decisions, a 3 s cool-down and the gap check, nothing else (chosen in closed loop on the
-training track against the plain argmax and other settings: docs/results/decisions.md).
+Defaults: hold 5 decisions, a 3 s cool-down, the gap check and the right-pass cap, nothing else (chosen in
+closed loop on the training track against the plain argmax and other settings: docs/results/decisions.md).
 DecisionSettings.argmax() (bias 0, tau 0, hold 1, threshold 0, cool-down 0, no interval, gap check or cap) is the
 paper's plain argmax bit for bit: no arithmetic touches the logits, every vote is sent at once and nothing
 blocks. All state is per environment and reset at episode start (`reset`). Times are counted in simulator steps
@@ -62,7 +62,7 @@ class DecisionSettings:
     cooldown_s: float = 3.0  # [s] no request after a refused or failed one
     min_interval_s: float = 0.0  # [s] no request within this of the previous request
     gap_check: bool = True  # request only when the expert's safety condition holds on the object list
-    right_pass_cap: bool = False  # cap the set speed by the expert's no-passing-on-the-right rule
+    right_pass_cap: bool = True  # cap the set speed by the expert's no-passing-on-the-right rule
 
     @classmethod
     def argmax(cls) -> "DecisionSettings":

@@ -31,7 +31,8 @@ def run(layer, sequence, env=0, start_step=0, every=5, available=True):
 def test_the_defaults_hold_5_decisions_cool_down_3_s_check_gaps_and_the_flags_share_them():
     from hwysim.commands.decision_flags import FLAGS
 
-    assert DecisionLayer(1).settings == DecisionSettings(hold=5, cooldown_s=3.0, gap_check=True) == DecisionSettings()
+    assert DecisionLayer(1).settings == DecisionSettings(hold=5, cooldown_s=3.0, gap_check=True,
+                                                         right_pass_cap=True) == DecisionSettings()
     assert not DecisionSettings().is_plain_argmax and DecisionSettings.argmax().is_plain_argmax
     assert {field: default for field, _, default, _ in FLAGS.values()} == DecisionSettings().to_dict()
 
@@ -148,7 +149,10 @@ def test_gap_check_holds_a_ready_vote_until_the_lanes_are_clear():
 
 def test_stored_settings_without_a_later_part_have_it_off():
     stored = {"bias_left": 0.0, "bias_right": 0.0, "prior_tau": 0.0, "hold": 5, "threshold": 0.0, "cooldown_s": 3.0}
-    assert DecisionSettings.from_dict(stored) == DecisionSettings(gap_check=False, min_interval_s=0.0)
+    assert DecisionSettings.from_dict(stored) == DecisionSettings(gap_check=False, min_interval_s=0.0,
+                                                                  right_pass_cap=False)
+    with_gap = {**stored, "gap_check": True, "min_interval_s": 0.0}  # stored before the right-pass cap
+    assert DecisionSettings.from_dict(with_gap) == DecisionSettings(right_pass_cap=False)
     assert DecisionSettings.from_dict(DecisionSettings().to_dict()) == DecisionSettings()
 
 
@@ -354,7 +358,7 @@ def test_closed_loop_settings_name_their_parts_on_the_argmax():
 
     assert parse_setting("argmax") == DecisionSettings.argmax()
     assert parse_setting("default") == DecisionSettings()
-    assert parse_setting("hold=5,cooldown=3,gap=1") == DecisionSettings()
+    assert parse_setting("hold=5,cooldown=3,gap=1,rpcap=1") == DecisionSettings()
     assert parse_setting("interval=10,gap=0") == setting(min_interval_s=10.0)
 
 

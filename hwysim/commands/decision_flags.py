@@ -3,8 +3,9 @@
 
 They set planner.decision.DecisionSettings (what each part does is documented there) and default to its
 defaults.
-`--decision-hold 1 --decision-cooldown 0 --no-decision-gap-check` is the paper's plain argmax of the step-0
-lane-change logits. The values are range-checked in checks.py (RULES) like every flag, and stored with the results that used them.
+`--decision-hold 1 --decision-cooldown 0 --no-decision-gap-check --no-decision-right-pass-cap` is the paper's
+plain argmax of the step-0 lane-change logits and the model's own set speed. The values are range-checked in
+checks.py (RULES) like every flag, and stored with the results that used them.
 """
 from __future__ import annotations
 
@@ -31,9 +32,10 @@ FLAGS = {  # dest: (DecisionSettings field, type, default, help)
                                                     "the object list (default: on; --no-decision-gap-check "
                                                     "with --decision-hold 1 --decision-cooldown 0: the paper's "
                                                     "plain argmax)"),
-    "decision_right_pass_cap": ("right_pass_cap", bool, False,
+    "decision_right_pass_cap": ("right_pass_cap", bool, True,
                                 "cap the set speed by the expert's no-passing-on-the-right rule on the object "
-                                "list (default: off)"),
+                                "list (default: on; --no-decision-right-pass-cap: the model's own set speed, "
+                                "as in the paper)"),
 }
 METAVARS = {"decision_hold": "K", "decision_threshold": "P", "decision_cooldown": "S", "decision_prior_tau": "TAU",
             "decision_min_interval": "S"}
