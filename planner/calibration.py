@@ -136,7 +136,7 @@ def format_table(result: dict) -> str:
              "|---|---|---|---|---|---|---|---|---|---|"]
 
     def add(name, bias, ratio, densities):
-        for density, row in densities.items():
+        for density, row in sorted(densities.items(), key=lambda item: float(item[0])):
             lines.append(f"| {name} | {bias} | {density} | {row['lane_changes']:.2f} | {ratio} | "
                          f"{row['ta_failures']:.2f} | {_number(row['time_to_finish_s'], '{:.1f}')} | "
                          f"{row['right_passes']:.2f} | {row['keep_right_violation_share']:.3f} | "
