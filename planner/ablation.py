@@ -103,6 +103,7 @@ class AblationSettings:
     budgets: list = None  # samples seen at which every run is evaluated (learning curves); None: only --samples
     calibrate: bool = False  # hwysim ablation --calibrate: each best.pt also calibrated (planner/calibration.py)
     calibration_episodes: int = 10  # per density and candidate bias, on CALIBRATION_TRACK
+    calibration_target: float = 1.0  # hwysim calibrate --target-ratio: lane changes / the expert's to reach
 
     def __post_init__(self) -> None:
         # every field filled in: a new ablation's defaults, or a stored one's parts (those added later: off)
@@ -183,6 +184,7 @@ def _calibrate(settings: AblationSettings, out: Path, variant: str, seed: int) -
     base = replace(settings.decision_settings, bias_left=0.0, bias_right=0.0)
     result = calibrate_bias(load_track(CALIBRATION_TRACK), str(out / "runs" / run_name(variant, seed) / "best.pt"),
                             base, settings.densities, settings.calibration_episodes, settings.eval_seed,
+                            target_ratio=float(settings.calibration_target),
                             decision_period=float(settings.decision_period))
     write_calibration(calibration_folder(out, variant, seed), result, float(settings.decision_period))
 
@@ -255,6 +257,7 @@ def calibrate_argv(settings: AblationSettings, out: Path, variant: str, seed: in
     return ["calibrate", "--checkpoint", str(run / "best.pt"), "--out", str(calibration_folder(out, variant, seed)),
             "--track", CALIBRATION_TRACK, "--densities", ",".join(f"{d:g}" for d in settings.densities),
             "--episodes", str(settings.calibration_episodes), "--seed", str(settings.eval_seed),
+            "--target-ratio", repr(float(settings.calibration_target)),
             "--decision-period", repr(float(settings.decision_period)), *layer, "--no-progress"]
 
 
@@ -325,7 +328,8 @@ def _only_grows(stored: AblationSettings, given: AblationSettings, changed: list
     seed) and evaluation stays one of its own with the same settings, so what the folder holds is kept and only
     the new steps run."""
     calibration_new = not stored.calibrate  # its episode count means nothing until the calibration is added
-    allowed = {"variants", "seeds", "calibrate"} | ({"calibration_episodes"} if calibration_new else set())
+    allowed = {"variants", "seeds", "calibrate"} | ({"calibration_episodes", "calibration_target"}
+                                                    if calibration_new else set())
     return (set(changed) <= allowed and set(stored.variants) <= set(given.variants)
             and given.seeds >= stored.seeds and given.calibrate >= stored.calibrate)
 
@@ -349,7 +353,8 @@ def load_or_store_settings(out: Path, given: AblationSettings | None) -> Ablatio
         changed = sorted(k for k in asdict(given) if asdict(given)[k] != asdict(stored)[k])
         if not _only_grows(stored, given, changed):
             raise ConfigError(f"--out {out} holds an ablation with other settings ({', '.join(changed)}); use "
-                              f"another --out or the same flags (more --variants or --seeds, or --calibrate, may be added)")
+                              f"another --out or the same flags (more --variants or --seeds, or --calibrate, may be "
+                              f"added)")
     out.mkdir(parents=True, exist_ok=True)
     _write_json(path, asdict(given))
     return given

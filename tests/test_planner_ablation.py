@@ -478,19 +478,22 @@ def test_calibrate_adds_a_calibrated_row_per_variant_to_a_finished_folder(planne
     assert main(common) == 0
     first = (out / "runs" / "mlp-seed0" / "best.pt").read_bytes()
     capsys.readouterr()
-    assert main([*common, "--calibrate", "--calibration-episodes", "1", "--print-commands"]) == 0
+    calibrate_flags = ["--calibrate", "--calibration-episodes", "1", "--calibration-target", "1.3"]
+    assert main([*common, *calibrate_flags, "--print-commands"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     calibrate_line = next(line for line in lines if " calibrate " in line)
     eval_line = next(line for line in lines if "--decision-bias-from" in line)
     assert "--track train" in calibrate_line and "--episodes 1" in calibrate_line
+    assert "--target-ratio 1.3" in calibrate_line
     assert "--decision-bias-left" not in calibrate_line  # the bias is what it searches
     parsed = build_parser().parse_args(shlex.split(calibrate_line)[3:])
     stored = json.loads((out / "ablation.json").read_text())
     assert decision_settings(parsed).to_dict() == {**stored["decision"], "bias_left": 0.0, "bias_right": 0.0}
-    assert main([*common, "--calibrate", "--calibration-episodes", "1"]) == 0  # the same folder, grown
+    assert main([*common, *calibrate_flags]) == 0  # the same folder, grown
     assert (out / "runs" / "mlp-seed0" / "best.pt").read_bytes() == first  # not trained again
     calibration = json.loads((out / "runs" / "mlp-seed0" / "calibration" / "calibration.json").read_text())
     evaluated = json.loads((out / "runs" / "mlp-seed0" / "eval-calibrated" / "results.json").read_text())
+    assert calibration["target_ratio"] == 1.3
     assert evaluated["config"]["decision"]["bias_left"] == calibration["bias"]
     assert evaluated["config"]["decision"]["hold"] == stored["decision"]["hold"]
     parsed_eval = build_parser().parse_args(shlex.split(eval_line)[3:])
@@ -500,4 +503,4 @@ def test_calibrate_adds_a_calibrated_row_per_variant_to_a_finished_folder(planne
     assert results["runs"][0]["calibrated_bias"] == calibration["bias"]
     assert results["settings"]["calibrate"] is True
     assert main([*common, "--print-commands"]) == 2  # dropping the calibration again is another ablation
-    assert "other settings (calibrate, calibration_episodes)" in capsys.readouterr().err
+    assert "other settings (calibrate, calibration_episodes, calibration_target)" in capsys.readouterr().err

@@ -71,6 +71,9 @@ def register(sub) -> None:
                         "folder runs only the new steps)")
     p.add_argument("--calibration-episodes", type=int, default=10,
                    help="episodes per density and candidate bias of each calibration (default: 10)")
+    p.add_argument("--calibration-target", type=float, default=1.0, metavar="RATIO",
+                   help="each calibration's target: lane changes / the expert's (hwysim calibrate --target-ratio; "
+                        "default: 1.0)")
     p.add_argument("--print-commands", action="store_true",
                    help="print the per-run commands (train lines first, then evaluations) and run nothing")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -119,7 +122,8 @@ def run(args) -> int:
             class_weights=args.class_weights, decision_period=args.decision_period,
             decision=decision_settings(args).to_dict(),
             budgets=None if args.budgets is None else parse_sample_budgets(args.budgets, "--budgets"),
-            calibrate=args.calibrate, calibration_episodes=args.calibration_episodes)
+            calibrate=args.calibrate, calibration_episodes=args.calibration_episodes,
+            calibration_target=args.calibration_target)
     elif args.print_commands:
         raise ConfigError("--print-commands needs --data (the commands train on it)")
     settings = load_or_store_settings(out, given)

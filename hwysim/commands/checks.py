@@ -130,6 +130,7 @@ RULES = {
     "decision_min_interval": Float(0.0, 600.0, "s"),
     "cut_in_share": Float(0.0, 1.0),
     "target_ratio": Float(0.0, 10.0, low_open=True),  # hwysim calibrate
+    "calibration_target": Float(0.0, 10.0, low_open=True),  # hwysim ablation --calibrate
     "min_bias": Float(-50.0, 0.0, high_open=True),
     "rounds": Int(1, 20),
     "lr": Float(0.0, 10.0, low_open=True),
