@@ -35,8 +35,7 @@ def _per_density(result: dict, label: str) -> dict:
         if s["policy"] != label:
             continue
         mean = {key: (None if s[key]["mean"] is None else float(s[key]["mean"]))
-                for key in ("left_lane_changes", "right_lane_changes", "ta_failures", "time_to_finish_s",
-                            "right_passes", "keep_right_violation_share", "completed", "ego_fault")}
+                for key in ("left_lane_changes", "right_lane_changes", *MEASURES[1:])}
         rows[f"{s['density']:g}"] = {"lane_changes": mean["left_lane_changes"] + mean["right_lane_changes"],
                                      **{k: mean[k] for k in MEASURES[1:]}}
     return rows

@@ -65,11 +65,12 @@ def calibrated_bias(path) -> float:
     """The bias of a `hwysim calibrate` result file; ConfigError naming the file and what is wrong."""
     import json
     import math
+    from pathlib import Path
 
     from hwysim.errors import ConfigError
 
     try:
-        bias = json.loads(open(path).read())["bias"]
+        bias = json.loads(Path(path).read_text())["bias"]
     except (OSError, ValueError, KeyError, TypeError) as error:
         raise ConfigError(f"--decision-bias-from {path}: not a `hwysim calibrate` result "
                           f"({type(error).__name__}: {error})") from None
