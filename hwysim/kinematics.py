@@ -40,17 +40,17 @@ def smoothstep5_rate(p):
 def limit_with_lookahead(zones, cells, ref_length, lookahead_brake, s):
     """Local speed limit [m/s], lowered ahead of a lower-limit zone so it is met at the zone start.
 
-    v_allowed = min(limit here, sqrt(limit_next^2 + 2 b (d - margin))) with b = lookahead_brake [m/s2], d the
-    reference distance to the next zone start and margin = ZONE_MARGIN_M, so the lower speed is reached a
-    little before the sign.
+    v_allowed = min(limit here, sqrt(limit_next^2 + 2 b max(d - margin, 0))) with b = lookahead_brake [m/s2],
+    d the reference distance to the next zone start and margin = ZONE_MARGIN_M, so the lower speed is reached
+    a little before the sign. Written without a branch: when the next limit is not lower, the root is at least
+    limit_next >= limit here (sqrt(x^2) = |x| in IEEE arithmetic), so the min is the limit here, exactly as if
+    the lookahead were skipped. A branch on "next limit lower" goes one way for some vehicles and the other way
+    for others, in no order the branch predictor learns over many environments; its mispredictions cost far
+    more than the root (hwysim.benchmarks.kernels, stage kinematics).
     """
     limit_here, distance, limit_next = limit_ahead(zones, cells, ref_length, s)
-    if limit_next < limit_here:
-        distance = distance - ZONE_MARGIN_M if distance > ZONE_MARGIN_M else 0.0
-        allowed = np.sqrt(limit_next * limit_next + 2.0 * lookahead_brake * distance)
-        if allowed < limit_here:
-            return allowed
-    return limit_here
+    allowed = np.sqrt(limit_next * limit_next + 2.0 * lookahead_brake * max(distance - ZONE_MARGIN_M, 0.0))
+    return min(limit_here, allowed)
 
 
 @hot_kernel

@@ -6,6 +6,10 @@ centres lie within OBJECT_RANGE_M (Euclidean) of the ego's centre, nearest first
 position in the ego frame (x forward, y left), lane ID and length, padded and masked.
 
 Lane IDs are lane index + 1 of the lane under the vehicle's centre (1 = rightmost); 0 would be off-road.
+
+A vehicle farther from the ego along the reference line than the track's `arc_cutoff_m` cannot be within
+range, so its world position is never computed (the same observation, without a pose and its trigonometry
+for every vehicle of the lap).
 """
 from __future__ import annotations
 
@@ -21,6 +25,7 @@ from hwysim.state import EF_TA_TIME, EGO, EI_COUNT, EI_TA_DIR, EI_TA_STATE, F_D,
 
 N_OBJECTS = 20
 OBJECT_RANGE_M = 100.0  # [m]
+CUTOFF_SAMPLE_M = 1.0  # [m] spacing of the reference-line samples behind arc_cutoff_m
 
 
 class Observation(NamedTuple):
@@ -90,11 +95,65 @@ def lane_under(lane_offset, lane_width, d):
     return k
 
 
+@njit(cache=True)
+def _reference_samples(segs, cells, ref_length, spacing_m):
+    """(x, y) [m] of the reference line (d = 0) at s = 0, spacing_m, 2 spacing_m, ... < ref_length: two (n,)."""
+    n = int(np.ceil(ref_length / spacing_m))
+    xs, ys = np.zeros(n), np.zeros(n)
+    for k in range(n):
+        xs[k], ys[k] = road_position(segs, cells, ref_length, k * spacing_m, 0.0)
+    return xs, ys
+
+
+@njit(cache=True)
+def _max_close_separation(xs, ys, spacing_m, ref_length, within_m):
+    """The largest arc separation [m] (around the loop the shorter way) of two samples no farther apart than
+    within_m [m] in the plane."""
+    n = xs.shape[0]
+    within2 = within_m * within_m
+    best = 0.0
+    for i in range(n):
+        for j in range(i + 1, n):
+            separation = (j - i) * spacing_m
+            if ref_length - separation < separation:
+                separation = ref_length - separation
+            if separation > best:
+                dx, dy = xs[j] - xs[i], ys[j] - ys[i]
+                if dx * dx + dy * dy <= within2:
+                    best = separation
+    return best
+
+
+_CUTOFFS: dict = {}  # (road's segs bytes, ref_length, range_m, d_max) -> arc_cutoff_m (a few ms per track)
+
+
+def arc_cutoff_m(road, range_m: float, lane_width: float) -> float:
+    """Reference arc separation [m] beyond which two vehicles on this road are farther apart than range_m.
+
+    A point of the road is its reference point c(s) moved |d| <= d_max = the outermost lane centre + half a lane
+    along the normal. Two vehicles within range_m of each other have reference points within range_m + 2 d_max;
+    the nearest samples to those (spacing h, so at most h/2 of arc away, and a chord is no longer than its arc)
+    are within range_m + 2 d_max + h, and their separation differs from the vehicles' by at most h. So no pair
+    farther apart than (the largest separation of such sample pairs) + h along the reference line is in range.
+    On a track that comes back near itself the cutoff is large (up to half a lap) and prunes little; it is
+    never wrong.
+    """
+    d_max = float(np.max(np.abs(road.lane_offset))) + 0.5 * lane_width
+    key = (road.segs.tobytes(), road.ref_length, float(range_m), d_max)
+    if key not in _CUTOFFS:
+        xs, ys = _reference_samples(road.segs, road.cells, road.ref_length, CUTOFF_SAMPLE_M)
+        within = range_m + 2.0 * d_max + CUTOFF_SAMPLE_M
+        best = _max_close_separation(xs, ys, CUTOFF_SAMPLE_M, road.ref_length, within)
+        _CUTOFFS[key] = best + CUTOFF_SAMPLE_M
+    return _CUTOFFS[key]
+
+
 @hot_kernel
-def observe_env(vf, vi, ef, ei, segs, zones, cells, lane_offset, lane_width, ref_length, range_m,
+def observe_env(vf, vi, ef, ei, segs, zones, cells, lane_offset, lane_width, ref_length, range_m, cutoff_m,
                 ego_row, obj_rows, obj_int_rows, obj_valid, e):
     """Fill observation row e. ego_row: (8,) float scratch results; obj_rows (5, K) float: speed, x, y,
-    length, distance; obj_int_rows (2, K) int: lane id, slot; obj_valid (K,) bool. Distances ascend."""
+    length, distance; obj_int_rows (2, K) int: lane id, slot; obj_valid (K,) bool. Distances ascend.
+    cutoff_m [m]: arc_cutoff_m for range_m (vehicles farther along the reference line are skipped)."""
     n_objects = obj_valid.shape[0]
     count = ei[EI_COUNT]
     ex, ey, eh = vehicle_pose(vf, vi, segs, cells, lane_offset, ref_length, EGO)
@@ -108,7 +167,13 @@ def observe_env(vf, vi, ef, ei, segs, zones, cells, lane_offset, lane_width, ref
     ego_row[4] = lane_under(lane_offset, lane_width, vf[F_D, EGO]) + 1
     n_found = 0
     distances = obj_rows[4]
+    s_ego = vf[F_S, EGO]
     for i in range(1, count):
+        separation = abs(vf[F_S, i] - s_ego)
+        if ref_length - separation < separation:
+            separation = ref_length - separation
+        if separation > cutoff_m:  # out of range (arc_cutoff_m), whatever its offset
+            continue
         x, y = road_position(segs, cells, ref_length, vf[F_S, i], vf[F_D, i])
         dx = x - ex
         dy = y - ey
@@ -146,12 +211,12 @@ def observe_env(vf, vi, ef, ei, segs, zones, cells, lane_offset, lane_width, ref
 
 @njit(cache=True, parallel=True)
 def observe_batch(vehicle_f, vehicle_i, env_f, env_i, segs, zones, cells, lane_offset, lane_width, ref_length,
-                  range_m, ego_f, obj_f, obj_i, obj_valid):
+                  range_m, cutoff_m, ego_f, obj_f, obj_i, obj_valid):
     """ego_f (E, 8) float; obj_f (E, 5, K) float [speed, x, y, length, distance]; obj_i (E, 2, K) int
     [lane id, slot]; obj_valid (E, K) bool. See observe() for the named result."""
     for e in prange(env_i.shape[0]):
         observe_env(vehicle_f[e], vehicle_i[e], env_f[e], env_i[e], segs, zones, cells, lane_offset, lane_width,
-                    ref_length, range_m, ego_f[e], obj_f[e], obj_i[e], obj_valid[e], e)
+                    ref_length, range_m, cutoff_m, ego_f[e], obj_f[e], obj_i[e], obj_valid[e], e)
 
 
 class Observer:
@@ -160,6 +225,7 @@ class Observer:
     def __init__(self, sim, n_objects: int = N_OBJECTS, range_m: float = OBJECT_RANGE_M):
         self.sim = sim
         self.range_m = float(range_m)
+        self.cutoff_m = arc_cutoff_m(sim.road, self.range_m, float(sim.arrays.lane_width))  # [m]
         e = sim.n_envs
         self._ego_f = np.zeros((e, 8))
         self._obj_f = np.zeros((e, 5, n_objects))
@@ -170,7 +236,7 @@ class Observer:
         sim, r, o = self.sim, self.sim.road, self.obs
         observe_batch(sim.state.vehicle_f, sim.state.vehicle_i, sim.state.env_f, sim.state.env_i, r.segs, r.zones,
                       r.cells, r.lane_offset, float(sim.arrays.lane_width), r.ref_length, self.range_m,
-                      self._ego_f, self._obj_f, self._obj_i, o.obj_valid)
+                      self.cutoff_m, self._ego_f, self._obj_f, self._obj_i, o.obj_valid)
         n_lanes = sim.track.n_lanes
         o.ego_speed[:] = sim.vehicles.v[:, EGO]
         o.ego_x[:] = self._ego_f[:, 0]

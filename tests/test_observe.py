@@ -284,3 +284,70 @@ def test_scripted_car_behind_across_the_lap_line(train_track):
     assert obs.obj_x[0, 0] == pytest.approx(-10.0 - r * math.sin(phi), abs=1e-6)
     # the arc turns left about a centre R to the left of the lap line: the car is slightly to the ego's left
     assert obs.obj_y[0, 0] == pytest.approx(+r * (1.0 - math.cos(phi)), abs=1e-6)
+
+
+# ---------------------------------------------------------------- the arc cutoff (vehicles skipped unposed)
+
+def test_max_close_separation_on_a_circle_and_a_hairpin():
+    """The sample-pair search behind arc_cutoff_m, on shapes worked out by hand: on a circle of radius r the
+    pairs within chord w are those within arc 2 r asin(w / 2r); on a thin loop (two 1 km straights 50 m apart)
+    the far ends of the lap face each other, so nearly half a lap is 'close'."""
+    from hwysim.observe import _max_close_separation
+
+    r, h = 500.0, 1.0
+    length = 2.0 * math.pi * r
+    angles = np.arange(0.0, length, h) / r
+    xs, ys = r * np.cos(angles), r * np.sin(angles)
+    got = _max_close_separation(xs, ys, h, length, 120.0)
+    assert got == pytest.approx(2.0 * r * math.asin(120.0 / (2.0 * r)), abs=h)
+
+    straight, gap = 1000.0, 50.0
+    u = np.arange(0.0, straight, h)
+    xs = np.concatenate([u, [straight], u[::-1][:-1]])
+    ys = np.concatenate([np.zeros(u.size), [gap / 2.0], np.full(u.size - 1, gap)])
+    lap = float(xs.size) * h
+    assert _max_close_separation(xs, ys, h, lap, 60.0) >= 0.45 * lap
+
+
+@pytest.mark.parametrize("track_name", ["train", "eval"])
+def test_no_two_road_points_beyond_the_arc_cutoff_are_in_range(request, track_name):
+    """Random pairs of road points (any offset on the road) farther apart along the reference line than the
+    cutoff are farther than the object range apart in the plane; the cutoff is short enough to skip most of
+    a lap's vehicles."""
+    from hwysim.observe import arc_cutoff_m
+
+    track = request.getfixturevalue(f"{track_name}_track")
+    sim = BatchSim(track, 1)
+    a = sim.arrays
+    cutoff = arc_cutoff_m(sim.road, OBJECT_RANGE_M, float(a.lane_width))
+    assert OBJECT_RANGE_M <= cutoff < 0.05 * a.ref_length
+    rng = np.random.default_rng(5)
+    d_low, d_high = a.lane_offset.min() - a.lane_width / 2, a.lane_offset.max() + a.lane_width / 2
+    nearest = np.inf
+    for _ in range(20000):
+        s1 = rng.uniform(0.0, a.ref_length)
+        s2 = (s1 + rng.uniform(cutoff, a.ref_length - cutoff)) % a.ref_length
+        x1, y1, _ = geometry.frenet_to_world(a, s1, rng.uniform(d_low, d_high))
+        x2, y2, _ = geometry.frenet_to_world(a, s2, rng.uniform(d_low, d_high))
+        nearest = min(nearest, math.hypot(x2 - x1, y2 - y1))
+    assert nearest > OBJECT_RANGE_M
+
+
+@pytest.mark.parametrize("track_name,seed", [("train", 4), ("eval", 12)])
+def test_observation_with_the_cutoff_equals_the_one_posing_every_vehicle(request, track_name, seed):
+    """The pruned object list is the full search's, bit for bit, over many steps of dense traffic."""
+    track = request.getfixturevalue(f"{track_name}_track")
+    sim = random_states(track, [15.0, 25.0, 35.0, 35.0], seed, n_steps=10)
+    pruned, full = Observer(sim), Observer(sim)
+    full.cutoff_m = sim.arrays.ref_length  # every vehicle posed
+    skipped = 0
+    for _ in range(60):
+        sim.step(n_substeps=5)
+        a, b = pruned.observe(), full.observe()
+        for name, value in a._asdict().items():
+            np.testing.assert_array_equal(value, getattr(b, name), err_msg=name)
+        s = sim.vehicles.s
+        separation = np.abs(s - s[:, :1])
+        separation = np.minimum(separation, sim.arrays.ref_length - separation)
+        skipped += int(np.sum((separation > pruned.cutoff_m) & sim.valid))
+    assert skipped > 0.5 * 60 * int(sim.valid.sum())  # most vehicles are not posed

@@ -402,6 +402,39 @@ def test_road_lookups_match_geometry(name, train_track, eval_track):
         assert distance > 0.0
 
 
+@pytest.mark.parametrize("track_name", ["train", "eval"])
+def test_lookahead_limit_without_a_branch_equals_the_branching_form(track_name):
+    """kinematics.limit_with_lookahead takes the root everywhere and keeps the smaller value; the obvious form
+    looks ahead only where the next zone is slower. Equal bit for bit on a 5 cm grid and at every zone start
+    and its neighbouring doubles (where a branch would flip)."""
+    from hwysim.kinematics import ZONE_MARGIN_M, limit_with_lookahead
+    from hwysim.road import road_tables
+    from hwysim.track import load_track
+
+    r = road_tables(load_track(track_name).arrays)
+    brake = P.zone_lookahead_brake
+
+    def branching(s):
+        limit, distance, limit_next = limit_ahead(r.zones, r.cells, r.ref_length, s)
+        if limit_next < limit:
+            planned = distance - ZONE_MARGIN_M if distance > ZONE_MARGIN_M else 0.0
+            allowed = math.sqrt(limit_next * limit_next + 2.0 * brake * planned)
+            if allowed < limit:
+                return allowed
+        return limit
+
+    edges = [z - ZONE_MARGIN_M for z in r.zones[:, 0]] + list(r.zones[:, 0])
+    s_values = list(np.arange(0.0, r.ref_length, 0.05))
+    s_values += [np.nextafter(e, side) for e in edges for side in (-np.inf, np.inf)] + edges
+    s_values = [s for s in s_values if 0.0 <= s < r.ref_length]
+    lowered = 0
+    for s in s_values:
+        got = limit_with_lookahead(r.zones, r.cells, r.ref_length, brake, s)
+        assert got == branching(s), s
+        lowered += got < limit_ahead(r.zones, r.cells, r.ref_length, s)[0]
+    assert lowered > 100  # the look-ahead is exercised
+
+
 def test_desired_speed_is_factor_times_limit_with_lookahead(train_track):
     """Traffic v_desired = factor x min(limit, sqrt(next_limit^2 + 2 b max(d - 20 m, 0))) where the next zone
     is slower (the lower limit is planned for 20 m before the zone start)."""

@@ -1,7 +1,7 @@
 """Where a simulator step's time goes: each stage of hwysim.step.step_env timed on its own, in nanoseconds per
 vehicle and step, against the full step; and the Gymnasium vector env's own cost per decision, per part.
 
-    python -m hwysim.benchmarks.kernels [--envs 64 --vehicles 51] [--rounds 20] [--threads 1] [--json]
+    python -m hwysim.benchmarks.kernels [--envs 64 --vehicles 51] [--rounds 120] [--threads 1] [--json]
 
 The stages are the step's own kernels in the step's order, each driven over all environments by one small
 loop below (`STAGES`): chained, they give the state `step_batch(n_substeps=1)` gives, bit for bit
@@ -11,6 +11,10 @@ fresh copy of it (the copy outside the timer); the round's figure is the median,
 mean over the rounds (so that the staggered MOBIL decisions of different steps are all in it, and the parts
 add up). The full step is timed the same way on copies of the state before the first stage. The stage loops
 and the full step run on `threads` numba threads (default 1: ns per vehicle on one core).
+
+`repeats` defaults to 1, and the figures come from many rounds instead: a kernel run again on the same state
+finds the branch predictor trained on that state's outcomes, which a policy loop calling one step at a time
+over many environments never does (the stages' sum came out about a quarter under the one-step call that way).
 
 Keys (`hwysim bench`):
   sim_ns_per_vehicle_<stage>        each stage below; ns per vehicle of the running environments, per step
@@ -263,7 +267,7 @@ def _timed(call, targets: list[np.ndarray], sources: list[np.ndarray], repeats: 
     return statistics.median(times)
 
 
-def benchmark_sim(n_envs: int = 64, vehicles: int = 51, rounds: int = 20, repeats: int = 7, threads: int = 1,
+def benchmark_sim(n_envs: int = 64, vehicles: int = 51, rounds: int = 120, repeats: int = 1, threads: int = 1,
                   track_name: str = "train", seed: int = 0, warmup_steps: int = WARMUP_STEPS) -> dict:
     """sim_ns_per_vehicle_* (see the module docstring) on `n_envs` x `vehicles` (ego included)."""
     track = load_track(track_name)
@@ -284,6 +288,7 @@ def benchmark_sim(n_envs: int = 64, vehicles: int = 51, rounds: int = 20, repeat
                      sim.decision_steps, np.int64(1), *sim.scratch)
         step_entry = compiled(step_batch, full_args)
         entries = {name: compiled(stage, work_args) for name, stage in STAGES.items()}  # on the work copies
+        observer.observe()  # compiled before the rounds (a single timed call per round would include it)
         seconds = {name: [] for name in (*STAGES, "full_step", "dispatch", "observation")}
         vehicle_steps = []
         for _ in range(rounds):
@@ -437,8 +442,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.kernels", description=__doc__.split("\n")[0])
     parser.add_argument("--envs", type=int, default=64)
     parser.add_argument("--vehicles", type=int, default=51, help="per environment, ego included")
-    parser.add_argument("--rounds", type=int, default=20, help="steps whose stages are timed")
-    parser.add_argument("--repeats", type=int, default=7, help="timed calls per stage and step (median)")
+    parser.add_argument("--rounds", type=int, default=120, help="steps whose stages are timed")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="timed calls per stage and step (median; more train the branch predictor)")
     parser.add_argument("--threads", type=int, default=1, help="numba threads of the stages and the full step")
     parser.add_argument("--gym-envs", type=int, default=256, help="vector env size (0: no vector env figures)")
     parser.add_argument("--json", action="store_true", help="one JSON object instead of the table")

@@ -249,7 +249,7 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
     results["sim_env_steps_per_s"] = fused["env_steps_per_s"]
     results["sim_vehicle_updates_per_s_one_step_calls"] = single["updates_per_s"]
     results["vehicles_per_env"] = fused["vehicles_per_env"]
-    results.update(benchmark_sim(rounds=10 if quick else 40, track_name=track_name))
+    results.update(benchmark_sim(rounds=30 if quick else 150, track_name=track_name))
     if quick:
         results.update(measure_traffic_collisions(track_name, n_envs=16, steps=1000))
         results.update(measure_right_pass_share(track_name, n_envs=16, steps=1500))
