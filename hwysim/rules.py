@@ -22,7 +22,9 @@ import numpy as np
 from numba import njit, prange
 
 from hwysim.jit import hot_kernel
-from hwysim.state import EGO, EI_COUNT, F_D, F_KAPPA, F_LC_DURATION, F_LENGTH, F_S, F_V, I_LANE
+from hwysim.state import (
+    EGO, EI_COUNT, EI_STEP, F_D, F_KAPPA, F_LC_DURATION, F_LENGTH, F_S, F_V, I_LANE, I_ORDER, I_RANK,
+)
 
 NO_LANE = np.int64(-1)
 FOLLOW_RANGE_M = 100.0  # [m] a leader farther than this (bumper to bumper) is not "followed" (the sensor range)
@@ -36,6 +38,8 @@ C_KEEP_RIGHT = 2  # steps of keep-right violation
 C_RIGHTMOST = 3  # steps with the ego in the rightmost lane
 N_COUNTS = 4
 SERIAL_BELOW_ENVS = 16  # RuleCounter.step with fewer running environments: the serial kernel (no thread hand-off)
+WINDOW_MARGIN_M = 10.0  # [m] added to measure_window_m's bound (rounding; a vehicle moves < 2 m per step)
+MIN_WINDOW_SCALE = 0.5  # below this lane scale (a curve tighter than twice the lane offset) every vehicle is visited
 
 
 @hot_kernel
@@ -59,30 +63,41 @@ def signed_ahead(vf, ref_length, j):
 
 
 @hot_kernel
-def rules_step_env(vf, vi, lane_offset, ref_length, count, prev_delta, followed_lane, congestion_speed,
-                   follow_range, horizon, rear_gap, rear_ttc, counts):
-    """One step of the rule measures for one environment, after the simulator step.
+def measure_window_m(vf, count, v_ego, lane_scale, follow_range, horizon, rear_gap, rear_ttc):
+    """(ahead, behind): reference distances [m] from the ego beyond which no vehicle can enter this step's
+    measures.
 
-    prev_delta (N,) [m] signed distances ahead at the previous step (updated here); followed_lane (N,) the ego's
-    lane when it last followed each slot, NO_LANE if it has not since the last pass (updated here).
-    counts (N_COUNTS,) int64 += this step's [overtakes, right passes, keep-right violation (0/1), ego in the
-    rightmost lane (0/1)] (columns C_*).
-
-    One pass over the vehicles: the passes, the ego's leader and the keep-right test share each vehicle's
-    distance and lane (tests/rules_reference.py holds the obvious form of each measure).
+    The ego's leader is within follow_range + half the two lengths ahead. A vehicle blocks the lane to the right
+    (centre distance = delta * lane_scale along that lane) within v_ego * horizon + half the lengths ahead, or
+    behind within max(rear_gap, rear_ttc * closing) + half the lengths, closing <= v_max - v_ego. A pass needs
+    |delta| within one step's relative motion (< 2 m). With the lengths and speeds at their maxima over the
+    environment, plus WINDOW_MARGIN_M on each side; the whole lap where the lane scale is below
+    MIN_WINDOW_SCALE (no such curve on the shipped tracks).
     """
-    ego_lane = centre_lane(lane_offset, vf[F_D, EGO])
-    v_ego = vf[F_V, EGO]
-    quarter = 0.25 * ref_length
-    leader, leader_gap = -1, follow_range
-    right = ego_lane - 1  # the lane to the ego's right, -1 in the rightmost lane
-    right_free = right >= 0
-    scale = 1.0 - vf[F_KAPPA, EGO] * lane_offset[right] if right_free else 1.0  # reference -> lane `right`
-    for j in range(1, count):
-        delta = signed_ahead(vf, ref_length, j)
-        # not changing lanes, a vehicle is on its lane's centre line (kinematics.lateral_offset), so that lane
-        # is the nearest centre: the search only for vehicles between two lanes (the same lane, bit for bit)
-        lane_j = vi[I_LANE, j] if vf[F_LC_DURATION, j] <= 0.0 else centre_lane(lane_offset, vf[F_D, j])
+    v_max, length_max = 0.0, 0.0
+    for j in range(count):
+        v, length = vf[F_V, j], vf[F_LENGTH, j]
+        v_max = v if v > v_max else v_max
+        length_max = length if length > length_max else length_max
+    if lane_scale < MIN_WINDOW_SCALE:
+        return np.inf, np.inf
+    half = 0.5 * (vf[F_LENGTH, EGO] + length_max)
+    ahead = max(follow_range + half, (v_ego * horizon + half) / lane_scale)
+    behind = (max(rear_gap, rear_ttc * (v_max - v_ego)) + half) / lane_scale
+    return ahead + WINDOW_MARGIN_M, behind + WINDOW_MARGIN_M
+
+
+@hot_kernel
+def _measure_vehicle(vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane,
+                     congestion_speed, counts, j, ego_lane, v_ego, quarter, right, scale, horizon, rear_gap,
+                     rear_ttc, leader, leader_gap, right_free):
+    """rules_step_env's work for traffic slot j: (leader, leader_gap, right_free) updated, counts and the
+    slot's memory written."""
+    delta = signed_ahead(vf, ref_length, j)
+    # not changing lanes, a vehicle is on its lane's centre line (kinematics.lateral_offset), so that lane
+    # is the nearest centre: the search only for vehicles between two lanes (the same lane, bit for bit)
+    lane_j = vi[I_LANE, j] if vf[F_LC_DURATION, j] <= 0.0 else centre_lane(lane_offset, vf[F_D, j])
+    if seen_step[j] == step - 1:  # measured at the previous step: prev_delta is that step's
         before = prev_delta[j]
         if before > 0.0 and delta <= 0.0 and before - delta < quarter:  # the ego got ahead of j
             if ego_lane > lane_j and followed_lane[j] != NO_LANE and ego_lane > followed_lane[j]:
@@ -90,22 +105,84 @@ def rules_step_env(vf, vi, lane_offset, ref_length, count, prev_delta, followed_
             if ego_lane < lane_j and v_ego > congestion_speed:
                 counts[C_RIGHT_PASSES] += 1
             followed_lane[j] = NO_LANE
-        prev_delta[j] = delta
-        if lane_j == ego_lane and delta > 0.0:
-            gap = delta - 0.5 * (vf[F_LENGTH, EGO] + vf[F_LENGTH, j])
-            if gap < leader_gap:
-                leader, leader_gap = j, gap
-        if right_free and (lane_j == right or vi[I_LANE, j] == right):
-            centre = delta * scale
-            half_lengths = 0.5 * (vf[F_LENGTH, EGO] + vf[F_LENGTH, j])
-            if centre >= 0.0:
-                if centre - half_lengths < v_ego * horizon:
-                    right_free = False
-            else:
-                rear = -centre - half_lengths
-                closing = vf[F_V, j] - v_ego
-                if rear < rear_gap or (closing > 0.0 and rear < rear_ttc * closing):
-                    right_free = False
+    prev_delta[j] = delta
+    seen_step[j] = step
+    if lane_j == ego_lane and delta > 0.0:
+        gap = delta - 0.5 * (vf[F_LENGTH, EGO] + vf[F_LENGTH, j])
+        if gap < leader_gap or (gap == leader_gap and leader >= 0 and j < leader):  # ties: the lower slot
+            leader, leader_gap = j, gap
+    if right_free and (lane_j == right or vi[I_LANE, j] == right):
+        centre = delta * scale
+        half_lengths = 0.5 * (vf[F_LENGTH, EGO] + vf[F_LENGTH, j])
+        if centre >= 0.0:
+            if centre - half_lengths < v_ego * horizon:
+                right_free = False
+        else:
+            rear = -centre - half_lengths
+            closing = vf[F_V, j] - v_ego
+            if rear < rear_gap or (closing > 0.0 and rear < rear_ttc * closing):
+                right_free = False
+    return leader, leader_gap, right_free
+
+
+@hot_kernel
+def rules_step_env(vf, vi, ei, lane_offset, ref_length, prev_delta, seen_step, followed_lane, congestion_speed,
+                   follow_range, horizon, rear_gap, rear_ttc, counts):
+    """One step of the rule measures for one environment (ei = env_i[e]), after the simulator step.
+
+    prev_delta (N,) [m] each slot's signed distance ahead when last measured, seen_step (N,) int64 the step it
+    was measured at (both updated here); followed_lane (N,) the ego's lane when it last followed each slot,
+    NO_LANE if it has not since the last pass (updated here). counts (N_COUNTS,) int64 += this step's
+    [overtakes, right passes, keep-right violation (0/1), ego in the rightmost lane (0/1)] (columns C_*).
+
+    Only the vehicles within measure_window_m of the ego can change the measures, and they are the ones next
+    to the ego in the s-order: the walk goes forward and backward through the order from the ego and stops at
+    the first vehicle beyond the window on that side. A vehicle outside it keeps its old prev_delta; one that
+    comes back in was not measured at the previous step, so no pass is read from its old distance (it could
+    not have passed: a step ago it was farther than WINDOW_MARGIN_M from the ego). The counts and followed_lane
+    are those of measuring every vehicle, bit for bit (tests/test_rules.py: the plain reference, the kernel
+    measuring every vehicle, a car lapping a standing ego). Per vehicle one pass: the passes, the ego's leader
+    and the keep-right test share its distance and lane (tests/rules_reference.py holds the obvious form of
+    each measure).
+    """
+    count = ei[EI_COUNT]
+    step = ei[EI_STEP]
+    ego_lane = centre_lane(lane_offset, vf[F_D, EGO])
+    v_ego = vf[F_V, EGO]
+    quarter = 0.25 * ref_length
+    leader, leader_gap = -1, follow_range
+    right = ego_lane - 1  # the lane to the ego's right, -1 in the rightmost lane
+    right_free = right >= 0
+    scale = 1.0 - vf[F_KAPPA, EGO] * lane_offset[right] if right_free else 1.0  # reference -> lane `right`
+    window_ahead, window_behind = measure_window_m(vf, count, v_ego, scale, follow_range, horizon, rear_gap,
+                                                   rear_ttc)
+    order = vi[I_ORDER]
+    r_ego = vi[I_RANK, EGO]
+    s_ego = vf[F_S, EGO]
+    ahead_visited = 0
+    for k in range(1, count):  # forward through the order
+        r = r_ego + k
+        j = order[r - count if r >= count else r]
+        ahead = vf[F_S, j] - s_ego
+        if ahead < 0.0:
+            ahead += ref_length
+        if ahead > window_ahead:
+            break
+        leader, leader_gap, right_free = _measure_vehicle(
+            vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane, congestion_speed, counts,
+            j, ego_lane, v_ego, quarter, right, scale, horizon, rear_gap, rear_ttc, leader, leader_gap, right_free)
+        ahead_visited += 1
+    for k in range(1, count - ahead_visited):  # backward, not reaching the ones visited forward
+        r = r_ego - k
+        j = order[r + count if r < 0 else r]
+        behind = s_ego - vf[F_S, j]
+        if behind < 0.0:
+            behind += ref_length
+        if behind > window_behind:
+            break
+        leader, leader_gap, right_free = _measure_vehicle(
+            vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane, congestion_speed, counts,
+            j, ego_lane, v_ego, quarter, right, scale, horizon, rear_gap, rear_ttc, leader, leader_gap, right_free)
     if leader >= 0:
         followed_lane[leader] = ego_lane
     if right_free:
@@ -115,34 +192,36 @@ def rules_step_env(vf, vi, lane_offset, ref_length, count, prev_delta, followed_
 
 
 @njit(cache=True, parallel=True)
-def rules_step_batch(vehicle_f, vehicle_i, env_i, lane_offset, ref_length, running, prev_delta, followed_lane,
-                     congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts):
+def rules_step_batch(vehicle_f, vehicle_i, env_i, lane_offset, ref_length, running, prev_delta, seen_step,
+                     followed_lane, congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts):
     """rules_step_env for each environment e in running (R,) int64, in parallel; prev_delta (E, N) float64,
-    followed_lane (E, N) int64, counts (E, N_COUNTS) int64 accumulated."""
+    seen_step, followed_lane (E, N) int64, counts (E, N_COUNTS) int64 accumulated."""
     for r in prange(running.shape[0]):
         e = running[r]
-        rules_step_env(vehicle_f[e], vehicle_i[e], lane_offset, ref_length, env_i[e, EI_COUNT], prev_delta[e],
+        rules_step_env(vehicle_f[e], vehicle_i[e], env_i[e], lane_offset, ref_length, prev_delta[e], seen_step[e],
                        followed_lane[e], congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts[e])
 
 
 @njit(cache=True)
-def rules_step_serial(vehicle_f, vehicle_i, env_i, lane_offset, ref_length, running, prev_delta, followed_lane,
-                      congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts):
+def rules_step_serial(vehicle_f, vehicle_i, env_i, lane_offset, ref_length, running, prev_delta, seen_step,
+                      followed_lane, congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts):
     """rules_step_batch on the calling thread: the same counts, without a parallel region for a few environments."""
     for r in range(running.shape[0]):
         e = running[r]
-        rules_step_env(vehicle_f[e], vehicle_i[e], lane_offset, ref_length, env_i[e, EI_COUNT], prev_delta[e],
+        rules_step_env(vehicle_f[e], vehicle_i[e], env_i[e], lane_offset, ref_length, prev_delta[e], seen_step[e],
                        followed_lane[e], congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts[e])
 
 
 @njit(cache=True)
-def rules_start_envs(vehicle_f, env_i, ref_length, envs, prev_delta, followed_lane, counts):
-    """Reset the per-vehicle memory and the counts of environments envs (n,) int64 at the start of an episode."""
+def rules_start_envs(vehicle_f, env_i, ref_length, envs, prev_delta, seen_step, followed_lane, counts):
+    """Reset the per-vehicle memory and the counts of environments envs (n,) int64 at the start of an episode:
+    every vehicle measured at the episode's current step."""
     for k in range(envs.shape[0]):
         e = envs[k]
         vf = vehicle_f[e]
         for j in range(prev_delta.shape[1]):
             prev_delta[e, j] = signed_ahead(vf, ref_length, j) if j < env_i[e, EI_COUNT] else 0.0
+            seen_step[e, j] = env_i[e, EI_STEP]
             followed_lane[e, j] = NO_LANE
         counts[e, :] = 0
 
@@ -156,7 +235,8 @@ class RuleCounter:
         self.sim = sim
         self.ref_length = float(sim.road.ref_length)
         self.congestion_speed = float(sim.params.congestion_speed)  # [m/s] no right pass counted at or below it
-        self.prev_delta = np.zeros((e, n))  # [m] each slot's signed distance ahead of the ego after the last step
+        self.prev_delta = np.zeros((e, n))  # [m] each slot's signed distance ahead of the ego when last measured
+        self.seen_step = np.zeros((e, n), np.int64)  # the step of that measurement (rules_step_env)
         self.followed_lane = np.full((e, n), NO_LANE)  # the ego's lane when it last followed the slot
         self.counts = np.zeros((e, N_COUNTS), np.int64)
 
@@ -164,7 +244,7 @@ class RuleCounter:
         """Episodes just started in environments envs (n,): nothing passed or followed yet, counts zeroed."""
         st = self.sim.state
         rules_start_envs(st.vehicle_f, st.env_i, self.ref_length, np.ascontiguousarray(envs, dtype=np.int64),
-                         self.prev_delta, self.followed_lane, self.counts)
+                         self.prev_delta, self.seen_step, self.followed_lane, self.counts)
 
     def step(self, running) -> None:
         """After one simulator step: add its measures for `running` (R,), the environments running before it."""
@@ -172,5 +252,6 @@ class RuleCounter:
         running = np.ascontiguousarray(running, dtype=np.int64)
         kernel = rules_step_batch if running.shape[0] >= SERIAL_BELOW_ENVS else rules_step_serial
         kernel(st.vehicle_f, st.vehicle_i, st.env_i, self.sim.road.lane_offset, self.ref_length, running,
-               self.prev_delta, self.followed_lane, self.congestion_speed, FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S,
+               self.prev_delta, self.seen_step, self.followed_lane, self.congestion_speed, FOLLOW_RANGE_M,
+               KEEP_RIGHT_HORIZON_S,
                KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S, self.counts)

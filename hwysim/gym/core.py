@@ -196,7 +196,7 @@ class HighwayCore:
         """The decision in one call (hwysim/gym/decision_kernel.py): the same state and terms as _advance_per_step."""
         sim, rules = self.sim, self.rules.rules
         advance_decision(*sim._kernel_args(), sim.decision_steps, np.int64(self.config.decision_steps),
-                         self.cmd_lane, self.cmd_speed, rules.prev_delta, rules.followed_lane,
+                         self.cmd_lane, self.cmd_speed, rules.prev_delta, rules.seen_step, rules.followed_lane,
                          rules.congestion_speed, FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M,
                          KEEP_RIGHT_REAR_TTC_S, rules.counts, self.rules.dt, self.rules.acc, self.events,
                          self.steps_taken, *sim.scratch)
