@@ -18,6 +18,7 @@ import os
 import re
 import shutil
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -47,7 +48,13 @@ def source_key(roots: list[Path]) -> str:
 
 
 def default_base() -> Path:
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "hwysim" / "numba"
+    """$XDG_CACHE_HOME/hwysim/numba, ~/.cache/hwysim/numba, or under the temporary folder without a home."""
+    if os.environ.get("XDG_CACHE_HOME"):
+        return Path(os.environ["XDG_CACHE_HOME"]) / "hwysim" / "numba"
+    try:
+        return Path.home() / ".cache" / "hwysim" / "numba"
+    except RuntimeError:  # no home directory to be found
+        return Path(tempfile.gettempdir()) / "hwysim-numba"
 
 
 def cache_folder(key: str, given: str | None) -> Path:
