@@ -103,6 +103,14 @@ def contested_lane(vf, ei):
 
 
 @hot_kernel
+def first_decider(step, decision_steps):
+    """The lowest traffic slot i >= 1 with (step + i) % decision_steps == 0: the staggered deciders of this step
+    are it and every decision_steps-th slot after it (one modulo per step, not one per vehicle)."""
+    first = (decision_steps - step % decision_steps) % decision_steps
+    return first if first > 0 else decision_steps
+
+
+@hot_kernel
 def move_all(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, dt, lookahead_brake, count):
     """Apply vf[F_ACCEL, i] for one step of dt [s] to every slot i < count: speed, arc length (wrapped),
     distance, lateral motion, refresh (lookahead_brake [m/s2]: params.zone_lookahead_brake).
@@ -149,9 +157,7 @@ def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, p
     events = travel_assist_step(vf, vi, ef, ei, lane_offset, ref_length, params, count)
     contested = contested_lane(vf, ei)
 
-    for i in range(1, count):
-        if (step + i) % decision_steps != 0:
-            continue
+    for i in range(first_decider(step, decision_steps), count, decision_steps):  # (step + i) % decision_steps == 0
         if vf[F_LC_DURATION, i] > 0.0 or vf[F_LC_COOLDOWN, i] > 0.0:
             continue
         if vf[F_V_DESIRED, i] < STOPPED_DESIRED_SPEED:  # a broken-down car stays in its lane

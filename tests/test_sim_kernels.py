@@ -534,3 +534,15 @@ def test_collision_kind_of_a_recent_cut_in(train_track):
                            (1.0e9, COLLISION_EGO_REAR_END)):  # a test's "never change" cooldown is no cut-in
         vf[F_LC_COOLDOWN, 1] = cooldown
         assert ego_collision_kind(vf, vi, sim.road.ref_length, I64(1), recent, full) == kind, cooldown
+
+
+def test_the_staggered_deciders_are_every_slot_whose_turn_it_is():
+    """step_env visits range(first_decider(step, d), count, d): exactly the traffic slots i >= 1 with
+    (step + i) % d == 0, in ascending order, for every step and period."""
+    from hwysim.step import first_decider
+
+    for d in (1, 2, 3, 7, 25, 50):
+        for step in range(0, 3 * d + 5):
+            for count in (1, 2, d, d + 1, 3 * d + 2):
+                want = [i for i in range(1, count) if (step + i) % d == 0]
+                assert list(range(first_decider(step, d), count, d)) == want, (d, step, count)

@@ -54,7 +54,7 @@ from hwysim.state import (
     EI_DONE_REASON, EI_EVENTS, EI_STEP, EI_TRAFFIC_COLLISIONS, EV_COLLISION, EV_LAP, EV_TIMEOUT,
     F_LC_COOLDOWN, F_LC_DURATION, F_LC_ELAPSED, F_TRAVELLED, F_V_DESIRED, I_LANE, I_LANE_FROM,
 )
-from hwysim.step import accelerate_all, apply_incident, contested_lane, move_all, step_batch
+from hwysim.step import accelerate_all, apply_incident, contested_lane, first_decider, move_all, step_batch
 from hwysim.track import load_track
 from hwysim.travel_assist import travel_assist_step
 
@@ -117,9 +117,7 @@ def stage_mobil(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, la
             continue
         vf, vi = vehicle_f[e], vehicle_i[e]
         count, step = ei[EI_COUNT], ei[EI_STEP]
-        for i in range(1, count):
-            if (step + i) % decision_steps != 0:
-                continue
+        for i in range(first_decider(step, decision_steps), count, decision_steps):
             if vf[F_LC_DURATION, i] > 0.0 or vf[F_LC_COOLDOWN, i] > 0.0:
                 continue
             if vf[F_V_DESIRED, i] < STOPPED_DESIRED_SPEED:
