@@ -88,7 +88,29 @@ def measure_window_m(vf, count, v_ego, lane_scale, follow_range, horizon, rear_g
 
 
 @hot_kernel
-def _measure_vehicle(vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane,
+def ego_terms(vf, lane_offset, ref_length):
+    """What every vehicle's measure needs of the ego: (its lane, its speed [m/s], a quarter lap [m], the lane to
+    its right (-1 in the rightmost), the reference -> that lane's length scale at the ego)."""
+    ego_lane = centre_lane(lane_offset, vf[F_D, EGO])
+    right = ego_lane - 1
+    scale = 1.0 - vf[F_KAPPA, EGO] * lane_offset[right] if right >= 0 else 1.0
+    return ego_lane, vf[F_V, EGO], 0.25 * ref_length, right, scale
+
+
+@hot_kernel
+def finish_step(followed_lane, counts, ego_lane, leader, right_free):
+    """After every vehicle's measure: the leader is followed from the ego's lane; the keep-right and rightmost
+    counts."""
+    if leader >= 0:
+        followed_lane[leader] = ego_lane
+    if right_free:
+        counts[C_KEEP_RIGHT] += 1
+    if ego_lane == 0:
+        counts[C_RIGHTMOST] += 1
+
+
+@hot_kernel
+def measure_vehicle(vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane,
                      congestion_speed, counts, j, ego_lane, v_ego, quarter, right, scale, horizon, rear_gap,
                      rear_ttc, leader, leader_gap, right_free):
     """rules_step_env's work for traffic slot j: (leader, leader_gap, right_free) updated, counts and the
@@ -126,6 +148,36 @@ def _measure_vehicle(vf, vi, lane_offset, ref_length, step, prev_delta, seen_ste
 
 
 @hot_kernel
+def _walk(vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane, congestion_speed, counts,
+          ego_lane, v_ego, quarter, right, scale, horizon, rear_gap, rear_ttc, leader, leader_gap, right_free,
+          count, direction, window, limit):
+    """measure_vehicle for up to `limit` vehicles from the ego through the s-order of `count` vehicles,
+    forward (direction 1) or backward (-1), stopping at the first farther than window [m] along the road that
+    way. Returns (leader, leader_gap, right_free, vehicles visited)."""
+    order = vi[I_ORDER]
+    r_ego = vi[I_RANK, EGO]
+    s_ego = vf[F_S, EGO]
+    visited = 0
+    for k in range(1, limit + 1):
+        r = r_ego + direction * k
+        if r >= count:
+            r -= count
+        elif r < 0:
+            r += count
+        j = order[r]
+        distance = direction * (vf[F_S, j] - s_ego)
+        if distance < 0.0:
+            distance += ref_length
+        if distance > window:
+            break
+        leader, leader_gap, right_free = measure_vehicle(
+            vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane, congestion_speed, counts,
+            j, ego_lane, v_ego, quarter, right, scale, horizon, rear_gap, rear_ttc, leader, leader_gap, right_free)
+        visited += 1
+    return leader, leader_gap, right_free, visited
+
+
+@hot_kernel
 def rules_step_env(vf, vi, ei, lane_offset, ref_length, prev_delta, seen_step, followed_lane, congestion_speed,
                    follow_range, horizon, rear_gap, rear_ttc, counts):
     """One step of the rule measures for one environment (ei = env_i[e]), after the simulator step.
@@ -141,54 +193,25 @@ def rules_step_env(vf, vi, ei, lane_offset, ref_length, prev_delta, seen_step, f
     comes back in was not measured at the previous step, so no pass is read from its old distance (it could
     not have passed: a step ago it was farther than WINDOW_MARGIN_M from the ego). The counts and followed_lane
     are those of measuring every vehicle, bit for bit (tests/test_rules.py: the plain reference, the kernel
-    measuring every vehicle, a car lapping a standing ego). Per vehicle one pass: the passes, the ego's leader
+    measuring every vehicle, a car lapping a crawling ego). Per vehicle one pass: the passes, the ego's leader
     and the keep-right test share its distance and lane (tests/rules_reference.py holds the obvious form of
     each measure).
     """
     count = ei[EI_COUNT]
     step = ei[EI_STEP]
-    ego_lane = centre_lane(lane_offset, vf[F_D, EGO])
-    v_ego = vf[F_V, EGO]
-    quarter = 0.25 * ref_length
-    leader, leader_gap = -1, follow_range
-    right = ego_lane - 1  # the lane to the ego's right, -1 in the rightmost lane
-    right_free = right >= 0
-    scale = 1.0 - vf[F_KAPPA, EGO] * lane_offset[right] if right_free else 1.0  # reference -> lane `right`
+    ego_lane, v_ego, quarter, right, scale = ego_terms(vf, lane_offset, ref_length)
+    leader, leader_gap, right_free = -1, follow_range, right >= 0
     window_ahead, window_behind = measure_window_m(vf, count, v_ego, scale, follow_range, horizon, rear_gap,
                                                    rear_ttc)
-    order = vi[I_ORDER]
-    r_ego = vi[I_RANK, EGO]
-    s_ego = vf[F_S, EGO]
-    ahead_visited = 0
-    for k in range(1, count):  # forward through the order
-        r = r_ego + k
-        j = order[r - count if r >= count else r]
-        ahead = vf[F_S, j] - s_ego
-        if ahead < 0.0:
-            ahead += ref_length
-        if ahead > window_ahead:
-            break
-        leader, leader_gap, right_free = _measure_vehicle(
-            vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane, congestion_speed, counts,
-            j, ego_lane, v_ego, quarter, right, scale, horizon, rear_gap, rear_ttc, leader, leader_gap, right_free)
-        ahead_visited += 1
-    for k in range(1, count - ahead_visited):  # backward, not reaching the ones visited forward
-        r = r_ego - k
-        j = order[r + count if r < 0 else r]
-        behind = s_ego - vf[F_S, j]
-        if behind < 0.0:
-            behind += ref_length
-        if behind > window_behind:
-            break
-        leader, leader_gap, right_free = _measure_vehicle(
-            vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane, congestion_speed, counts,
-            j, ego_lane, v_ego, quarter, right, scale, horizon, rear_gap, rear_ttc, leader, leader_gap, right_free)
-    if leader >= 0:
-        followed_lane[leader] = ego_lane
-    if right_free:
-        counts[C_KEEP_RIGHT] += 1
-    if ego_lane == 0:
-        counts[C_RIGHTMOST] += 1
+    leader, leader_gap, right_free, ahead = _walk(
+        vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane, congestion_speed, counts,
+        ego_lane, v_ego, quarter, right, scale, horizon, rear_gap, rear_ttc, leader, leader_gap, right_free, count,
+        1, window_ahead, count - 1)
+    leader, leader_gap, right_free, _ = _walk(
+        vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane, congestion_speed, counts,
+        ego_lane, v_ego, quarter, right, scale, horizon, rear_gap, rear_ttc, leader, leader_gap, right_free, count,
+        -1, window_behind, count - 1 - ahead)  # not reaching the ones visited forward
+    finish_step(followed_lane, counts, ego_lane, leader, right_free)
 
 
 @njit(cache=True, parallel=True)

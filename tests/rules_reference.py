@@ -1,6 +1,6 @@
 """hwysim.rules' measures in plain Python, one environment and one step at a time (for tests/test_rules.py and
-tests/test_gym_rewards.py), and the kernel's form that measures every vehicle at every step (numba, for
-long rollouts)."""
+tests/test_gym_rewards.py), and the kernel without its window, measuring every vehicle at every step with the
+kernel's own per-vehicle measure (numba, for long rollouts: it checks the window)."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,9 +8,9 @@ from numba import njit
 
 from hwysim.rules import (
     C_KEEP_RIGHT, C_OVERTAKES, C_RIGHT_PASSES, C_RIGHTMOST, FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S,
-    KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S, NO_LANE, centre_lane, signed_ahead,
+    KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S, ego_terms, finish_step, measure_vehicle,
 )
-from hwysim.state import EGO, F_D, F_KAPPA, F_LC_DURATION, F_LENGTH, F_V, I_LANE
+from hwysim.state import EI_COUNT, EI_STEP
 
 
 def deltas(sim, e):
@@ -61,49 +61,15 @@ def reference_step(sim, e, prev, followed, counts):
 
 
 @njit(cache=True)
-def every_vehicle_step(vf, vi, lane_offset, ref_length, count, prev_delta, followed_lane, congestion_speed,
+def every_vehicle_step(vf, vi, ei, lane_offset, ref_length, prev_delta, seen_step, followed_lane, congestion_speed,
                        follow_range, horizon, rear_gap, rear_ttc, counts):
-    """hwysim.rules.rules_step_env measuring every vehicle at every step, in slot order (its form before the
-    window): prev_delta (N,) [m] the signed distances ahead at the previous step, followed_lane (N,), counts
-    (N_COUNTS,) updated as there."""
-    ego_lane = centre_lane(lane_offset, vf[F_D, EGO])
-    v_ego = vf[F_V, EGO]
-    quarter = 0.25 * ref_length
-    leader, leader_gap = -1, follow_range
-    right = ego_lane - 1  # the lane to the ego's right, -1 in the rightmost lane
-    right_free = right >= 0
-    scale = 1.0 - vf[F_KAPPA, EGO] * lane_offset[right] if right_free else 1.0  # reference -> lane `right`
+    """hwysim.rules.rules_step_env without its window: every traffic vehicle measured at every step, in slot
+    order (the arrays as there)."""
+    count, step = ei[EI_COUNT], ei[EI_STEP]
+    ego_lane, v_ego, quarter, right, scale = ego_terms(vf, lane_offset, ref_length)
+    leader, leader_gap, right_free = -1, follow_range, right >= 0
     for j in range(1, count):
-        delta = signed_ahead(vf, ref_length, j)
-        # not changing lanes, a vehicle is on its lane's centre line (kinematics.lateral_offset), so that lane
-        # is the nearest centre: the search only for vehicles between two lanes (the same lane, bit for bit)
-        lane_j = vi[I_LANE, j] if vf[F_LC_DURATION, j] <= 0.0 else centre_lane(lane_offset, vf[F_D, j])
-        before = prev_delta[j]
-        if before > 0.0 and delta <= 0.0 and before - delta < quarter:  # the ego got ahead of j
-            if ego_lane > lane_j and followed_lane[j] != NO_LANE and ego_lane > followed_lane[j]:
-                counts[C_OVERTAKES] += 1
-            if ego_lane < lane_j and v_ego > congestion_speed:
-                counts[C_RIGHT_PASSES] += 1
-            followed_lane[j] = NO_LANE
-        prev_delta[j] = delta
-        if lane_j == ego_lane and delta > 0.0:
-            gap = delta - 0.5 * (vf[F_LENGTH, EGO] + vf[F_LENGTH, j])
-            if gap < leader_gap:
-                leader, leader_gap = j, gap
-        if right_free and (lane_j == right or vi[I_LANE, j] == right):
-            centre = delta * scale
-            half_lengths = 0.5 * (vf[F_LENGTH, EGO] + vf[F_LENGTH, j])
-            if centre >= 0.0:
-                if centre - half_lengths < v_ego * horizon:
-                    right_free = False
-            else:
-                rear = -centre - half_lengths
-                closing = vf[F_V, j] - v_ego
-                if rear < rear_gap or (closing > 0.0 and rear < rear_ttc * closing):
-                    right_free = False
-    if leader >= 0:
-        followed_lane[leader] = ego_lane
-    if right_free:
-        counts[C_KEEP_RIGHT] += 1
-    if ego_lane == 0:
-        counts[C_RIGHTMOST] += 1
+        leader, leader_gap, right_free = measure_vehicle(
+            vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane, congestion_speed, counts,
+            j, ego_lane, v_ego, quarter, right, scale, horizon, rear_gap, rear_ttc, leader, leader_gap, right_free)
+    finish_step(followed_lane, counts, ego_lane, leader, right_free)

@@ -54,7 +54,7 @@ def every_vehicle_counts(sim, windowed, steps, commands_of, speeds_of):
 
     from hwysim.rules import FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S
 
-    prev, followed = windowed.prev_delta.copy(), windowed.followed_lane.copy()
+    prev, seen, followed = windowed.prev_delta.copy(), windowed.seen_step.copy(), windowed.followed_lane.copy()
     counts = np.zeros_like(windowed.counts)
     st, r = sim.state, sim.road
     threads = numba.get_num_threads()
@@ -65,10 +65,9 @@ def every_vehicle_counts(sim, windowed, steps, commands_of, speeds_of):
             sim.step(commands_of(step), speeds_of(step))
             windowed.step(running)
             for e in running:
-                every_vehicle_step(st.vehicle_f[e], st.vehicle_i[e], r.lane_offset, r.ref_length,
-                                   sim.episodes.count[e], prev[e], followed[e], windowed.congestion_speed,
-                                   FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M,
-                                   KEEP_RIGHT_REAR_TTC_S, counts[e])
+                every_vehicle_step(st.vehicle_f[e], st.vehicle_i[e], st.env_i[e], r.lane_offset, r.ref_length,
+                                   prev[e], seen[e], followed[e], windowed.congestion_speed, FOLLOW_RANGE_M,
+                                   KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S, counts[e])
             if not (np.array_equal(windowed.counts, counts) and np.array_equal(windowed.followed_lane, followed)):
                 np.testing.assert_array_equal(windowed.counts, counts, err_msg=f"step {step}")
                 np.testing.assert_array_equal(windowed.followed_lane, followed, err_msg=f"step {step}")
