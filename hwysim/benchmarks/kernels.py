@@ -14,7 +14,7 @@ and the full step run on `threads` numba threads (default 1: ns per vehicle on o
 
 `repeats` defaults to 1, and the figures come from many rounds instead: a kernel run again on the same state
 finds the branch predictor trained on that state's outcomes, which a policy loop calling one step at a time
-over many environments never does (the stages' sum came out about a quarter under the one-step call that way).
+over many environments never does (the stages' sum then came out well under the one-step call).
 
 Keys (`hwysim bench`):
   sim_ns_per_vehicle_<stage>        each stage below; ns per vehicle of the running environments, per step

@@ -23,7 +23,7 @@ from numba import njit, prange
 
 from hwysim.gym.rules_reward import speed_and_lane_change_env
 from hwysim.rules import rules_step_env
-from hwysim.state import CMD_KEEP, EF_CMD_SPEED, EI_CMD_LANE, EI_COUNT, EI_DONE, EI_EVENTS
+from hwysim.state import CMD_KEEP, EF_CMD_SPEED, EI_CMD_LANE, EI_DONE, EI_EVENTS
 from hwysim.step import step_env
 
 
