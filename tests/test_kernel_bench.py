@@ -76,6 +76,38 @@ def test_gym_overhead_gives_every_part():
     assert results["gym_sim_ns_per_env_substeps"] > 0.0
     env, sim = results["gym_env_ns_per_env_decision"], results["gym_sim_ns_per_env_substeps"]
     assert results["gym_overhead_ns_per_env_total"] == pytest.approx(max(env - sim, 0.0))
+    assert results["gym_overhead_fraction_of_sim"] > -1.0
+
+
+def test_gym_overhead_runs_both_sides_on_one_fixed_thread_count(monkeypatch):
+    """The env's tuner would probe other counts between rounds; the measurement holds the given count on both
+    sides (the env's decision kernel and the bare simulator's steps) and restores numba's after."""
+    pytest.importorskip("gymnasium")
+    import numba
+
+    from hwysim.benchmarks import kernels
+    from hwysim.sim import BatchSim
+
+    from hwysim.gym.core import HighwayCore
+
+    before = numba.get_num_threads()
+    seen = {"env": [], "bare": []}
+
+    def spy(owner, name, side):
+        inner = getattr(owner, name)
+
+        def spying(self, *args, **kwargs):
+            seen[side].append(numba.get_num_threads())
+            return inner(self, *args, **kwargs)
+        monkeypatch.setattr(owner, name, spying)
+
+    spy(HighwayCore, "_advance_fused", "env")  # the env's decision kernel
+    spy(BatchSim, "step", "bare")  # only the bare simulator steps through BatchSim.step
+    results = kernels.benchmark_gym(n_envs=2, decisions=3, repeats=2, threads=1)
+    assert results["gym_threads"] == 1
+    assert seen["env"] and set(seen["env"]) == {1}
+    assert seen["bare"] and set(seen["bare"]) == {1}
+    assert numba.get_num_threads() == before
 
 
 def test_command_line(capsys):

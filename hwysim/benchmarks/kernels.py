@@ -27,8 +27,9 @@ Keys (`hwysim bench`):
   gym_overhead_ns_per_env_<part>    HighwayVectorEnv.step's own work per environment and decision (0.1 s,
                                     5 steps of 20 ms), per part (`GYM_ROWS`); `_total` is the env's step less
                                     `gym_sim_ns_per_env_substeps`, the bare simulator's 5 steps (one
-                                    BatchSim.step(n_substeps=5) call on a copy of the env's state);
-                                    gym_overhead_fraction_of_sim = total / those steps
+                                    BatchSim.step(n_substeps=5) call on a copy of the env's state), both
+                                    on gym_threads numba threads; gym_overhead_fraction_of_sim: the median
+                                    over rounds of the env's time / the bare simulator's, less 1
 """
 from __future__ import annotations
 
@@ -338,24 +339,37 @@ def _owner(env, path: str):
     return env
 
 
-def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, track_name: str = "train") -> dict:
+def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, track_name: str = "train",
+                  threads: int | None = None) -> dict:
     """gym_overhead_ns_per_env_* of HighwayVectorEnv (the `hwysim bench` configuration: 0.1 s decisions,
-    ~50 vehicles, ego + objects observation, random discrete actions) against the bare simulator, on numba's
-    thread count as the env sets it.
+    ~50 vehicles, ego + objects observation, random discrete actions) against the bare simulator, both on
+    `threads` numba threads (default: hwysim.cpu.numba_thread_cap(), all the CPUs this process may use).
+
+    The env's thread tuner is replaced by that fixed count for the measurement: the tuner probes a neighbouring
+    count now and then and keeps whichever was faster, so a round of one side could run at another count than
+    the bare round beside it.
 
     Each part is timed around its call in step() (a wrapper on the instance, the code unchanged). The bare
     simulator is a BatchSim of the env's configuration given a copy of the env's state at the start of each
     round and advanced the same number of decisions, each one `step(n_substeps=decision_steps)` call (the
     simulator's fastest form: no observation, no reward); rounds of the env and of the bare simulator alternate.
     `rule_kernels` is the env's advance less the bare simulator's steps (the reward's rule terms inside the
-    decision kernel), `other` step()'s time less the parts, `total` step()'s time less the bare simulator's."""
+    decision kernel), `other` step()'s time less the parts, `total` step()'s time less the bare simulator's.
+    The ns figures are medians over rounds; gym_overhead_fraction_of_sim is the median over the rounds of
+    (env round / the bare round next to it) - 1, which a host whose speed drifts between rounds moves less than
+    a ratio of two medians (the two sides of a pair run back to back, in alternating order)."""
     from hwysim.benchmarks.gym import _config
     from hwysim.gym import HighwayVectorEnv
     from hwysim.sim import BatchSim
     from hwysim.state import CMD_KEEP
 
+    from hwysim.cpu import FixedThreads, numba_thread_cap
+
+    threads = numba_thread_cap() if threads is None else int(threads)
     config = _config(track_name)
     envs = HighwayVectorEnv(n_envs, config)
+    envs.core.tuner.close()
+    envs.core.tuner = FixedThreads(threads, numba.set_num_threads, restore=numba.get_num_threads())
     envs.reset(seed=0)
     envs.action_space.seed(0)
     actions = [envs.action_space.sample() for _ in range(8)]
@@ -390,16 +404,24 @@ def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, trac
         envs.step(actions[k % 8])
     per_round, bare_rounds = [], []
     k = 0
-    for _ in range(repeats):
+
+    def env_round() -> None:
+        nonlocal k
         for name in spent:
             spent[name] = 0.0
         t0 = time.perf_counter()
         for _ in range(decisions):
             envs.step(actions[k % 8])
             k += 1
-        total = time.perf_counter() - t0
-        per_round.append((total, dict(spent)))
-        bare_rounds.append(bare_round())
+        per_round.append((time.perf_counter() - t0, dict(spent)))
+
+    for r in range(repeats):
+        if r % 2 == 0:
+            env_round()
+            bare_rounds.append(bare_round())
+        else:  # the bare round first: from the state the previous env round left, as in even rounds
+            bare_rounds.append(bare_round())
+            env_round()
     envs.close()
     per_env = 1e9 / (decisions * n_envs)  # seconds of a round -> ns per environment and decision
     results = {name: statistics.median(parts[name] for _, parts in per_round) * per_env for name in GYM_PARTS}
@@ -411,7 +433,9 @@ def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, trac
     out["gym_overhead_ns_per_env_total"] = max(total - sim, 0.0)
     out["gym_env_ns_per_env_decision"] = total
     out["gym_sim_ns_per_env_substeps"] = sim
-    out["gym_overhead_fraction_of_sim"] = out["gym_overhead_ns_per_env_total"] / max(sim, 1e-9)
+    out["gym_overhead_fraction_of_sim"] = statistics.median(
+        t / max(b, 1e-12) for (t, _), b in zip(per_round, bare_rounds)) - 1.0
+    out["gym_threads"] = threads
     return out
 
 
