@@ -67,7 +67,7 @@ def test_table_gives_every_key_non_negative():
 
 def test_gym_overhead_gives_every_part():
     pytest.importorskip("gymnasium")
-    from hwysim.benchmarks.kernels import benchmark_gym
+    from hwysim.benchmarks.gym_overhead import benchmark_gym
 
     results = benchmark_gym(n_envs=2, decisions=2, repeats=1)
     for name in GYM_ROWS:
@@ -85,7 +85,7 @@ def test_gym_overhead_runs_both_sides_on_one_fixed_thread_count(monkeypatch):
     pytest.importorskip("gymnasium")
     import numba
 
-    from hwysim.benchmarks import kernels
+    from hwysim.benchmarks.gym_overhead import benchmark_gym
     from hwysim.sim import BatchSim
 
     from hwysim.gym.core import HighwayCore
@@ -103,7 +103,7 @@ def test_gym_overhead_runs_both_sides_on_one_fixed_thread_count(monkeypatch):
 
     spy(HighwayCore, "_advance_fused", "env")  # the env's decision kernel
     spy(BatchSim, "step", "bare")  # only the bare simulator steps through BatchSim.step
-    results = kernels.benchmark_gym(n_envs=2, decisions=3, repeats=2, threads=1)
+    results = benchmark_gym(n_envs=2, decisions=3, repeats=2, threads=1)
     assert results["gym_threads"] == 1
     assert seen["env"] and set(seen["env"]) == {1}
     assert seen["bare"] and set(seen["bare"]) == {1}

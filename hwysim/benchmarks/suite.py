@@ -276,7 +276,7 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         measure_gym = None
     if measure_gym is not None:
         results.update(measure_gym(quick=quick, track_name=track_name))
-        from hwysim.benchmarks.kernels import benchmark_gym
+        from hwysim.benchmarks.gym_overhead import benchmark_gym
         results.update(benchmark_gym(decisions=20 if quick else 60, repeats=3 if quick else 5, track_name=track_name))
     results.update(measure_contended(results, quick, track_name))  # last: it starts a busy process beside this one
     return results
