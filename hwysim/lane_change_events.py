@@ -23,15 +23,22 @@ TOLERANCE_S = 1.0  # [s] +-1 s
 def match_events(predicted, expert, tolerance: float) -> int:
     """Hits among predicted event times (any order) against expert event times of the same episode and
     direction, each expert event used at most once (times and tolerance in one unit, e.g. steps)."""
+    return int(matched(predicted, expert, tolerance)[0].sum())
+
+
+def matched(predicted, expert, tolerance: float) -> tuple[np.ndarray, np.ndarray]:
+    """The matching of match_events event by event: (predicted_hit, expert_hit) bool arrays in the order of
+    np.sort(predicted) and np.sort(expert), True where the event has its partner."""
     predicted, expert = np.sort(np.asarray(predicted, np.float64)), np.sort(np.asarray(expert, np.float64))
-    hits, j = 0, 0
-    for t in predicted:
+    predicted_hit, expert_hit = np.zeros(predicted.size, bool), np.zeros(expert.size, bool)
+    j = 0
+    for k, t in enumerate(predicted):
         while j < expert.size and expert[j] < t - tolerance:
             j += 1  # too early for this prediction, so for every later one too
         if j < expert.size and expert[j] <= t + tolerance:
-            hits += 1
+            predicted_hit[k] = expert_hit[j] = True
             j += 1
-    return hits
+    return predicted_hit, expert_hit
 
 
 def empty_counts() -> dict:
