@@ -36,12 +36,11 @@ import sys
 import numpy as np
 
 from hwysim.lane_change_events import DIRECTIONS, TOLERANCE_S, matched, onsets
-from hwysim.state import CMD_LEFT, CMD_RIGHT, TA_NONE
+from hwysim.state import CMD_LEFT, TA_NONE
+from planner.event_metrics import COMMANDS, DT_S
 
-DT_S = 0.02  # [s] one dataset sample = one simulator step
 FALSE_ALARM_REASONS = ("timing", "busy", "timer", "slow", "no lane", "unsafe", "tactics")
 MISS_REASONS = ("timing", "opposite", "none")
-COMMANDS = {"left": int(CMD_LEFT), "right": int(CMD_RIGHT)}
 
 
 def episode_arrays(dataset, rows: np.ndarray, predicted: np.ndarray) -> list[dict]:
@@ -64,11 +63,10 @@ def classify(episodes: list[dict], context, tolerance_s: float = TOLERANCE_S, ne
     context(rows (m,), command (m,)) -> dict of (m,) arrays at those dataset rows: "busy" (Travel Assist not
     in None), "slow", "no_lane", "unsafe" (bool each), for a change in direction `command`."""
     tol, near, timer = tolerance_s / DT_S, near_s / DT_S, timer_s / DT_S
-    counts = {key: {d: dict.fromkeys(FALSE_ALARM_REASONS, 0) for d in DIRECTIONS} for key in ("false_alarms",)}
-    counts["misses"] = {d: dict.fromkeys(MISS_REASONS, 0) for d in DIRECTIONS}
-    for key in ("hits", "predicted", "expert"):
-        counts[key] = dict.fromkeys(DIRECTIONS, 0)
-    counts["timing_offsets_s"] = []  # per `timing` false alarm: its step less the nearest expert command's [s]
+    counts = {"false_alarms": {d: dict.fromkeys(FALSE_ALARM_REASONS, 0) for d in DIRECTIONS},
+              "misses": {d: dict.fromkeys(MISS_REASONS, 0) for d in DIRECTIONS},
+              **{key: dict.fromkeys(DIRECTIONS, 0) for key in ("hits", "predicted", "expert")},
+              "timing_offsets_s": []}  # per `timing` false alarm: its step less the nearest expert command's [s]
     for ep in episodes:
         steps = ep["steps"]
         expert_any = steps[ep["expert"] != 0]  # every expert command (its timer restarts at each)
