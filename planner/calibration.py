@@ -16,6 +16,13 @@ search keeps a bracket [low, high] with r(low) <= target < r(high), starting fro
 `rounds` times; the answer is the bracket's low end, the largest bias measured to meet the target. If even
 r(min_bias) > target, min_bias is the answer and `reached` is False. Every candidate's figures are kept, so
 the trade-off (failed requests, time to finish, right passes) is in the result, not only the rate.
+
+Several holds (`--decision-hold 5,15`): the hold sets when a call is sent (a model that calls early wants a
+longer one: docs/results/decisions.md), and its best value differs between models. Each hold is calibrated as
+above on the same episodes (the expert is driven once), and the one kept is the hold whose calibrated bias
+finishes the episodes fastest (time to finish, the densities' mean), among those that reached the target
+(all of them if none did); equal times go to fewer failed requests. The result is the kept hold's, with every
+hold's search under "holds".
 """
 from __future__ import annotations
 
@@ -50,12 +57,13 @@ class Calibration:
     """Runs the episodes once per policy; `measure(bias)` is one candidate (cached by bias)."""
 
     def __init__(self, track, checkpoint: str, base, densities, episodes: int, seed: int, max_steps: int,
-                 decision_period: float = 0.1):
+                 decision_period: float = 0.1, expert: dict | None = None):
+        """expert: the expert's {density: measures} on these episodes when already driven (another hold)."""
         self.track, self.checkpoint, self.base = track, checkpoint, base
         self.densities, self.episodes, self.seed, self.max_steps = list(densities), episodes, seed, max_steps
         self.decision_period = decision_period
         self.n_envs = len(self.densities) * episodes  # every episode at once
-        self.expert = _per_density(self._run("expert", None), "expert")
+        self.expert = _per_density(self._run("expert", None), "expert") if expert is None else expert
         self.expert_lane_changes = pooled_lane_changes(self.expert)
         if self.expert_lane_changes <= 0.0:
             raise ConfigError(f"the expert changed no lane in these {self.n_envs} episode(s) on {track.name}: "
@@ -101,11 +109,12 @@ def search_bias(ratio_at, target_ratio: float = 1.0, min_bias: float = -3.0, rou
 
 def calibrate_bias(track, checkpoint: str, base, densities, episodes: int, seed: int = 0, max_steps: int = 20_000,
                    target_ratio: float = 1.0, min_bias: float = -3.0, rounds: int = 5,
-                   decision_period: float = 0.1, on_candidate=None) -> dict:
+                   decision_period: float = 0.1, on_candidate=None, expert: dict | None = None) -> dict:
     """search_bias on closed-loop episodes; returns the JSON-ready result (chosen bias, every candidate, the
     expert's figures). base: the planner.decision.DecisionSettings whose bias is searched; on_candidate(row)
-    is called after each candidate (progress)."""
-    run = Calibration(track, checkpoint, base, densities, episodes, seed, max_steps, decision_period)
+    is called after each candidate (progress); expert: a previous result's ["expert"]["densities"] on the same
+    episodes, so the expert is not driven again."""
+    run = Calibration(track, checkpoint, base, densities, episodes, seed, max_steps, decision_period, expert)
 
     def ratio_at(bias: float) -> float:
         row = run.measure(bias)
@@ -122,6 +131,57 @@ def calibrate_bias(track, checkpoint: str, base, densities, episodes: int, seed:
             "candidates": sorted(run.candidates.values(), key=lambda row: row["bias"]),
             "bias": chosen, "reached": reached,
             "decision": replace(base, bias_left=chosen, bias_right=chosen).to_dict()}
+
+
+def _mean_over_densities(densities: dict, measure: str) -> float | None:
+    """The densities' mean of one measure of a candidate (None if a density has none: no episode finished)."""
+    values = [row[measure] for row in densities.values()]
+    return None if any(v is None for v in values) else sum(values) / len(values)
+
+
+def hold_summary(result: dict) -> dict:
+    """One hold's calibration in a line: its hold, bias, whether the target was reached, and the chosen
+    candidate's ratio, time to finish [s] and failed requests per episode (densities' means)."""
+    chosen = next(c for c in result["candidates"] if c["bias"] == result["bias"])
+    return {"hold": int(result["decision"]["hold"]), "bias": result["bias"], "reached": result["reached"],
+            "ratio": chosen["ratio"], "time_to_finish_s": _mean_over_densities(chosen["densities"], "time_to_finish_s"),
+            "ta_failures": _mean_over_densities(chosen["densities"], "ta_failures")}
+
+
+def choose_hold(summaries: list[dict]) -> int:
+    """The index of the hold kept (module docstring): among those that reached the target (all if none did),
+    the lowest time to finish, then the fewest failed requests, then the first given."""
+    def worst_if_none(value):
+        return float("inf") if value is None else value
+
+    pool = [k for k, s in enumerate(summaries) if s["reached"]] or list(range(len(summaries)))
+    return min(pool, key=lambda k: (worst_if_none(summaries[k]["time_to_finish_s"]),
+                                    worst_if_none(summaries[k]["ta_failures"]), k))
+
+
+def calibrate_holds(track, checkpoint: str, base, holds, densities, episodes: int, seed: int = 0,
+                    max_steps: int = 20_000, target_ratio: float = 1.0, min_bias: float = -3.0, rounds: int = 5,
+                    decision_period: float = 0.1, on_candidate=None) -> dict:
+    """calibrate_bias for each hold in `holds` (base's hold replaced), the expert driven once; returns the kept
+    hold's result (choose_hold) with "holds": every hold's result, and "hold_summaries" in the order given.
+    One hold: calibrate_bias's result unchanged."""
+    holds = [int(h) for h in holds]
+    if not holds or len(set(holds)) != len(holds):
+        raise ValueError(f"holds must be distinct and at least one, got {holds}")
+    results, expert = [], None
+    for hold in holds:
+        result = calibrate_bias(track, checkpoint, replace(base, hold=hold), densities, episodes, seed, max_steps,
+                                target_ratio, min_bias, rounds, decision_period,
+                                None if on_candidate is None else (lambda row, h=hold: on_candidate(row, h)), expert)
+        expert = result["expert"]["densities"]
+        results.append(result)
+    if len(results) == 1:
+        return results[0]
+    summaries = [hold_summary(r) for r in results]
+    kept = choose_hold(summaries)
+    return {**results[kept], "holds": [{k: v for k, v in r.items() if k != "expert"} for r in results],
+            "hold_summaries": summaries,
+            "hold_rule": "the reached hold with the lowest time to finish (densities' mean), then fewer failures"}
 
 
 def _number(value, fmt: str) -> str:
@@ -142,9 +202,21 @@ def format_table(result: dict) -> str:
                          f"{row['ego_fault']:.2f} |")
 
     add("expert", "-", "1.00", result["expert"]["densities"])
-    for candidate in result["candidates"]:
-        mark = " (chosen)" if candidate["bias"] == result["bias"] else ""
-        add("model", f"{candidate['bias']:g}{mark}", f"{candidate['ratio']:.2f}", candidate["densities"])
+    kept = int(result["decision"]["hold"])
+    for run in result.get("holds", [result]):
+        hold = int(run["decision"]["hold"])
+        name = "model" if "holds" not in result else f"model, hold {hold}"
+        for candidate in run["candidates"]:
+            mark = " (chosen)" if candidate["bias"] == run["bias"] and hold == kept else ""
+            add(name, f"{candidate['bias']:g}{mark}", f"{candidate['ratio']:.2f}", candidate["densities"])
+    if "hold_summaries" in result:
+        lines += ["", "| hold | bias | target reached | ratio to expert | time to finish (s, densities' mean) | "
+                      "failed requests / ep |", "|---|---|---|---|---|---|"]
+        for s in result["hold_summaries"]:
+            mark = " (kept)" if s["hold"] == kept else ""
+            lines.append(f"| {s['hold']}{mark} | {s['bias']:g} | {'yes' if s['reached'] else 'no'} | "
+                         f"{s['ratio']:.2f} | {_number(s['time_to_finish_s'], '{:.1f}')} | "
+                         f"{_number(s['ta_failures'], '{:.2f}')} |")
     return "\n".join(lines)
 
 

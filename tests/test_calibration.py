@@ -85,3 +85,87 @@ def test_calibrate_closed_loop_and_its_flags_reproduce_its_figures(tmp_path, cap
                              decision=decision_settings(args), progress=False)["json"]["summary"]
     lane_changes = rows[0]["left_lane_changes"]["mean"] + rows[0]["right_lane_changes"]["mean"]
     assert lane_changes == chosen["lane_changes"]
+
+
+def summary(hold, reached, time, failures=0.1):
+    return {"hold": hold, "bias": -1.0, "reached": reached, "ratio": 1.0, "time_to_finish_s": time,
+            "ta_failures": failures}
+
+
+def test_the_kept_hold_is_the_fastest_of_those_that_reached_the_target():
+    from planner.calibration import choose_hold
+
+    assert choose_hold([summary(5, True, 220.0), summary(15, True, 218.5)]) == 1
+    assert choose_hold([summary(5, True, 220.0), summary(15, False, 210.0)]) == 0  # 15 missed the target
+    assert choose_hold([summary(5, False, 220.0), summary(15, False, 219.0)]) == 1  # none did: the fastest
+    assert choose_hold([summary(5, True, 220.0, 0.3), summary(15, True, 220.0, 0.2)]) == 1  # then fewer failures
+    assert choose_hold([summary(5, True, 220.0), summary(15, True, 220.0)]) == 0  # then the first given
+    assert choose_hold([summary(5, True, None), summary(15, True, 240.0)]) == 1  # a density with no finish: last
+
+
+def calibration_file(tmp_path, **decision) -> Path:
+    from planner.decision import DecisionSettings
+
+    path = tmp_path / "calibration.json"
+    layer = {**DecisionSettings().to_dict(), "bias_left": -0.5, "bias_right": -0.5, **decision}
+    path.write_text(json.dumps({"bias": -0.5, "decision": layer}))
+    return path
+
+
+def test_a_calibrated_bias_is_refused_with_another_layer_than_it_was_calibrated_with(tmp_path):
+    from hwysim.errors import ConfigError
+
+    path = calibration_file(tmp_path, hold=15)
+    parse = build_parser().parse_args
+    common = ["eval", "--out", str(tmp_path / "ev"), "--decision-bias-from", str(path)]
+    with pytest.raises(ConfigError, match="calibrated with --decision-hold 15, this command has 5"):
+        decision_settings(parse(common))
+    settings = decision_settings(parse([*common, "--decision-hold", "15"]))
+    assert settings.hold == 15 and settings.bias_left == settings.bias_right == -0.5
+    with pytest.raises(ConfigError, match="--no-decision-gap-check|--decision-gap-check"):
+        decision_settings(parse([*common, "--decision-hold", "15", "--no-decision-gap-check"]))
+    older = tmp_path / "older.json"  # a result without the layer: only its bias is read
+    older.write_text(json.dumps({"bias": -0.25}))
+    assert decision_settings(parse(["eval", "--out", str(tmp_path), "--decision-bias-from", str(older)])).bias_left \
+        == -0.25
+
+
+@pytest.mark.slow
+def test_calibrate_two_holds_drives_the_expert_once_and_keeps_the_fastest(tmp_path, capsys, monkeypatch):
+    import planner.calibration as calibration
+
+    policies = []
+    real = calibration.evaluate_policies
+
+    def spy(track, labels, *args, **kwargs):
+        policies.append(labels[0])
+        return real(track, labels, *args, **kwargs)
+
+    monkeypatch.setattr(calibration, "evaluate_policies", spy)
+    out = tmp_path / "calibration"
+    argv = ["calibrate", "--checkpoint", str(SHIPPED), "--out", str(out), "--densities", "25", "--episodes", "1",
+            "--max-steps", "1500", "--rounds", "1", "--target-ratio", "0.5", "--decision-hold", "1,15",
+            "--no-progress"]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out.strip().splitlines()
+    result = json.loads((out / "calibration.json").read_text())
+    assert policies.count("expert") == 1
+    assert [r["decision"]["hold"] for r in result["holds"]] == [1, 15]
+    summaries = result["hold_summaries"]
+    kept = calibration.choose_hold(summaries)
+    assert result["decision"]["hold"] == summaries[kept]["hold"] == result["holds"][kept]["decision"]["hold"]
+    assert result["bias"] == result["holds"][kept]["bias"] == summaries[kept]["bias"]
+    for run, line in zip(result["holds"], summaries):  # each summary is its run's chosen candidate
+        chosen = next(c for c in run["candidates"] if c["bias"] == run["bias"])
+        assert line["ratio"] == chosen["ratio"] and line["time_to_finish_s"] == chosen["densities"]["25"][
+            "time_to_finish_s"]
+    table = (out / "table.md").read_text()
+    assert table.count("| model, hold 1 |") == len(result["holds"][0]["candidates"])
+    assert table.count("(chosen)") == 1 and table.count("(kept)") == 1
+    command = shlex.split(printed[-1].removeprefix("evaluate with: "))
+    args = build_parser().parse_args(command[1:] + ["--out", str(tmp_path / "eval")])
+    assert decision_settings(args).to_dict() == result["decision"]
+    args = build_parser().parse_args(["eval", "--out", str(tmp_path / "e2"), "--decision-hold",
+                                      str(result["decision"]["hold"]), "--decision-bias-from",
+                                      str(out / "calibration.json")])
+    assert decision_settings(args).to_dict() == result["decision"]

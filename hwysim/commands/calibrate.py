@@ -1,7 +1,9 @@
 """`hwysim calibrate`: the change-logit bias that brings a model's lane changes to the expert's, found in closed
-loop on a training track (planner/calibration.py); the flags to evaluate with it are printed and stored."""
+loop on a training track (planner/calibration.py); the flags to evaluate with it are printed and stored. With
+several --decision-hold values, each is calibrated and the fastest calibrated hold is kept."""
 from __future__ import annotations
 
+import argparse
 import shlex
 import sys
 
@@ -10,6 +12,23 @@ from hwysim.commands.decision_flags import add_decision_flags, decision_settings
 from hwysim.errors import ConfigError
 
 BIAS_FLAGS = ("decision_bias_left", "decision_bias_right", "decision_bias_from")  # what it searches
+HOLD_HELP = ("K or K1,K2,...: the decision layer's hold (as in hwysim eval); with several, each is calibrated on "
+             "the same episodes and the one whose calibrated bias finishes fastest is kept (default: 5)")
+
+
+class HoldList(argparse.Action):
+    """--decision-hold K[,K...]: the list in args.decision_holds, its first value in args.decision_hold (the
+    layer's hold everywhere else, so decision_settings reads this command's flags as it reads eval's). The range
+    is checked in checks.py."""
+
+    def __call__(self, parser, namespace, text, option_string=None):
+        try:
+            holds = [int(part) for part in text.split(",")]
+        except ValueError:
+            raise argparse.ArgumentError(self, f"not an integer or comma-separated integers: {text!r}") from None
+        if len(set(holds)) != len(holds):
+            raise argparse.ArgumentError(self, f"a hold given twice: {text!r}")
+        namespace.decision_holds, namespace.decision_hold = holds, holds[0]
 
 
 def register(sub) -> None:
@@ -29,7 +48,10 @@ def register(sub) -> None:
     p.add_argument("--min-bias", type=float, default=-3.0, help="the most negative bias tried (default: -3)")
     p.add_argument("--rounds", type=int, default=5, help="halvings of the bias bracket (default: 5)")
     p.add_argument("--decision-period", type=float, default=0.1, help="model decision period, s (default: 0.1)")
-    add_decision_flags(p, skip=BIAS_FLAGS)
+    add_decision_flags(p, skip=(*BIAS_FLAGS, "decision_hold"))
+    p.add_argument("--decision-hold", dest="decision_hold", action=HoldList, default=5, metavar="K[,K...]",
+                   help=HOLD_HELP)
+    p.set_defaults(decision_holds=None)
     p.add_argument("--no-progress", action="store_true", help="no line per candidate")
     p.set_defaults(run=run)
 
@@ -37,7 +59,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from hwysim.commands.eval import parse_densities
     from hwysim.track import load_track
-    from planner.calibration import calibrate_bias, write_calibration
+    from planner.calibration import calibrate_holds, write_calibration
 
     if args.track == "eval":
         raise ConfigError("--track eval: the bias is tuned where the evaluation track is never seen; use the train "
@@ -47,19 +69,23 @@ def run(args) -> int:
     check_model_inputs(args.checkpoint, "cpu")  # ranges and the file's existence: checks.py, before this runs
     out = make_out_dir(args.out)
 
-    def report(row) -> None:
+    holds = args.decision_holds or [args.decision_hold]
+    base = decision_settings(args)
+
+    def report(row, hold) -> None:
         if not args.no_progress:
-            print(f"bias {row['bias']:+.4g}: {row['lane_changes']:.2f} lane changes per episode, "
+            print(f"hold {hold}, bias {row['bias']:+.4g}: {row['lane_changes']:.2f} lane changes per episode, "
                   f"{row['ratio']:.2f}x the expert's", file=sys.stderr, flush=True)
 
-    result = calibrate_bias(track, args.checkpoint, decision_settings(args), densities, args.episodes, args.seed,
-                            args.max_steps, args.target_ratio, args.min_bias, args.rounds,
-                            decision_period=args.decision_period, on_candidate=report)
+    result = calibrate_holds(track, args.checkpoint, base, holds, densities, args.episodes, args.seed,
+                             args.max_steps, args.target_ratio, args.min_bias, args.rounds,
+                             decision_period=args.decision_period, on_candidate=report)
     table = write_calibration(out, result, args.decision_period)
     print(table + "\n")
     chosen = next(c for c in result["candidates"] if c["bias"] == result["bias"])
     verdict = "" if result["reached"] else f" (target {args.target_ratio:g} not reached at --min-bias)"
-    print(f"bias {result['bias']:+.4g}: lane changes {chosen['ratio']:.2f}x the expert's on {track.name}{verdict}; "
-          f"{out / 'calibration.json'}")
+    hold = f"hold {result['decision']['hold']} (fastest of {', '.join(map(str, holds))}), " if len(holds) > 1 else ""
+    print(f"{hold}bias {result['bias']:+.4g}: lane changes {chosen['ratio']:.2f}x the expert's on {track.name}"
+          f"{verdict}; {out / 'calibration.json'}")
     print(f"evaluate with: hwysim eval --checkpoint {shlex.quote(args.checkpoint)} {result['eval_flags']}")
     return 0

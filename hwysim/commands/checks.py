@@ -41,6 +41,14 @@ class Int:
             raise ConfigError(f"{flag} must be at most {self.high:,} (the documented maximum), got {value:,}")
 
 
+class Ints(Int):
+    """Every value of a list within Int's range (hwysim calibrate --decision-hold 5,15)."""
+
+    def check(self, flag: str, value) -> None:
+        for v in value:
+            super().check(flag, v)
+
+
 class Float:
     """low <= value <= high (low_open: low < value); NaN and infinities never pass."""
 
@@ -143,6 +151,7 @@ RULES = {
 COMMAND_RULES = {  # exceptions: the same dest means something else in these commands
     "train": {"max_steps": Int(1, 10 ** 12), "log_every": Int(1, 10 ** 12)},
     "eval": {"checkpoint": NamedInFile()},  # one row each, labelled NAME where given
+    "calibrate": {"decision_holds": Ints(1, 1000)},  # --decision-hold K1,K2,...: every hold to calibrate
 }
 
 

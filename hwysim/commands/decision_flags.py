@@ -61,8 +61,9 @@ def add_decision_flags(p, skip: tuple = ()) -> None:
                        metavar="CALIBRATION.json", help=BIAS_FROM_HELP)
 
 
-def calibrated_bias(path) -> float:
-    """The bias of a `hwysim calibrate` result file; ConfigError naming the file and what is wrong."""
+def calibrated_bias(path) -> tuple[float, dict | None]:
+    """(bias, the calibrated layer's settings dict or None) of a `hwysim calibrate` result file; ConfigError
+    naming the file and what is wrong."""
     import json
     import math
     from pathlib import Path
@@ -70,13 +71,33 @@ def calibrated_bias(path) -> float:
     from hwysim.errors import ConfigError
 
     try:
-        bias = json.loads(Path(path).read_text())["bias"]
+        result = json.loads(Path(path).read_text())
+        bias = result["bias"]
     except (OSError, ValueError, KeyError, TypeError) as error:
         raise ConfigError(f"--decision-bias-from {path}: not a `hwysim calibrate` result "
                           f"({type(error).__name__}: {error})") from None
     if isinstance(bias, bool) or not isinstance(bias, (int, float)) or not math.isfinite(bias):
         raise ConfigError(f"--decision-bias-from {path}: its bias must be a finite number, got {bias!r}")
-    return float(bias)
+    decision = result.get("decision")
+    return float(bias), decision if isinstance(decision, dict) else None
+
+
+def check_same_layer(path, calibrated: dict | None, values: dict) -> None:
+    """ConfigError when the layer given on the command line differs from the one the bias was calibrated with
+    (a bias found with hold 15 does not give the calibrated rate with hold 5): the first differing part, with
+    its flag and both values."""
+    from hwysim.errors import ConfigError
+
+    if calibrated is None:
+        return
+    for dest, (field, kind, _, _) in FLAGS.items():
+        if field in ("bias_left", "bias_right") or field not in calibrated:
+            continue
+        if kind(calibrated[field]) != kind(values[field]):
+            flag = "--" + dest.replace("_", "-")
+            raise ConfigError(f"--decision-bias-from {path}: calibrated with {flag} {calibrated[field]}, this "
+                              f"command has {values[field]}; give the calibrated layer's flags (its eval_flags) "
+                              f"or the bias itself with --decision-bias-left / --decision-bias-right")
 
 
 def decision_argv(decision: dict) -> list[str]:
@@ -94,7 +115,8 @@ def decision_argv(decision: dict) -> list[str]:
 
 def decision_settings(args):
     """The DecisionSettings of the parsed flags, a skipped flag at its default (numpy only: no torch is imported);
-    with --decision-bias-from, both biases from that file (refused beside a non-zero --decision-bias-*)."""
+    with --decision-bias-from, both biases from that file (refused beside a non-zero --decision-bias-*, or when
+    the other flags are not the layer it was calibrated with)."""
     from hwysim.errors import ConfigError
     from planner.decision import DecisionSettings
 
@@ -104,5 +126,7 @@ def decision_settings(args):
         if values["bias_left"] != 0.0 or values["bias_right"] != 0.0:
             raise ConfigError("--decision-bias-from sets both biases; leave out --decision-bias-left and "
                               "--decision-bias-right (or give them as 0)")
-        values["bias_left"] = values["bias_right"] = calibrated_bias(source)
+        bias, calibrated = calibrated_bias(source)
+        check_same_layer(source, calibrated, values)
+        values["bias_left"] = values["bias_right"] = bias
     return DecisionSettings(**values)
