@@ -19,10 +19,11 @@ the trade-off (failed requests, time to finish, right passes) is in the result, 
 
 Several holds (`--decision-hold 5,15`): the hold sets when a call is sent (a model that calls early wants a
 longer one: docs/results/decisions.md), and its best value differs between models. Each hold is calibrated as
-above on the same episodes (the expert is driven once), and the one kept is the hold whose calibrated bias
-finishes the episodes fastest (time to finish, the densities' mean), among those that reached the target
-(all of them if none did); equal times go to fewer failed requests. The result is the kept hold's, with every
-hold's search under "holds".
+above on the same episodes (the expert is driven once), and the hold kept is the one whose calibrated bias
+has the lowest time to finish relative to the expert's at its worst density (the largest ratio of the two
+over the densities: the evaluation's target is at most the expert's time at every density), among those that
+reached the target (all of them if none did); equal ratios go to fewer failed requests. The result is the
+kept hold's, with every hold's search under "holds".
 """
 from __future__ import annotations
 
@@ -139,23 +140,37 @@ def _mean_over_densities(densities: dict, measure: str) -> float | None:
     return None if any(v is None for v in values) else sum(values) / len(values)
 
 
+def _worst_time_ratio(densities: dict, expert: dict) -> float | None:
+    """max over densities of the model's time to finish / the expert's (None where either has none)."""
+    ratios = []
+    for density, row in densities.items():
+        mine, theirs = row["time_to_finish_s"], expert[density]["time_to_finish_s"]
+        if mine is None or not theirs:
+            return None
+        ratios.append(mine / theirs)
+    return max(ratios)
+
+
 def hold_summary(result: dict) -> dict:
     """One hold's calibration in a line: its hold, bias, whether the target was reached, and the chosen
-    candidate's ratio, time to finish [s] and failed requests per episode (densities' means)."""
+    candidate's ratio, worst-density time ratio to the expert, time to finish [s] and failed requests per
+    episode (densities' means)."""
     chosen = next(c for c in result["candidates"] if c["bias"] == result["bias"])
     return {"hold": int(result["decision"]["hold"]), "bias": result["bias"], "reached": result["reached"],
-            "ratio": chosen["ratio"], "time_to_finish_s": _mean_over_densities(chosen["densities"], "time_to_finish_s"),
+            "ratio": chosen["ratio"],
+            "worst_time_ratio": _worst_time_ratio(chosen["densities"], result["expert"]["densities"]),
+            "time_to_finish_s": _mean_over_densities(chosen["densities"], "time_to_finish_s"),
             "ta_failures": _mean_over_densities(chosen["densities"], "ta_failures")}
 
 
 def choose_hold(summaries: list[dict]) -> int:
     """The index of the hold kept (module docstring): among those that reached the target (all if none did),
-    the lowest time to finish, then the fewest failed requests, then the first given."""
+    the lowest worst-density time ratio to the expert, then the fewest failed requests, then the first given."""
     def worst_if_none(value):
         return float("inf") if value is None else value
 
     pool = [k for k, s in enumerate(summaries) if s["reached"]] or list(range(len(summaries)))
-    return min(pool, key=lambda k: (worst_if_none(summaries[k]["time_to_finish_s"]),
+    return min(pool, key=lambda k: (worst_if_none(summaries[k]["worst_time_ratio"]),
                                     worst_if_none(summaries[k]["ta_failures"]), k))
 
 
@@ -181,7 +196,8 @@ def calibrate_holds(track, checkpoint: str, base, holds, densities, episodes: in
     kept = choose_hold(summaries)
     return {**results[kept], "holds": [{k: v for k, v in r.items() if k != "expert"} for r in results],
             "hold_summaries": summaries,
-            "hold_rule": "the reached hold with the lowest time to finish (densities' mean), then fewer failures"}
+            "hold_rule": "among the holds that reached the target, the lowest worst-density ratio of time to "
+                         "finish to the expert's, then fewer failed requests"}
 
 
 def _number(value, fmt: str) -> str:
@@ -210,12 +226,14 @@ def format_table(result: dict) -> str:
             mark = " (chosen)" if candidate["bias"] == run["bias"] and hold == kept else ""
             add(name, f"{candidate['bias']:g}{mark}", f"{candidate['ratio']:.2f}", candidate["densities"])
     if "hold_summaries" in result:
-        lines += ["", "| hold | bias | target reached | ratio to expert | time to finish (s, densities' mean) | "
-                      "failed requests / ep |", "|---|---|---|---|---|---|"]
+        lines += ["", "| hold | bias | target reached | ratio to expert | time to finish / expert's, worst density "
+                      "| time to finish (s, densities' mean) | failed requests / ep |",
+                  "|---|---|---|---|---|---|---|"]
         for s in result["hold_summaries"]:
             mark = " (kept)" if s["hold"] == kept else ""
             lines.append(f"| {s['hold']}{mark} | {s['bias']:g} | {'yes' if s['reached'] else 'no'} | "
-                         f"{s['ratio']:.2f} | {_number(s['time_to_finish_s'], '{:.1f}')} | "
+                         f"{s['ratio']:.2f} | {_number(s['worst_time_ratio'], '{:.3f}')} | "
+                         f"{_number(s['time_to_finish_s'], '{:.1f}')} | "
                          f"{_number(s['ta_failures'], '{:.2f}')} |")
     return "\n".join(lines)
 

@@ -87,20 +87,34 @@ def test_calibrate_closed_loop_and_its_flags_reproduce_its_figures(tmp_path, cap
     assert lane_changes == chosen["lane_changes"]
 
 
-def summary(hold, reached, time, failures=0.1):
-    return {"hold": hold, "bias": -1.0, "reached": reached, "ratio": 1.0, "time_to_finish_s": time,
-            "ta_failures": failures}
+def summary(hold, reached, worst, failures=0.1):
+    return {"hold": hold, "bias": -1.0, "reached": reached, "ratio": 1.0, "worst_time_ratio": worst,
+            "time_to_finish_s": 220.0, "ta_failures": failures}
 
 
-def test_the_kept_hold_is_the_fastest_of_those_that_reached_the_target():
+def test_the_kept_hold_is_the_least_slow_at_its_worst_density_of_those_that_reached_the_target():
     from planner.calibration import choose_hold
 
-    assert choose_hold([summary(5, True, 220.0), summary(15, True, 218.5)]) == 1
-    assert choose_hold([summary(5, True, 220.0), summary(15, False, 210.0)]) == 0  # 15 missed the target
-    assert choose_hold([summary(5, False, 220.0), summary(15, False, 219.0)]) == 1  # none did: the fastest
-    assert choose_hold([summary(5, True, 220.0, 0.3), summary(15, True, 220.0, 0.2)]) == 1  # then fewer failures
-    assert choose_hold([summary(5, True, 220.0), summary(15, True, 220.0)]) == 0  # then the first given
-    assert choose_hold([summary(5, True, None), summary(15, True, 240.0)]) == 1  # a density with no finish: last
+    assert choose_hold([summary(5, True, 1.087), summary(15, True, 1.036)]) == 1
+    assert choose_hold([summary(5, True, 1.087), summary(15, False, 0.99)]) == 0  # 15 missed the target
+    assert choose_hold([summary(5, False, 1.02), summary(15, False, 1.01)]) == 1  # none did: the least slow
+    assert choose_hold([summary(5, True, 1.0, 0.3), summary(15, True, 1.0, 0.2)]) == 1  # then fewer failures
+    assert choose_hold([summary(5, True, 1.0), summary(15, True, 1.0)]) == 0  # then the first given
+    assert choose_hold([summary(5, True, None), summary(15, True, 1.2)]) == 1  # a density with no finish: last
+
+
+def test_the_worst_density_time_ratio_is_the_largest_model_over_expert_ratio():
+    from planner.calibration import hold_summary
+
+    expert = {"5": {"time_to_finish_s": 200.0}, "25": {"time_to_finish_s": 250.0}}
+    rows = {"5": {"time_to_finish_s": 210.0, "ta_failures": 0.2}, "25": {"time_to_finish_s": 250.0, "ta_failures": 0.4}}
+    result = {"decision": {"hold": 15}, "bias": -0.5, "reached": True, "expert": {"densities": expert},
+              "candidates": [{"bias": 0.0, "ratio": 1.5, "densities": {}}, {"bias": -0.5, "ratio": 1.1, "densities": rows}]}
+    s = hold_summary(result)
+    assert s["worst_time_ratio"] == pytest.approx(1.05) and s["time_to_finish_s"] == 230.0
+    assert s["ta_failures"] == pytest.approx(0.3) and (s["hold"], s["ratio"]) == (15, 1.1)
+    rows["25"]["time_to_finish_s"] = None  # no episode of a density finished
+    assert hold_summary(result)["worst_time_ratio"] is None
 
 
 def calibration_file(tmp_path, **decision) -> Path:
@@ -131,7 +145,7 @@ def test_a_calibrated_bias_is_refused_with_another_layer_than_it_was_calibrated_
 
 
 @pytest.mark.slow
-def test_calibrate_two_holds_drives_the_expert_once_and_keeps_the_fastest(tmp_path, capsys, monkeypatch):
+def test_calibrate_two_holds_drives_the_expert_once_and_keeps_the_least_slow(tmp_path, capsys, monkeypatch):
     import planner.calibration as calibration
 
     policies = []
@@ -155,10 +169,12 @@ def test_calibrate_two_holds_drives_the_expert_once_and_keeps_the_fastest(tmp_pa
     kept = calibration.choose_hold(summaries)
     assert result["decision"]["hold"] == summaries[kept]["hold"] == result["holds"][kept]["decision"]["hold"]
     assert result["bias"] == result["holds"][kept]["bias"] == summaries[kept]["bias"]
+    expert = result["expert"]["densities"]["25"]["time_to_finish_s"]
     for run, line in zip(result["holds"], summaries):  # each summary is its run's chosen candidate
         chosen = next(c for c in run["candidates"] if c["bias"] == run["bias"])
-        assert line["ratio"] == chosen["ratio"] and line["time_to_finish_s"] == chosen["densities"]["25"][
-            "time_to_finish_s"]
+        time = chosen["densities"]["25"]["time_to_finish_s"]
+        assert line["ratio"] == chosen["ratio"] and line["time_to_finish_s"] == time
+        assert line["worst_time_ratio"] == (None if time is None else pytest.approx(time / expert))
     table = (out / "table.md").read_text()
     assert table.count("| model, hold 1 |") == len(result["holds"][0]["candidates"])
     assert table.count("(chosen)") == 1 and table.count("(kept)") == 1

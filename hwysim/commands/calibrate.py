@@ -1,6 +1,7 @@
 """`hwysim calibrate`: the change-logit bias that brings a model's lane changes to the expert's, found in closed
 loop on a training track (planner/calibration.py); the flags to evaluate with it are printed and stored. With
-several --decision-hold values, each is calibrated and the fastest calibrated hold is kept."""
+several --decision-hold values, each is calibrated and the hold whose time to finish, relative to the
+expert's, is lowest at its worst density is kept."""
 from __future__ import annotations
 
 import argparse
@@ -13,7 +14,7 @@ from hwysim.errors import ConfigError
 
 BIAS_FLAGS = ("decision_bias_left", "decision_bias_right", "decision_bias_from")  # what it searches
 HOLD_HELP = ("K or K1,K2,...: the decision layer's hold (as in hwysim eval); with several, each is calibrated on "
-             "the same episodes and the one whose calibrated bias finishes fastest is kept (default: 5)")
+             "the same episodes and the one whose time to finish relative to the expert's is lowest at its worst density is kept (default: 5)")
 
 
 class HoldList(argparse.Action):
@@ -84,7 +85,7 @@ def run(args) -> int:
     print(table + "\n")
     chosen = next(c for c in result["candidates"] if c["bias"] == result["bias"])
     verdict = "" if result["reached"] else f" (target {args.target_ratio:g} not reached at --min-bias)"
-    hold = f"hold {result['decision']['hold']} (fastest of {', '.join(map(str, holds))}), " if len(holds) > 1 else ""
+    hold = f"hold {result['decision']['hold']} (kept of {', '.join(map(str, holds))}), " if len(holds) > 1 else ""
     print(f"{hold}bias {result['bias']:+.4g}: lane changes {chosen['ratio']:.2f}x the expert's on {track.name}"
           f"{verdict}; {out / 'calibration.json'}")
     print(f"evaluate with: hwysim eval --checkpoint {shlex.quote(args.checkpoint)} {result['eval_flags']}")
