@@ -109,7 +109,8 @@ def test_the_worst_density_time_ratio_is_the_largest_model_over_expert_ratio():
     expert = {"5": {"time_to_finish_s": 200.0}, "25": {"time_to_finish_s": 250.0}}
     rows = {"5": {"time_to_finish_s": 210.0, "ta_failures": 0.2}, "25": {"time_to_finish_s": 250.0, "ta_failures": 0.4}}
     result = {"decision": {"hold": 15}, "bias": -0.5, "reached": True, "expert": {"densities": expert},
-              "candidates": [{"bias": 0.0, "ratio": 1.5, "densities": {}}, {"bias": -0.5, "ratio": 1.1, "densities": rows}]}
+              "candidates": [{"bias": 0.0, "ratio": 1.5, "densities": {}},
+                             {"bias": -0.5, "ratio": 1.1, "densities": rows}]}
     s = hold_summary(result)
     assert s["worst_time_ratio"] == pytest.approx(1.05) and s["time_to_finish_s"] == 230.0
     assert s["ta_failures"] == pytest.approx(0.3) and (s["hold"], s["ratio"]) == (15, 1.1)

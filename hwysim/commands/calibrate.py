@@ -14,7 +14,8 @@ from hwysim.errors import ConfigError
 
 BIAS_FLAGS = ("decision_bias_left", "decision_bias_right", "decision_bias_from")  # what it searches
 HOLD_HELP = ("K or K1,K2,...: the decision layer's hold (as in hwysim eval); with several, each is calibrated on "
-             "the same episodes and the one whose time to finish relative to the expert's is lowest at its worst density is kept (default: 5)")
+             "the same episodes and the one whose time to finish relative to the expert's is lowest at its worst "
+             "density is kept (default: 5)")
 
 
 class HoldList(argparse.Action):
@@ -85,7 +86,7 @@ def run(args) -> int:
     print(table + "\n")
     chosen = next(c for c in result["candidates"] if c["bias"] == result["bias"])
     verdict = "" if result["reached"] else f" (target {args.target_ratio:g} not reached at --min-bias)"
-    hold = f"hold {result['decision']['hold']} (kept of {', '.join(map(str, holds))}), " if len(holds) > 1 else ""
+    hold = f"hold {result['decision']['hold']} (kept from {', '.join(map(str, holds))}), " if len(holds) > 1 else ""
     print(f"{hold}bias {result['bias']:+.4g}: lane changes {chosen['ratio']:.2f}x the expert's on {track.name}"
           f"{verdict}; {out / 'calibration.json'}")
     print(f"evaluate with: hwysim eval --checkpoint {shlex.quote(args.checkpoint)} {result['eval_flags']}")
