@@ -113,8 +113,8 @@ def calibrate_bias(track, checkpoint: str, base, densities, episodes: int, seed:
                    decision_period: float = 0.1, on_candidate=None, expert: dict | None = None) -> dict:
     """search_bias on closed-loop episodes; returns the JSON-ready result (chosen bias, every candidate, the
     expert's figures). base: the planner.decision.DecisionSettings whose bias is searched; on_candidate(row)
-    is called after each candidate (progress); expert: a previous result's ["expert"]["densities"] on the same
-    episodes, so the expert is not driven again."""
+    is called after each candidate (progress); expert: a previous result's `result["expert"]["densities"]` on
+    the same episodes, so the expert is not driven again."""
     run = Calibration(track, checkpoint, base, densities, episodes, seed, max_steps, decision_period, expert)
 
     def ratio_at(bias: float) -> float:
