@@ -11,10 +11,13 @@ and again and the rate says little; in closed loop a granted request changes wha
 The search. The same episodes (hwysim.eval_protocol, the `hwysim eval` protocol on the given track) are driven by
 the expert once and by the model under each candidate bias b (the same b on the left and the right logit, every
 other part of the layer as given). The ratio r(b) = the model's lane changes (left + right, all densities
-pooled) / the expert's rises with b. If r(0) <= target, b = 0 (a bias never raises the rate). Otherwise the
-search keeps a bracket [low, high] with r(low) <= target < r(high), starting from [min_bias, 0], and halves it
-`rounds` times; the answer is the bracket's low end, the largest bias measured to meet the target. If even
-r(min_bias) > target, min_bias is the answer and `reached` is False. Every candidate's figures are kept, so
+pooled) / the expert's rises with b. If r(0) > target, the search keeps a bracket [low, high] with
+r(low) <= target < r(high), starting from [min_bias, 0], and halves it `rounds` times; the answer is the
+bracket's low end, the largest bias measured to meet the target. If even r(min_bias) > target, min_bias is the
+answer and `reached` is False. If r(0) <= target, b = 0 unless max_bias > 0 (`--max-bias`; default 0, so a bias
+never raises the rate): then the same halving over [0, max_bias] finds the largest bias measured to stay at or
+under the target (max_bias itself if r(max_bias) <= target), for a layer whose rate is below the target at
+b = 0 (a long hold can put it there). Every candidate's figures are kept, so
 the trade-off (failed requests, time to finish, right passes) is in the result, not only the rate.
 
 Several holds (`--decision-hold 5,15`): the hold sets when a call is sent (a model that calls early wants a
@@ -89,16 +92,25 @@ class Calibration:
         return self.candidates[bias]
 
 
-def search_bias(ratio_at, target_ratio: float = 1.0, min_bias: float = -3.0, rounds: int = 5) -> tuple[float, bool]:
+def search_bias(ratio_at, target_ratio: float = 1.0, min_bias: float = -3.0, rounds: int = 5,
+                max_bias: float = 0.0) -> tuple[float, bool]:
     """(bias, reached) of the module docstring's search; ratio_at(bias) -> the model's lane changes / the expert's.
-    Measures 0 first, then min_bias, then `rounds` midpoints of the bracket."""
+    Measures 0 first, then min_bias (or max_bias, when the rate at 0 is at or under the target and max_bias > 0),
+    then `rounds` midpoints of the bracket."""
     if not min_bias < 0.0:
         raise ValueError(f"min_bias must be negative, got {min_bias}")
+    if max_bias < 0.0:
+        raise ValueError(f"max_bias must be non-negative, got {max_bias}")
     if ratio_at(0.0) <= target_ratio:
-        return 0.0, True
-    if ratio_at(min_bias) > target_ratio:
+        if max_bias == 0.0:
+            return 0.0, True
+        if ratio_at(max_bias) <= target_ratio:
+            return max_bias, True
+        low, high = 0.0, max_bias
+    elif ratio_at(min_bias) > target_ratio:
         return min_bias, False
-    low, high = min_bias, 0.0  # ratio_at(low) <= target < ratio_at(high)
+    else:
+        low, high = min_bias, 0.0  # ratio_at(low) <= target < ratio_at(high)
     for _ in range(rounds):
         middle = 0.5 * (low + high)
         if ratio_at(middle) <= target_ratio:
@@ -110,7 +122,8 @@ def search_bias(ratio_at, target_ratio: float = 1.0, min_bias: float = -3.0, rou
 
 def calibrate_bias(track, checkpoint: str, base, densities, episodes: int, seed: int = 0, max_steps: int = 20_000,
                    target_ratio: float = 1.0, min_bias: float = -3.0, rounds: int = 5,
-                   decision_period: float = 0.1, on_candidate=None, expert: dict | None = None) -> dict:
+                   decision_period: float = 0.1, on_candidate=None, expert: dict | None = None,
+                   max_bias: float = 0.0) -> dict:
     """search_bias on closed-loop episodes; returns the JSON-ready result (chosen bias, every candidate, the
     expert's figures). base: the planner.decision.DecisionSettings whose bias is searched; on_candidate(row)
     is called after each candidate (progress); expert: a previous result's `result["expert"]["densities"]` on
@@ -123,11 +136,11 @@ def calibrate_bias(track, checkpoint: str, base, densities, episodes: int, seed:
             on_candidate(row)
         return row["ratio"]
 
-    chosen, reached = search_bias(ratio_at, target_ratio, min_bias, rounds)
+    chosen, reached = search_bias(ratio_at, target_ratio, min_bias, rounds, max_bias)
     return {"checkpoint": checkpoint, "track": track.name, "densities": run.densities,
             "episodes_per_density": episodes, "seed": seed, "max_steps": max_steps,
             "decision_period_s": decision_period, "target_ratio": target_ratio, "min_bias": min_bias,
-            "rounds": rounds, "base_decision": base.to_dict(),
+            "max_bias": max_bias, "rounds": rounds, "base_decision": base.to_dict(),
             "expert": {"lane_changes": run.expert_lane_changes, "densities": run.expert},
             "candidates": sorted(run.candidates.values(), key=lambda row: row["bias"]),
             "bias": chosen, "reached": reached,
@@ -176,7 +189,7 @@ def choose_hold(summaries: list[dict]) -> int:
 
 def calibrate_holds(track, checkpoint: str, base, holds, densities, episodes: int, seed: int = 0,
                     max_steps: int = 20_000, target_ratio: float = 1.0, min_bias: float = -3.0, rounds: int = 5,
-                    decision_period: float = 0.1, on_candidate=None) -> dict:
+                    decision_period: float = 0.1, on_candidate=None, max_bias: float = 0.0) -> dict:
     """calibrate_bias for each hold in `holds` (base's hold replaced), the expert driven once; returns the kept
     hold's result (choose_hold) with "holds": every hold's result, and "hold_summaries" in the order given.
     One hold: calibrate_bias's result unchanged."""
@@ -187,7 +200,8 @@ def calibrate_holds(track, checkpoint: str, base, holds, densities, episodes: in
     for hold in holds:
         result = calibrate_bias(track, checkpoint, replace(base, hold=hold), densities, episodes, seed, max_steps,
                                 target_ratio, min_bias, rounds, decision_period,
-                                None if on_candidate is None else (lambda row, h=hold: on_candidate(row, h)), expert)
+                                None if on_candidate is None else (lambda row, h=hold: on_candidate(row, h)), expert,
+                                max_bias)
         expert = result["expert"]["densities"]
         results.append(result)
     if len(results) == 1:

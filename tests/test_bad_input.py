@@ -192,6 +192,8 @@ CASES = [
      "--min-bias must be a number in [-50, 0), got 0", {}),
     ("calibrate target ratio nan", "calibrate --out {out} --checkpoint {model} --target-ratio nan",
      "--target-ratio", {}),
+    ("calibrate max bias -1", "calibrate --out {out} --checkpoint {model} --max-bias -1",
+     "--max-bias must be between 0 and 50, got -1", {}),
     ("calibrate rounds 0", "calibrate --out {out} --checkpoint {model} --rounds 0",
      "--rounds must be at least 1", {}),
     ("calibrate hold list not integers", "calibrate --out {out} --checkpoint {model} --decision-hold 5,x",

@@ -45,6 +45,21 @@ def test_search_never_raises_the_rate_and_says_when_the_bracket_cannot_reach_it(
         search_bias(stubborn, 1.0, min_bias=0.0)
 
 
+def test_search_may_raise_a_rate_under_the_target_up_to_max_bias():
+    ratio = Recorded(lambda b: 0.8 * math.exp(b))  # 0.8x at bias 0; 1x at ln 1.25
+    bias, reached = search_bias(ratio, target_ratio=1.0, min_bias=-3.0, rounds=5, max_bias=2.0)
+    assert reached and ratio.curve(bias) <= 1.0
+    assert math.log(1.25) - 2.0 / 2 ** 5 <= bias <= math.log(1.25)  # within the last bracket's width
+    assert ratio.at[:2] == [0.0, 2.0] and len(ratio.at) == 2 + 5 and -3.0 not in ratio.at
+    low = Recorded(lambda b: 0.1 + 0.1 * b)  # under the target even at max_bias: max_bias itself
+    assert search_bias(low, 1.0, max_bias=2.0) == (2.0, True) and low.at == [0.0, 2.0]
+    with pytest.raises(ValueError, match="non-negative"):
+        search_bias(low, 1.0, max_bias=-1.0)
+    high = Recorded(lambda b: 2.0 * math.exp(b))  # over the target at 0: max_bias plays no part
+    assert search_bias(high, 1.0, max_bias=2.0) == search_bias(Recorded(high.curve), 1.0)
+    assert max(high.at) == 0.0
+
+
 def test_search_on_a_noisy_curve_returns_a_measured_bias_that_met_the_target():
     rng = np.random.default_rng(0)
     for _ in range(50):

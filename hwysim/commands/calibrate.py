@@ -48,6 +48,9 @@ def register(sub) -> None:
     p.add_argument("--target-ratio", type=float, default=1.0,
                    help="the model's lane changes / the expert's to reach, densities pooled (default: 1.0)")
     p.add_argument("--min-bias", type=float, default=-3.0, help="the most negative bias tried (default: -3)")
+    p.add_argument("--max-bias", type=float, default=0.0,
+                   help="the largest positive bias tried when the model's rate is under the target at bias 0 "
+                        "(default: 0: a bias never raises the rate)")
     p.add_argument("--rounds", type=int, default=5, help="halvings of the bias bracket (default: 5)")
     p.add_argument("--decision-period", type=float, default=0.1, help="model decision period, s (default: 0.1)")
     add_decision_flags(p, skip=(*BIAS_FLAGS, "decision_hold"))
@@ -81,7 +84,7 @@ def run(args) -> int:
 
     result = calibrate_holds(track, args.checkpoint, base, holds, densities, args.episodes, args.seed,
                              args.max_steps, args.target_ratio, args.min_bias, args.rounds,
-                             decision_period=args.decision_period, on_candidate=report)
+                             decision_period=args.decision_period, on_candidate=report, max_bias=args.max_bias)
     table = write_calibration(out, result, args.decision_period)
     print(table + "\n")
     chosen = next(c for c in result["candidates"] if c["bias"] == result["bias"])

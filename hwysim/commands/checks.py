@@ -140,6 +140,7 @@ RULES = {
     "target_ratio": Float(0.0, 10.0, low_open=True),  # hwysim calibrate
     "calibration_target": Float(0.0, 10.0, low_open=True),  # hwysim ablation --calibrate
     "min_bias": Float(-50.0, 0.0, high_open=True),
+    "max_bias": Float(0.0, 50.0),
     "rounds": Int(1, 20),
     "lr": Float(0.0, 10.0, low_open=True),
     "val_fraction": Float(0.0, 1.0, high_open=True),
