@@ -52,9 +52,16 @@ def _per_density(result: dict, label: str) -> dict:
     return rows
 
 
+def mean_over_densities(per_density: dict, measure: str) -> float | None:
+    """One measure per episode averaged over the densities (every density has the same episode count); None if
+    a density has none (time to finish where no episode finished)."""
+    values = [row[measure] for row in per_density.values()]
+    return None if any(v is None for v in values) else sum(values) / len(values)
+
+
 def pooled_lane_changes(per_density: dict) -> float:
-    """Lane changes per episode averaged over the densities (every density has the same episode count)."""
-    return sum(row["lane_changes"] for row in per_density.values()) / len(per_density)
+    """Lane changes per episode averaged over the densities."""
+    return mean_over_densities(per_density, "lane_changes")
 
 
 class Calibration:
@@ -147,12 +154,6 @@ def calibrate_bias(track, checkpoint: str, base, densities, episodes: int, seed:
             "decision": replace(base, bias_left=chosen, bias_right=chosen).to_dict()}
 
 
-def _mean_over_densities(densities: dict, measure: str) -> float | None:
-    """The densities' mean of one measure of a candidate (None if a density has none: no episode finished)."""
-    values = [row[measure] for row in densities.values()]
-    return None if any(v is None for v in values) else sum(values) / len(values)
-
-
 def _worst_time_ratio(densities: dict, expert: dict) -> float | None:
     """max over densities of the model's time to finish / the expert's (None where either has none)."""
     ratios = []
@@ -172,8 +173,8 @@ def hold_summary(result: dict) -> dict:
     return {"hold": int(result["decision"]["hold"]), "bias": result["bias"], "reached": result["reached"],
             "ratio": chosen["ratio"],
             "worst_time_ratio": _worst_time_ratio(chosen["densities"], result["expert"]["densities"]),
-            "time_to_finish_s": _mean_over_densities(chosen["densities"], "time_to_finish_s"),
-            "ta_failures": _mean_over_densities(chosen["densities"], "ta_failures")}
+            "time_to_finish_s": mean_over_densities(chosen["densities"], "time_to_finish_s"),
+            "ta_failures": mean_over_densities(chosen["densities"], "ta_failures")}
 
 
 def choose_hold(summaries: list[dict]) -> int:
