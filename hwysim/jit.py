@@ -13,6 +13,35 @@ def hot_kernel(function):
     return njit(cache=True, _nrt=False)(function)
 
 
+def entry_point(dispatcher, args: tuple):
+    """The machine-code entry of the numba `dispatcher` for the types of `args` (compiled, or loaded from the
+    cache, if need be; nothing is run). Calling it skips the dispatcher's typing of every argument on every
+    call, about 15 us for the step's arguments (most of it the SimParams NamedTuple, which numba types field
+    by field): a whole step of a few environments, 7 % of a step of 64 x 51 vehicles. Arguments of other types
+    than `args` are refused by the entry (TypeError), never reinterpreted."""
+    signature = tuple(dispatcher.typeof_pyval(a) for a in args)
+    return dispatcher.compile(signature)
+
+
+class EntryCache:
+    """entry_point of one dispatcher, kept while the objects that fix its arguments' types stay the same.
+
+    `owners`: the objects whose identity fixes the types (a simulator's state, road tables and parameters);
+    replacing any of them, as a test or a benchmark may, makes the next call look the entry up again."""
+
+    def __init__(self, dispatcher):
+        self.dispatcher = dispatcher
+        self.owners: tuple = ()
+        self.entry = None
+
+    def __call__(self, owners: tuple, args: tuple):
+        if self.entry is None or len(owners) != len(self.owners) or \
+                any(a is not b for a, b in zip(owners, self.owners)):
+            self.entry = entry_point(self.dispatcher, args)
+            self.owners = owners
+        return self.entry(*args)
+
+
 
 # Threading layer of the prange kernels: numba's default (OpenMP where numba has it). OpenMP is several times
 # faster than the workqueue layer on a quiet machine (`hwysim bench` key collect_samples_per_s), but when another

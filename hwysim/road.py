@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from hwysim.errors import ConfigError
 from hwysim.jit import hot_kernel
 from hwysim.geometry import CELL_M
 from hwysim.track import TrackArrays
@@ -29,7 +30,9 @@ class RoadTables(NamedTuple):
                                   start heading [rad], its cos, its sin, arc centre x [m], arc centre y [m]
                                   (the centre columns are 0 on straights)]
     zones:       (Z, 2) float64  [zone start s [m], speed limit [m/s]]
-    cells:       (C, 2) int64    [segment, zone] containing s = c * CELL_M
+    cells:       (C, 2) int16    [segment, zone] containing s = c * CELL_M (int16: the table of a 3.5 km
+                                  track is 14 kB and stays in the L1 cache beside an environment's state;
+                                  as int64 it took 55 kB)
     lane_offset: (L,) float64 [m] lateral offset of each lane centre
     ref_length:  float [m]       reference lap length
     """
@@ -48,12 +51,15 @@ def road_tables(arrays: TrackArrays) -> RoadTables:
     radius = np.divide(1.0, kappa, out=np.zeros_like(kappa), where=arc)  # signed [m]
     centre_x = np.where(arc, arrays.seg_x0 - radius * sin0, 0.0)
     centre_y = np.where(arc, arrays.seg_y0 + radius * cos0, 0.0)
+    if max(kappa.shape[0], arrays.zone_s0.shape[0]) > np.iinfo(np.int16).max:
+        raise ConfigError(f"a track may have at most {np.iinfo(np.int16).max} segments and as many speed zones, "
+                          f"got {kappa.shape[0]} and {arrays.zone_s0.shape[0]}")
     return RoadTables(
         segs=np.ascontiguousarray(np.stack([arrays.seg_s0, kappa, arrays.seg_x0, arrays.seg_y0,
                                             arrays.seg_heading0, cos0, sin0, centre_x, centre_y], axis=1),
                                   np.float64),
         zones=np.ascontiguousarray(np.stack([arrays.zone_s0, arrays.zone_limit], axis=1), np.float64),
-        cells=np.ascontiguousarray(np.stack([arrays.cell_segment, arrays.cell_zone], axis=1), np.int64),
+        cells=np.ascontiguousarray(np.stack([arrays.cell_segment, arrays.cell_zone], axis=1), np.int16),
         lane_offset=np.ascontiguousarray(arrays.lane_offset, np.float64),
         ref_length=float(arrays.ref_length),
     )

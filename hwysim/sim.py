@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from hwysim.errors import ConfigError
+from hwysim.jit import EntryCache
 from hwysim.kinematics import refresh_vehicle
 from hwysim.neighbors import resort
 from hwysim.params import SimParams, validate_params
@@ -69,6 +70,11 @@ class BatchSim:
         self.vehicles = vehicle_views(self.state)
         self.ego = ego_views(self.state)
         self.episodes = episode_views(self.state)
+        self._step_batch = EntryCache(step_batch)
+
+    def kernel_owners(self) -> tuple:
+        """The objects whose identity fixes the types of the kernels' arguments (hwysim.jit.EntryCache)."""
+        return self.state, self.road, self.params, self.scratch, self.decision_steps
 
     def _kernel_args(self):
         p, r = self.state, self.road
@@ -133,7 +139,8 @@ class BatchSim:
             self.ego.cmd_lane[:] = cmd_lane
         if cmd_speed is not None:
             self.ego.cmd_speed[:] = cmd_speed
-        step_batch(*self._kernel_args(), self.decision_steps, np.int64(n_substeps), *self.scratch)
+        self._step_batch(self.kernel_owners(),
+                         (*self._kernel_args(), self.decision_steps, np.int64(n_substeps), *self.scratch))
 
     # ------------------------------------------------------------------ views
     @property

@@ -128,8 +128,8 @@ def move_all(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, dt, lookah
         vf[F_S, i] = s
         vf[F_V, i] = v_new
         vf[F_TRAVELLED, i] += ds_ref
-        if vf[F_LC_COOLDOWN, i] > 0.0:
-            vf[F_LC_COOLDOWN, i] -= dt
+        cooldown = vf[F_LC_COOLDOWN, i]
+        vf[F_LC_COOLDOWN, i] = cooldown - dt if cooldown > 0.0 else cooldown
         if vf[F_LC_DURATION, i] > 0.0:
             vf[F_LC_ELAPSED, i] += dt
             if vf[F_LC_ELAPSED, i] >= vf[F_LC_DURATION, i] - 1e-9:

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from hwysim.benchmarks.kernels import (
-    GYM_ROWS, STAGES, Scratch, benchmark_sim, compiled, main, stage_args, state_arrays,
+    GYM_ROWS, STAGES, Scratch, benchmark_sim, main, stage_args, state_arrays,
 )
+from hwysim.jit import entry_point
 from hwysim.params import SimParams
 from hwysim.sim import BatchSim
 from hwysim.track import load_track
@@ -39,7 +40,7 @@ def test_timed_stage_calls_reproduce_the_production_step():
     copy_state = [a.copy() for a in state_arrays(staged)]
     copy_scratch = [a.copy() for a in scratch.arrays()]
     copy_args = stage_args(staged, copy_state, copy_scratch)
-    entries = {name: compiled(stage, copy_args) for name, stage in STAGES.items()}
+    entries = {name: entry_point(stage, copy_args) for name, stage in STAGES.items()}
     args = stage_args(staged, state_arrays(staged), scratch.arrays())
     for step in range(420):
         production.step()

@@ -12,9 +12,11 @@ import hwysim.sim
 import hwysim.spawn
 import hwysim.step
 from hwysim.errors import ConfigError
+from hwysim.jit import EntryCache
 from hwysim.params import SimParams
 from hwysim.sim import BatchSim
 from hwysim.spawn import SPAWN_GAP_M
+from hwysim.step import step_batch
 from hwysim.state import (
     BEHAVIOUR_EGO, CMD_KEEP, CMD_LEFT, CMD_RIGHT, COLLISION_EGO_REAR_END, COLLISION_NONE, DONE_COLLISION, DONE_LAP,
     DONE_RUNNING, DONE_TIMEOUT, EF_CMD_SPEED, EI_CMD_LANE, EI_EVENTS, EV_COLLISION, EV_LAP, EV_TIMEOUT, TA_NONE,
@@ -329,6 +331,13 @@ def test_one_kernel_specialisation_whatever_the_arguments(train_track, monkeypat
                 calls.setdefault(_name, set()).add(tuple(numba.typeof(a) for a in args))
                 return _kernel(*args)
             monkeypatch.setattr(hwysim.sim, name, recorder)
+    entry_call = EntryCache.__call__
+
+    def record_entry(cache, owners, args):  # the step, called through its machine-code entry
+        calls.setdefault(cache.dispatcher.py_func.__name__, set()).add(tuple(numba.typeof(a) for a in args))
+        return entry_call(cache, owners, args)
+    monkeypatch.setattr(EntryCache, "__call__", record_entry)
+    monkeypatch.setattr(hwysim.sim, "step_batch", step_batch)  # EntryCache needs the dispatcher itself
     sim = BatchSim(train_track, 3, params=SimParams(cut_in_share=0, ta_signal_time=2))
     assert sim.params.cut_in_share == 0.0 and sim.params.ta_signal_time == 2.0 and sim.params.max_steps == 20_000
     sim.reset([0], [10.0], env_ids=[1])

@@ -21,9 +21,11 @@ Keys (`hwysim bench`):
   sim_ns_per_vehicle_<stage>        each stage below; ns per vehicle of the running environments, per step
   sim_ns_per_vehicle_sum_of_kernels the stages' sum (observation not included: it is not part of the step)
   sim_ns_per_vehicle_full_step      step_batch(n_substeps=1) on the same states
-  sim_ns_per_vehicle_dispatch       what calling step_batch from Python (BatchSim.step) adds to that: numba's
-                                    typing of the arguments (the stages and the full step above are called
-                                    at their compiled entry, `compiled`, so that they do not include it)
+  sim_ns_per_vehicle_dispatch       what BatchSim.step's way of calling step_batch adds to that (its
+                                    hwysim.jit.EntryCache: the argument tuple and the owners' check; the
+                                    stages and the full step above are called at their machine-code entry,
+                                    hwysim.jit.entry_point, which numba's per-call typing of the arguments,
+                                    about 15 us, would otherwise add to every call)
   sim_ns_per_vehicle_observation    hwysim.observe.Observer.observe() after the step (the policy's input)
   gym_overhead_ns_per_env_<part>    HighwayVectorEnv.step's own work per environment and decision (0.1 s,
                                     5 steps of 20 ms), per part (`GYM_ROWS`); `_total` is the env's step less
@@ -47,6 +49,7 @@ from numba import njit
 from hwysim.benchmarks.gym_overhead import GYM_ROWS, benchmark_gym
 from hwysim.collisions import detect_collisions
 from hwysim.idm import STOPPED_DESIRED_SPEED
+from hwysim.jit import EntryCache, entry_point
 from hwysim.kinematics import refresh_vehicle
 from hwysim.mobil import decide_lane_change
 from hwysim.neighbors import occupied_lane_leaders, resort
@@ -243,15 +246,6 @@ def run_stages(sim: BatchSim, scratch: Scratch) -> None:
         stage(*args)
 
 
-def compiled(dispatcher, args: tuple):
-    """The machine-code entry of `dispatcher` for `args` (compiled on first use): calling it skips numba's
-    argument typing, which costs about 10 us per call for the SimParams NamedTuple alone, more than a stage
-    of a small batch; the full step is called the same way and that cost is reported on its own (dispatch)."""
-    dispatcher(*args)
-    signature = tuple(dispatcher.typeof_pyval(a) for a in args)
-    return dispatcher.overloads[signature].entry_point
-
-
 def _copy_into(targets: list[np.ndarray], sources: list[np.ndarray]) -> None:
     for target, source in zip(targets, sources):
         np.copyto(target, source)
@@ -287,8 +281,11 @@ def benchmark_sim(n_envs: int = 64, vehicles: int = 51, rounds: int = 120, repea
         r = sim.road
         full_args = (*work_state, sim.state.key, r.segs, r.zones, r.cells, r.lane_offset, r.ref_length, sim.params,
                      sim.decision_steps, np.int64(1), *sim.scratch)
-        step_entry = compiled(step_batch, full_args)
-        entries = {name: compiled(stage, work_args) for name, stage in STAGES.items()}  # on the work copies
+        full_owners = (*work_state, sim.road, sim.params, sim.scratch)
+        step_entry = entry_point(step_batch, full_args)
+        through_cache = EntryCache(step_batch)  # as BatchSim.step calls it; looked up here, not in a round
+        through_cache(full_owners, full_args)  # on the work copies, overwritten before every timed call
+        entries = {name: entry_point(stage, work_args) for name, stage in STAGES.items()}
         observer.observe()  # compiled before the rounds (a single timed call per round would include it)
         seconds = {name: [] for name in (*STAGES, "full_step", "dispatch", "observation")}
         vehicle_steps = []
@@ -297,8 +294,8 @@ def benchmark_sim(n_envs: int = 64, vehicles: int = 51, rounds: int = 120, repea
             vehicle_steps.append(int(sim.episodes.count[running].sum()))
             before = [a.copy() for a in state_arrays(sim)]
             seconds["full_step"].append(_timed(lambda: step_entry(*full_args), work_state, before, repeats))
-            through_dispatcher = _timed(lambda: step_batch(*full_args), work_state, before, repeats)
-            seconds["dispatch"].append(max(through_dispatcher - seconds["full_step"][-1], 0.0))
+            through_step = _timed(lambda: through_cache(full_owners, full_args), work_state, before, repeats)
+            seconds["dispatch"].append(max(through_step - seconds["full_step"][-1], 0.0))
             args = stage_args(sim, state_arrays(sim), scratch.arrays())
             for name, stage in STAGES.items():
                 snapshot = [a.copy() for a in state_arrays(sim)] + [a.copy() for a in scratch.arrays()]

@@ -31,6 +31,7 @@ from hwysim.gym.config import EnvConfig
 from hwysim.gym.decision_kernel import advance_decision
 from hwysim.gym.observation import ObservationBuilder
 from hwysim.gym.rules_reward import RuleMeasures
+from hwysim.jit import EntryCache
 from hwysim.observe import Observer
 from hwysim.rng import episode_key, splitmix64
 from hwysim.rollout import EpisodeSpec
@@ -94,6 +95,7 @@ class HighwayCore:
         self.events = np.zeros(e, np.int64)
         self.steps_taken = np.zeros(e, np.int64)  # simulator steps of each environment in the last decision
         self.fused = True  # advance in one numba call (False: one call per step, the recorder's form)
+        self._advance_decision = EntryCache(advance_decision)
         self.seed = 0
         self.specs: list[EpisodeSpec | None] = [None] * e
         self.obs = None  # the simulator's Observation after the last reset / step
@@ -195,11 +197,12 @@ class HighwayCore:
     def _advance_fused(self) -> None:
         """The decision in one call (hwysim/gym/decision_kernel.py): the same state and terms as _advance_per_step."""
         sim, rules = self.sim, self.rules.rules
-        advance_decision(*sim._kernel_args(), sim.decision_steps, np.int64(self.config.decision_steps),
-                         self.cmd_lane, self.cmd_speed, rules.prev_delta, rules.seen_step, rules.followed_lane,
-                         rules.congestion_speed, FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M,
-                         KEEP_RIGHT_REAR_TTC_S, rules.counts, self.rules.dt, self.rules.acc, self.events,
-                         self.steps_taken, *sim.scratch)
+        self._advance_decision(
+            (*sim.kernel_owners(), self.rules, rules),
+            (*sim._kernel_args(), sim.decision_steps, np.int64(self.config.decision_steps), self.cmd_lane,
+             self.cmd_speed, rules.prev_delta, rules.seen_step, rules.followed_lane, rules.congestion_speed,
+             FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S, rules.counts,
+             self.rules.dt, self.rules.acc, self.events, self.steps_taken, *sim.scratch))
         self.tuner.tick(int(self.steps_taken.sum()))
 
     def _advance_per_step(self, stepped: np.ndarray) -> None:
