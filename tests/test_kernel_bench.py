@@ -14,7 +14,7 @@ from hwysim.sim import BatchSim
 from hwysim.track import load_track
 
 SIM_KEYS = [f"sim_ns_per_vehicle_{name}" for name in
-            (*STAGES, "sum_of_kernels", "full_step", "dispatch", "observation")]
+            (*STAGES, "sum_of_kernels", "full_step", "call", "dispatch", "observation")]
 
 
 def _twins(n_envs=4, density=30.0, max_steps=400):

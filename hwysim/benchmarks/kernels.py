@@ -21,6 +21,9 @@ Keys (`hwysim bench`):
   sim_ns_per_vehicle_<stage>        each stage below; ns per vehicle of the running environments, per step
   sim_ns_per_vehicle_sum_of_kernels the stages' sum (observation not included: it is not part of the step)
   sim_ns_per_vehicle_full_step      step_batch(n_substeps=1) on the same states
+  sim_ns_per_vehicle_call           a call at a stage's entry that does nothing (the arguments' unboxing
+                                    and the timer's own reading), taken off each stage's figure and the full step's: the stages are eight
+                                    calls where the step is one, and the call is not any stage's work
   sim_ns_per_vehicle_dispatch       what BatchSim.step's way of calling step_batch adds to that (its
                                     hwysim.jit.EntryCache: the argument tuple and the owners' check; the
                                     stages and the full step above are called at their machine-code entry,
@@ -214,6 +217,14 @@ def stage_collisions(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cell
         ei[EI_EVENTS] |= ev
 
 
+@njit(cache=True)
+def stage_call(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length,
+               params, decision_steps, events, contested, lane_last, leader, gap, left_leader, left_gap):
+    """Nothing, with a stage's arguments: what calling a stage at its entry costs (unboxing 19 arguments, the
+    SimParams NamedTuple among them, about 1.5 us), which is not the stage's work and is taken off each figure."""
+    return
+
+
 STAGES = {  # key suffix -> the stage, in step_env's order
     "incidents": stage_incidents,
     "travel_assist": stage_travel_assist,
@@ -286,8 +297,9 @@ def benchmark_sim(n_envs: int = 64, vehicles: int = 51, rounds: int = 120, repea
         through_cache = EntryCache(step_batch)  # as BatchSim.step calls it; looked up here, not in a round
         through_cache(full_owners, full_args)  # on the work copies, overwritten before every timed call
         entries = {name: entry_point(stage, work_args) for name, stage in STAGES.items()}
+        call_entry = entry_point(stage_call, work_args)
         observer.observe()  # compiled before the rounds (a single timed call per round would include it)
-        seconds = {name: [] for name in (*STAGES, "full_step", "dispatch", "observation")}
+        seconds = {name: [] for name in (*STAGES, "full_step", "dispatch", "observation", "call")}
         vehicle_steps = []
         for _ in range(rounds):
             running = sim.episodes.done == 0
@@ -303,15 +315,18 @@ def benchmark_sim(n_envs: int = 64, vehicles: int = 51, rounds: int = 120, repea
                                             snapshot, repeats))
                 stage(*args)  # the batch itself moves on by this stage
             seconds["observation"].append(_timed(observer.observe, [], [], repeats))
+            seconds["call"].append(_timed(lambda: call_entry(*work_args), [], [], repeats))
             finished = np.flatnonzero(sim.episodes.done)
             if finished.size:  # keep every environment running
                 sim.reset(sim.episodes.episode[finished] + n_envs, density, seed=seed, env_ids=finished)
     finally:
         numba.set_num_threads(previous_threads)
     per_vehicle = lambda name: 1e9 * sum(seconds[name]) / max(sum(vehicle_steps), 1)  # noqa: E731
-    results = {f"sim_ns_per_vehicle_{name}": per_vehicle(name) for name in STAGES}
+    call = per_vehicle("call")  # every stage and the full step is one call at its entry: its cost taken off
+    results = {f"sim_ns_per_vehicle_{name}": max(per_vehicle(name) - call, 0.0) for name in STAGES}
     results["sim_ns_per_vehicle_sum_of_kernels"] = sum(results.values())
-    results["sim_ns_per_vehicle_full_step"] = per_vehicle("full_step")
+    results["sim_ns_per_vehicle_full_step"] = max(per_vehicle("full_step") - call, 0.0)
+    results["sim_ns_per_vehicle_call"] = call
     results["sim_ns_per_vehicle_dispatch"] = per_vehicle("dispatch")
     results["sim_ns_per_vehicle_observation"] = per_vehicle("observation")
     results["sim_kernel_table_envs"] = n_envs
@@ -323,7 +338,7 @@ def benchmark_sim(n_envs: int = 64, vehicles: int = 51, rounds: int = 120, repea
 def format_table(results: dict) -> str:
     lines = ["stage                 ns/vehicle/step   share of full step"]
     full = results["sim_ns_per_vehicle_full_step"]
-    for name in (*STAGES, "sum_of_kernels", "full_step", "dispatch", "observation"):
+    for name in (*STAGES, "sum_of_kernels", "full_step", "call", "dispatch", "observation"):
         value = results[f"sim_ns_per_vehicle_{name}"]
         lines.append(f"{name:<22}{value:>12.1f}{100.0 * value / full:>16.1f} %")
     if "gym_sim_ns_per_env_substeps" in results:
