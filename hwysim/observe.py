@@ -71,17 +71,40 @@ class Observation(NamedTuple):
     obj_distance: np.ndarray
 
 
-def allocate_observation(n_envs: int, n_objects: int = N_OBJECTS) -> Observation:
+class ObservationBuffers(NamedTuple):
+    """What observe_batch writes, laid out so that every Observation field is a contiguous view of it (the
+    observation needs no copy after the kernel). E environments, K objects.
+
+    ego_f:     (4, E) float64   [x [m], y [m], heading [rad], speed limit [m/s]]
+    ego_lane:  (E,) int64       lane id under the ego, 1 = rightmost
+    obj_f:     (5, E, K) float64 [speed [m/s], x [m], y [m], length [m], distance [m]]
+    obj_i:     (2, E, K) int64   [lane id, slot (-1 where invalid)]
+    obj_valid: (E, K) bool
+    """
+
+    ego_f: np.ndarray
+    ego_lane: np.ndarray
+    obj_f: np.ndarray
+    obj_i: np.ndarray
+    obj_valid: np.ndarray
+
+
+def allocate_observation(n_envs: int, n_objects: int = N_OBJECTS) -> tuple:
+    """(Observation, ObservationBuffers): the buffers the kernel fills and an Observation whose fields are views
+    of them (filled in place)."""
     e, k = n_envs, n_objects
-    return Observation(
-        ego_speed=np.zeros(e), speed_limit=np.zeros(e), lane_id=np.zeros(e, np.int64),
+    b = ObservationBuffers(ego_f=np.zeros((4, e)), ego_lane=np.zeros(e, np.int64), obj_f=np.zeros((5, e, k)),
+                           obj_i=np.zeros((2, e, k), np.int64), obj_valid=np.zeros((e, k), np.bool_))
+    b.obj_i[1] = -1
+    obs = Observation(
+        ego_speed=np.zeros(e), speed_limit=b.ego_f[3], lane_id=b.ego_lane,
         left_available=np.zeros(e, np.bool_), right_available=np.zeros(e, np.bool_),
         ta_state=np.zeros(e, np.int64), ta_dir=np.zeros(e, np.int64), ta_time=np.zeros(e),
-        ego_x=np.zeros(e), ego_y=np.zeros(e), ego_heading=np.zeros(e),
-        obj_speed=np.zeros((e, k)), obj_x=np.zeros((e, k)), obj_y=np.zeros((e, k)),
-        obj_lane_id=np.zeros((e, k), np.int64), obj_length=np.zeros((e, k)), obj_valid=np.zeros((e, k), np.bool_),
-        obj_slot=np.full((e, k), -1, np.int64), obj_distance=np.zeros((e, k)),
+        ego_x=b.ego_f[0], ego_y=b.ego_f[1], ego_heading=b.ego_f[2],
+        obj_speed=b.obj_f[0], obj_x=b.obj_f[1], obj_y=b.obj_f[2], obj_lane_id=b.obj_i[0], obj_length=b.obj_f[3],
+        obj_valid=b.obj_valid, obj_slot=b.obj_i[1], obj_distance=b.obj_f[4],
     )
+    return obs, b
 
 
 @hot_kernel
@@ -150,23 +173,23 @@ def arc_cutoff_m(road, range_m: float, lane_width: float) -> float:
 
 @hot_kernel
 def observe_env(vf, vi, ef, ei, segs, zones, cells, lane_offset, lane_width, ref_length, range_m, cutoff_m,
-                ego_row, obj_rows, obj_int_rows, obj_valid, e):
-    """Fill observation row e. ego_row: (8,) float scratch results; obj_rows (5, K) float: speed, x, y,
-    length, distance; obj_int_rows (2, K) int: lane id, slot; obj_valid (K,) bool. Distances ascend.
-    cutoff_m [m]: arc_cutoff_m for range_m (vehicles farther along the reference line are skipped)."""
-    n_objects = obj_valid.shape[0]
+                ego_f, ego_lane, obj_f, obj_i, obj_valid, e):
+    """Fill observation row e of ObservationBuffers' arrays (ego_f, ego_lane, obj_f, obj_i, obj_valid).
+    Distances ascend. cutoff_m [m]: arc_cutoff_m for range_m (vehicles farther along the reference line are
+    skipped)."""
+    n_objects = obj_valid.shape[1]
     count = ei[EI_COUNT]
     ex, ey, eh = vehicle_pose(vf, vi, segs, cells, lane_offset, ref_length, EGO)
     cos_h = np.cos(eh)
     sin_h = np.sin(eh)
-    ego_row[0] = ex
-    ego_row[1] = ey
-    ego_row[2] = eh
+    ego_f[0, e] = ex
+    ego_f[1, e] = ey
+    ego_f[2, e] = eh
     limit, _, _ = limit_ahead(zones, cells, ref_length, vf[0, EGO])
-    ego_row[3] = limit
-    ego_row[4] = lane_under(lane_offset, lane_width, vf[F_D, EGO]) + 1
+    ego_f[3, e] = limit
+    ego_lane[e] = lane_under(lane_offset, lane_width, vf[F_D, EGO]) + 1
     n_found = 0
-    distances = obj_rows[4]
+    distances = obj_f[4, e]
     s_ego = vf[F_S, EGO]
     for i in range(1, count):
         separation = abs(vf[F_S, i] - s_ego)
@@ -187,36 +210,35 @@ def observe_env(vf, vi, ef, ei, segs, zones, cells, lane_offset, lane_width, ref
         while q > 0 and distances[q - 1] > dist:
             if q < n_objects:
                 for row in range(5):
-                    obj_rows[row, q] = obj_rows[row, q - 1]
-                obj_int_rows[0, q] = obj_int_rows[0, q - 1]
-                obj_int_rows[1, q] = obj_int_rows[1, q - 1]
+                    obj_f[row, e, q] = obj_f[row, e, q - 1]
+                obj_i[0, e, q] = obj_i[0, e, q - 1]
+                obj_i[1, e, q] = obj_i[1, e, q - 1]
             q -= 1
-        obj_rows[0, q] = vf[F_V, i]
-        obj_rows[1, q] = cos_h * dx + sin_h * dy
-        obj_rows[2, q] = -sin_h * dx + cos_h * dy
-        obj_rows[3, q] = vf[F_LENGTH, i]
-        obj_rows[4, q] = dist
-        obj_int_rows[0, q] = lane_under(lane_offset, lane_width, vf[F_D, i]) + 1
-        obj_int_rows[1, q] = i
+        obj_f[0, e, q] = vf[F_V, i]
+        obj_f[1, e, q] = cos_h * dx + sin_h * dy
+        obj_f[2, e, q] = -sin_h * dx + cos_h * dy
+        obj_f[3, e, q] = vf[F_LENGTH, i]
+        obj_f[4, e, q] = dist
+        obj_i[0, e, q] = lane_under(lane_offset, lane_width, vf[F_D, i]) + 1
+        obj_i[1, e, q] = i
         if n_found < n_objects:
             n_found += 1
     for q in range(n_objects):
-        obj_valid[q] = q < n_found
+        obj_valid[e, q] = q < n_found
         if q >= n_found:
             for row in range(5):
-                obj_rows[row, q] = 0.0
-            obj_int_rows[0, q] = 0
-            obj_int_rows[1, q] = -1
+                obj_f[row, e, q] = 0.0
+            obj_i[0, e, q] = 0
+            obj_i[1, e, q] = -1
 
 
 @njit(cache=True, parallel=True)
 def observe_batch(vehicle_f, vehicle_i, env_f, env_i, segs, zones, cells, lane_offset, lane_width, ref_length,
-                  range_m, cutoff_m, ego_f, obj_f, obj_i, obj_valid):
-    """ego_f (E, 8) float; obj_f (E, 5, K) float [speed, x, y, length, distance]; obj_i (E, 2, K) int
-    [lane id, slot]; obj_valid (E, K) bool. See observe() for the named result."""
+                  range_m, cutoff_m, ego_f, ego_lane, obj_f, obj_i, obj_valid):
+    """Every environment's row of ObservationBuffers' arrays. See observe() for the named result."""
     for e in prange(env_i.shape[0]):
         observe_env(vehicle_f[e], vehicle_i[e], env_f[e], env_i[e], segs, zones, cells, lane_offset, lane_width,
-                    ref_length, range_m, cutoff_m, ego_f[e], obj_f[e], obj_i[e], obj_valid[e], e)
+                    ref_length, range_m, cutoff_m, ego_f, ego_lane, obj_f, obj_i, obj_valid, e)
 
 
 class Observer:
@@ -226,34 +248,18 @@ class Observer:
         self.sim = sim
         self.range_m = float(range_m)
         self.cutoff_m = arc_cutoff_m(sim.road, self.range_m, float(sim.arrays.lane_width))  # [m]
-        e = sim.n_envs
-        self._ego_f = np.zeros((e, 8))
-        self._obj_f = np.zeros((e, 5, n_objects))
-        self._obj_i = np.zeros((e, 2, n_objects), np.int64)
-        self.obs = allocate_observation(e, n_objects)
+        self.obs, self.buffers = allocate_observation(sim.n_envs, n_objects)
 
     def observe(self) -> Observation:
-        sim, r, o = self.sim, self.sim.road, self.obs
+        sim, r, o, b = self.sim, self.sim.road, self.obs, self.buffers
         observe_batch(sim.state.vehicle_f, sim.state.vehicle_i, sim.state.env_f, sim.state.env_i, r.segs, r.zones,
                       r.cells, r.lane_offset, float(sim.arrays.lane_width), r.ref_length, self.range_m,
-                      self.cutoff_m, self._ego_f, self._obj_f, self._obj_i, o.obj_valid)
+                      self.cutoff_m, b.ego_f, b.ego_lane, b.obj_f, b.obj_i, b.obj_valid)
         n_lanes = sim.track.n_lanes
         o.ego_speed[:] = sim.vehicles.v[:, EGO]
-        o.ego_x[:] = self._ego_f[:, 0]
-        o.ego_y[:] = self._ego_f[:, 1]
-        o.ego_heading[:] = self._ego_f[:, 2]
-        o.speed_limit[:] = self._ego_f[:, 3]
-        o.lane_id[:] = self._ego_f[:, 4]
-        o.left_available[:] = o.lane_id < n_lanes
-        o.right_available[:] = o.lane_id > 1
+        np.less(o.lane_id, n_lanes, out=o.left_available)
+        np.greater(o.lane_id, 1, out=o.right_available)
         o.ta_state[:] = sim.state.env_i[:, EI_TA_STATE]
         o.ta_dir[:] = sim.state.env_i[:, EI_TA_DIR]
         o.ta_time[:] = sim.state.env_f[:, EF_TA_TIME]
-        o.obj_speed[:] = self._obj_f[:, 0]
-        o.obj_x[:] = self._obj_f[:, 1]
-        o.obj_y[:] = self._obj_f[:, 2]
-        o.obj_length[:] = self._obj_f[:, 3]
-        o.obj_distance[:] = self._obj_f[:, 4]
-        o.obj_lane_id[:] = self._obj_i[:, 0]
-        o.obj_slot[:] = self._obj_i[:, 1]
         return o
