@@ -27,6 +27,7 @@ from numba import njit
 
 from hwysim.cpu import numba_thread_tuner
 from hwysim.errors import ConfigError
+from hwysim.gym.bookkeeping import decision_outcome, discrete_commands
 from hwysim.gym.config import EnvConfig
 from hwysim.gym.decision_kernel import advance_decision
 from hwysim.gym.observation import ObservationBuilder
@@ -38,7 +39,7 @@ from hwysim.rollout import EpisodeSpec
 from hwysim.rules import FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S
 from hwysim.sim import DEFAULT_BEHAVIOUR_MIX, BatchSim
 from hwysim.state import (
-    CMD_KEEP, CMD_LEFT, CMD_RIGHT, DONE_COLLISION, DONE_LAP, DONE_TIMEOUT, EGO_FAULT_KINDS,
+    CMD_KEEP, CMD_LEFT, CMD_RIGHT, DONE_COLLISION, EGO_FAULT_KINDS,
 )
 from hwysim.track import TrackError, load_track
 
@@ -162,13 +163,12 @@ class HighwayCore:
         limit = self.obs.speed_limit
         if c.action == "discrete":
             a = np.asarray(actions)
-            if a.shape != (e,) or not np.issubdtype(a.dtype, np.integer) or a.min() < 0 or a.max() > 4:
+            if a.shape != (e,) or not np.issubdtype(a.dtype, np.integer) or not discrete_commands(
+                    a.astype(np.int64, copy=False), self.offset, limit, float(c.speed_step_mps),
+                    -float(c.max_below_limit_mps), float(c.max_above_limit_mps), DISCRETE_COMMAND,
+                    DISCRETE_OFFSET_SIGN, self.cmd_lane, self.cmd_speed):
                 raise ConfigError(f"discrete actions must be {e} integers in 0..4 (LANE_LEFT, IDLE, LANE_RIGHT, "
                                   f"FASTER, SLOWER), got {np.asarray(actions)!r}")
-            self.offset = np.clip(self.offset + DISCRETE_OFFSET_SIGN[a] * c.speed_step_mps,
-                                  -c.max_below_limit_mps, c.max_above_limit_mps)
-            self.cmd_lane[:] = DISCRETE_COMMAND[a]
-            self.cmd_speed[:] = np.maximum(limit + self.offset, 0.0)
         else:
             a = np.asarray(actions, dtype=np.float64)
             if a.shape != (e, 2) or not np.isfinite(a).all():
@@ -233,22 +233,17 @@ class HighwayCore:
         environments not in `stepped` get zeros and False."""
         sim, ep, w = self.sim, self.sim.episodes, self.config.rewards
         e = self.n_envs
-        was = np.zeros(e, bool)
-        was[stepped] = True
-        progress = np.where(was, sim.vehicles.travelled[:, 0] - self.travelled0, 0.0)
-        reason = ep.done_reason
-        ended = was & (ep.done != 0)
-        collision = ended & (reason == DONE_COLLISION)
-        fault = _ego_fault(ep.collision_kind)
+        progress, reward = np.empty(e), np.empty(e)
+        terminated, truncated = np.empty(e, bool), np.empty(e, bool)
+        decision_outcome(sim.state.vehicle_f, ep.done, ep.done_reason, ep.collision_kind,
+                         np.asarray(stepped, np.int64), self.travelled0, terms["speed_error_m"],
+                         terms["keep_right_s"], terms["right_passes"], terms["lane_changes"], float(w.progress),
+                         float(w.speed_error), float(w.keep_right), float(w.right_pass), float(w.lane_change),
+                         float(w.collision_ego_fault), float(w.collision_not_ego_fault), progress, reward,
+                         terminated, truncated)
         terms = dict(progress_m=progress, **terms)
-        reward = (w.progress * progress - w.speed_error * terms["speed_error_m"]
-                  - w.keep_right * terms["keep_right_s"] - w.right_pass * terms["right_passes"]
-                  - w.lane_change * terms["lane_changes"]
-                  - w.collision_ego_fault * (collision & fault) - w.collision_not_ego_fault * (collision & ~fault))
-        terminated = ended & ((reason == DONE_COLLISION) | (reason == DONE_LAP))
-        truncated = ended & (reason == DONE_TIMEOUT)
         if self.recorder is not None:
-            self._end_recordings(np.flatnonzero(ended))
+            self._end_recordings(np.flatnonzero(terminated | truncated))
         return reward, terminated, truncated, terms
 
     def build(self, started, stepped) -> dict:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
+from hwysim.gym.bookkeeping import observation_rows
 from hwysim.gym.config import EGO_FIELDS, HISTORY_FRAMES, HISTORY_SPACING_S, OBJECT_FIELDS, SIM_DT_S, EnvConfig
 from hwysim.observe import N_OBJECTS
 from hwysim.raster import IMAGE_COLS, IMAGE_ROWS, render_lane_images
@@ -49,17 +50,17 @@ def observation_space(config: EnvConfig) -> spaces.Dict:
     return spaces.Dict(out)
 
 
-def ego_rows(obs, set_speed: np.ndarray) -> np.ndarray:
-    """(E, 12) float32 in the order of EGO_FIELDS."""
-    return np.stack([obs.ego_speed, obs.speed_limit, obs.lane_id, obs.left_available, obs.right_available,
-                     obs.ta_state, obs.ta_dir, obs.ta_time, obs.ego_x, obs.ego_y, obs.ego_heading, set_speed],
-                    axis=1).astype(np.float32)
-
-
-def object_rows(obs) -> np.ndarray:
-    """(E, 20, 5) float32 in the order of OBJECT_FIELDS; absent slots are zeros."""
-    return np.stack([obs.obj_speed, obs.obj_x, obs.obj_y, obs.obj_lane_id, obs.obj_length],
-                    axis=2).astype(np.float32)
+def observation_arrays(obs, set_speed: np.ndarray) -> tuple:
+    """Fresh (ego (E, 12) float32 in the order of EGO_FIELDS, objects (E, 20, 5) float32 in the order of
+    OBJECT_FIELDS (absent slots zeros), objects_mask (E, 20) int8) from the simulator's Observation."""
+    e, k = obs.ego_speed.shape[0], obs.obj_valid.shape[1]
+    ego, objects, mask = np.empty((e, N_EGO), np.float32), np.empty((e, k, N_OBJ_FIELDS), np.float32), \
+        np.empty((e, k), np.int8)
+    observation_rows(obs.ego_speed, obs.speed_limit, obs.lane_id, obs.left_available, obs.right_available,
+                     obs.ta_state, obs.ta_dir, obs.ta_time, obs.ego_x, obs.ego_y, obs.ego_heading,
+                     np.ascontiguousarray(set_speed, np.float64), obs.obj_speed, obs.obj_x, obs.obj_y,
+                     obs.obj_lane_id, obs.obj_length, obs.obj_valid, ego, objects, mask)
+    return ego, objects, mask
 
 
 class ObservationBuilder:
@@ -87,9 +88,7 @@ class ObservationBuilder:
     def build(self, obs, set_speed: np.ndarray, started: np.ndarray, stepped: np.ndarray) -> dict:
         """The batched observation dict. started: (n,) environments whose episode just started (history
         cleared); stepped: (m,) environments that took a decision step (history advanced)."""
-        ego = ego_rows(obs, set_speed)
-        objects = object_rows(obs)
-        mask = obs.obj_valid.astype(np.int8)
+        ego, objects, mask = observation_arrays(obs, set_speed)
         image = self.images(obs) if self.want_images else None
         out = {}
         if "ego" in self.keys:
