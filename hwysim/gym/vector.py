@@ -44,11 +44,16 @@ def check_render_mode(render_mode) -> None:
 
 
 def _with_masks(info: dict) -> dict:
-    """Gymnasium's vector info layout: every key also as '_key', a (E,) mask (all environments here)."""
+    """Gymnasium's vector info layout: every key also as '_key', a (E,) mask (all environments here). The masks
+    are the rows of one array, allocated at once (one allocation per key cost more than the rest of this), each
+    row its own memory."""
     out = {}
-    for key, value in info.items():
+    if not info:
+        return out
+    masks = np.ones((len(info), next(iter(info.values())).shape[0]), bool)
+    for row, (key, value) in enumerate(info.items()):
         out[key] = value
-        out["_" + key] = np.ones(value.shape[0], bool)
+        out["_" + key] = masks[row]
     return out
 
 
