@@ -27,14 +27,17 @@ class EntryCache:
     """entry_point of one dispatcher, kept while the objects that fix its arguments' types stay the same.
 
     `owners`: the objects whose identity fixes the types (a simulator's state, road tables and parameters);
-    replacing any of them, as a test or a benchmark may, makes the next call look the entry up again."""
+    replacing any of them, as a test or a benchmark may, makes the next call look the entry up again. Under
+    NUMBA_DISABLE_JIT=1 the "dispatcher" is the plain Python function, which is called as it is."""
 
     def __init__(self, dispatcher):
         self.dispatcher = dispatcher
         self.owners: tuple = ()
-        self.entry = None
+        self.entry = None if hasattr(dispatcher, "typeof_pyval") else dispatcher  # plain Python: no lookup
 
     def __call__(self, owners: tuple, args: tuple):
+        if self.entry is self.dispatcher:
+            return self.dispatcher(*args)
         if self.entry is None or len(owners) != len(self.owners) or \
                 any(a is not b for a, b in zip(owners, self.owners)):
             self.entry = entry_point(self.dispatcher, args)
