@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hwysim.gym import HighwayVectorEnv
-from hwysim.gym.bookkeeping import decision_outcome, discrete_commands, observation_rows
+from hwysim.gym.bookkeeping import decision_outcome, discrete_commands
 from hwysim.gym.config import EnvConfig, RewardWeights
 from hwysim.gym.core import DISCRETE_COMMAND, DISCRETE_OFFSET_SIGN
 from hwysim.state import (
@@ -118,7 +118,7 @@ def test_vector_env_bookkeeping_equals_the_numpy_forms_over_episodes():
     core = envs.core
     seen = {"ended": 0, "objects": 0}
     captured = {}
-    outcome, build = core.outcome, core.build
+    outcome = core.outcome
 
     def outcome_spy(stepped, terms):
         captured["before"] = (core.sim.state.vehicle_f.copy(), core.travelled0.copy(), np.array(stepped),
