@@ -88,24 +88,31 @@ def test_vector_env_decision_through_its_entry_matches_the_per_step_form():
     per_step.close()
 
 
+def _steps_and_decisions(track) -> dict:
+    """40 steps of a 2-environment simulator and 8 decisions of a 2-environment vector env: their states and
+    rewards (run here, and in a NUMBA_DISABLE_JIT=1 subprocess by _NOJIT_SCRIPT)."""
+    sim = BatchSim(track, 2, max_density_per_km=8.0)
+    sim.reset(np.arange(2), np.array([5.0, 8.0]), seed=3)
+    for _ in range(40):
+        sim.step()
+    envs = HighwayVectorEnv(2, EnvConfig(density_min=5.0, density_max=8.0))
+    envs.reset(seed=1)
+    rewards = [envs.step(np.array([k % 5, (k + 2) % 5]))[1] for k in range(8)]
+    envs.close()
+    return {"vehicle_f": sim.state.vehicle_f, "env_vehicle_f": envs.sim.state.vehicle_f,
+            "rewards": np.array(rewards)}
+
+
 _NOJIT_SCRIPT = """
 import sys
 import numba
 import numpy as np
-from hwysim.gym import HighwayVectorEnv
-from hwysim.gym.config import EnvConfig
-from hwysim.sim import BatchSim
 from hwysim.step import step_batch
 from hwysim.track import load_track
 assert numba.config.DISABLE_JIT and not hasattr(step_batch, "signatures")  # plain Python
-sim = BatchSim(load_track("train"), 2, max_density_per_km=8.0)
-sim.reset(np.arange(2), np.array([5.0, 8.0]), seed=3)
-for _ in range(40):
-    sim.step()
-envs = HighwayVectorEnv(2, EnvConfig(density_min=5.0, density_max=8.0))
-envs.reset(seed=1)
-rewards = [envs.step(np.array([k % 5, (k + 2) % 5]))[1] for k in range(8)]
-np.savez(sys.argv[1], vehicle_f=sim.state.vehicle_f, env_vehicle_f=envs.sim.state.vehicle_f, rewards=np.array(rewards))
+sys.path.insert(0, sys.argv[2])
+from test_entry_point import _steps_and_decisions
+np.savez(sys.argv[1], **_steps_and_decisions(load_track("train")))
 """
 
 
@@ -113,20 +120,10 @@ def test_the_pure_python_path_still_steps(tmp_path, train_track):
     """NUMBA_DISABLE_JIT=1 (debugging in plain Python): the step and the vector env's decision have no entry to
     look up and are called as the functions they are, with the compiled path's results."""
     env = dict(os.environ, NUMBA_DISABLE_JIT="1")
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
-    subprocess.run([sys.executable, "-c", _NOJIT_SCRIPT, str(tmp_path / "out.npz")], check=True, env=env,
+    tests = os.path.dirname(os.path.abspath(__file__))
+    env["PYTHONPATH"] = os.path.dirname(tests) + os.pathsep + env.get("PYTHONPATH", "")
+    subprocess.run([sys.executable, "-c", _NOJIT_SCRIPT, str(tmp_path / "out.npz"), tests], check=True, env=env,
                    timeout=300)
     plain = np.load(tmp_path / "out.npz")
-    sim = BatchSim(train_track, 2, max_density_per_km=8.0)
-    sim.reset(np.arange(2), np.array([5.0, 8.0]), seed=3)
-    for _ in range(40):
-        sim.step()
-    envs = HighwayVectorEnv(2, EnvConfig(density_min=5.0, density_max=8.0))
-    envs.reset(seed=1)
-    rewards = [envs.step(np.array([k % 5, (k + 2) % 5]))[1] for k in range(8)]
-    np.testing.assert_array_equal(plain["vehicle_f"], sim.state.vehicle_f)
-    np.testing.assert_array_equal(plain["env_vehicle_f"], envs.sim.state.vehicle_f)
-    np.testing.assert_array_equal(plain["rewards"], np.array(rewards))
-    envs.close()
-
+    for name, compiled in _steps_and_decisions(train_track).items():
+        np.testing.assert_array_equal(plain[name], compiled, err_msg=name)

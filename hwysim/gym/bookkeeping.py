@@ -15,7 +15,6 @@ from numba import njit
 from hwysim.state import DONE_COLLISION, DONE_LAP, DONE_TIMEOUT, EGO, EGO_FAULT_KINDS, F_TRAVELLED
 
 EGO_FAULT_A, EGO_FAULT_B = EGO_FAULT_KINDS  # the two collision kinds that are the ego's fault
-assert len(EGO_FAULT_KINDS) == 2
 
 
 @njit(cache=True)
