@@ -20,7 +20,7 @@ from hwysim.track import TrackArrays
 # columns of RoadTables.segs / .zones / .cells
 SEG_S0, SEG_KAPPA, SEG_X0, SEG_Y0, SEG_HEADING0, SEG_COS0, SEG_SIN0, SEG_CX, SEG_CY = 0, 1, 2, 3, 4, 5, 6, 7, 8
 ZONE_S0, ZONE_LIMIT = 0, 1
-CELL_SEGMENT, CELL_ZONE = 0, 1
+CELL_SEGMENT, CELL_ZONE, CELL_PLAIN = 0, 1, 2
 
 
 class RoadTables(NamedTuple):
@@ -30,9 +30,11 @@ class RoadTables(NamedTuple):
                                   start heading [rad], its cos, its sin, arc centre x [m], arc centre y [m]
                                   (the centre columns are 0 on straights)]
     zones:       (Z, 2) float64  [zone start s [m], speed limit [m/s]]
-    cells:       (C, 2) int16    [segment, zone] containing s = c * CELL_M (int16: the table of a 3.5 km
-                                  track is 14 kB and stays in the L1 cache beside an environment's state;
-                                  as int64 it took 55 kB)
+    cells:       (C, 3) int16    [segment, zone] containing s = c * CELL_M, and 1 where the cell is plain
+                                  (hwysim.kinematics.plain_cells: its curvature and desired speed need no
+                                  search), else 0
+                                  (int16: the table of a 3.5 km track is 21 kB and stays in the L1 cache
+                                  beside an environment's state; as int64 it took 55 kB for two columns)
     lane_offset: (L,) float64 [m] lateral offset of each lane centre
     ref_length:  float [m]       reference lap length
     """
@@ -44,7 +46,12 @@ class RoadTables(NamedTuple):
     ref_length: float
 
 
-def road_tables(arrays: TrackArrays) -> RoadTables:
+def road_tables(arrays: TrackArrays, plain: np.ndarray | None = None) -> RoadTables:
+    """The step's tables of a track. plain (C,) int16: the CELL_PLAIN column (hwysim.kinematics.plain_cells, for
+    the simulator's zone_lookahead_brake); None: no cell plain (every look-up searches; tables for look-ups
+    only, or the reference the plain cells are tested against)."""
+    if plain is None:
+        plain = np.zeros(arrays.cell_segment.shape[0], np.int16)
     kappa = arrays.seg_curvature
     cos0, sin0 = np.cos(arrays.seg_heading0), np.sin(arrays.seg_heading0)
     arc = kappa != 0.0
@@ -59,7 +66,8 @@ def road_tables(arrays: TrackArrays) -> RoadTables:
                                             arrays.seg_heading0, cos0, sin0, centre_x, centre_y], axis=1),
                                   np.float64),
         zones=np.ascontiguousarray(np.stack([arrays.zone_s0, arrays.zone_limit], axis=1), np.float64),
-        cells=np.ascontiguousarray(np.stack([arrays.cell_segment, arrays.cell_zone], axis=1), np.int16),
+        cells=np.ascontiguousarray(np.stack([arrays.cell_segment, arrays.cell_zone,
+                                             plain], axis=1), np.int16),
         lane_offset=np.ascontiguousarray(arrays.lane_offset, np.float64),
         ref_length=float(arrays.ref_length),
     )

@@ -15,7 +15,7 @@ import numpy as np
 
 from hwysim.errors import ConfigError
 from hwysim.jit import EntryCache
-from hwysim.kinematics import refresh_vehicle
+from hwysim.kinematics import plain_cells, refresh_vehicle
 from hwysim.neighbors import resort
 from hwysim.params import SimParams, validate_params
 from hwysim.poses import vehicle_poses
@@ -60,7 +60,8 @@ class BatchSim:
         self.params = SimParams(**{name: value if name == "max_steps" else float(value)
                                    for name, value in self.params._asdict().items()})
         self.arrays = track.arrays
-        self.road = road_tables(self.arrays)
+        # params are fixed from here on: the plain cells of the road and decision_steps derive from them
+        self.road = road_tables(self.arrays, plain_cells(self.arrays, self.params.zone_lookahead_brake))
         self.n_envs = int(n_envs)
         self.max_density_per_km = float(max_density_per_km)
         self.capacity = int(np.floor(max_density_per_km * track.ref_length_m / 1000.0 + 0.5)) + 1

@@ -435,6 +435,54 @@ def test_lookahead_limit_without_a_branch_equals_the_branching_form(track_name):
     assert lowered > 100  # the look-ahead is exercised
 
 
+@pytest.mark.parametrize("track_name", ["train", "eval"])
+@pytest.mark.parametrize("brake", [P.zone_lookahead_brake, 0.3, 3.0])
+def test_plain_cells_hold_what_the_searches_give(track_name, brake):
+    """Where kinematics.plain_cells marks a cell, the step reads the curvature and the limit from the cell's
+    segment and zone: they must be kappa_at's and limit_with_lookahead's (that brake) at the cell's start,
+    middle and last double, bit for bit; the cells around a zone start or a segment joint are not plain."""
+    from hwysim.kinematics import limit_with_lookahead, plain_cells
+    from hwysim.road import CELL_PLAIN, road_tables
+    from hwysim.track import load_track
+
+    arrays = load_track(track_name).arrays
+    r = road_tables(arrays, plain_cells(arrays, brake))
+    plain = np.flatnonzero(r.cells[:, CELL_PLAIN])
+    assert 0.5 * r.cells.shape[0] < plain.size < r.cells.shape[0]
+    for c in plain:
+        segment, zone = r.cells[c, 0], r.cells[c, 1]
+        for s in (float(c), c + 0.5, np.nextafter(c + 1.0, 0.0)):
+            if s >= r.ref_length:
+                continue
+            assert kappa_at(r.segs, r.cells, r.ref_length, s) == r.segs[segment, 1], (c, s)
+            assert limit_with_lookahead(r.zones, r.cells, r.ref_length, brake, s) == r.zones[zone, 1], (c, s)
+    straddled = [int(start) for start in list(r.zones[1:, 0]) + list(r.segs[1:, 0]) if start != int(start)]
+    assert straddled and not r.cells[straddled, CELL_PLAIN].any()  # a cell holding a zone start or a joint
+    assert (plain_cells(arrays, 0.3) <= plain_cells(arrays, 3.0)).all()  # a softer brake looks farther ahead
+
+
+@pytest.mark.parametrize("track_name", ["train", "eval"])
+@pytest.mark.parametrize("brake", [P.zone_lookahead_brake, 0.3])
+def test_plain_cells_leave_the_simulation_bit_for_bit(track_name, brake):
+    """The simulator with its plain cells and the same simulator searching every cell (no plain column):
+    the same state after 600 steps of dense traffic with lane changes, bit for bit."""
+    from hwysim.road import CELL_PLAIN, road_tables
+    from hwysim.track import load_track
+
+    track = load_track(track_name)
+    sims = [BatchSim(track, 4, max_density_per_km=35.0, params=P._replace(zone_lookahead_brake=brake))
+            for _ in range(2)]
+    sims[1].road = road_tables(track.arrays)  # no cell plain
+    assert sims[0].road.cells[:, CELL_PLAIN].any() and not sims[1].road.cells[:, CELL_PLAIN].any()
+    for sim in sims:
+        sim.reset(np.arange(4), np.array([10.0, 20.0, 30.0, 35.0]), seed=5)
+        for _ in range(6):
+            sim.step(n_substeps=100)
+    for a, b in zip(sims[0].state, sims[1].state):
+        np.testing.assert_array_equal(a, b)
+    assert sims[0].vehicles.v[:, 1:].std() > 1.0  # the traffic moved at varied speeds
+
+
 def test_desired_speed_is_factor_times_limit_with_lookahead(train_track):
     """Traffic v_desired = factor x min(limit, sqrt(next_limit^2 + 2 b max(d - 20 m, 0))) where the next zone
     is slower (the lower limit is planned for 20 m before the zone start)."""
