@@ -26,6 +26,8 @@ traffic through them):
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from hwysim.collisions import MIN_LANE_SCALE
@@ -41,6 +43,29 @@ DRAW_CUT_IN = np.int64(0)
 DRAW_RISKY = np.int64(1)
 DRAW_COMPETE = np.int64(2)
 UNSAFE = -1.0e9  # incentive of a change that is not safe
+
+
+class MobilParams(NamedTuple):
+    """The SimParams fields mobil_target_lane and lane_change_incentive read, under the same names (so
+    vehicle_idm and european_idm take either). Those two are not inlined into their callers, and numba passes a
+    NamedTuple by value: SimParams' 55 fields were copied at every call, several times per decision."""
+    idm_accel: float
+    idm_comfort_brake: float
+    idm_min_gap: float
+    max_brake: float
+    acc_time_gap: float
+    congestion_speed: float
+    mobil_politeness: float
+    mobil_threshold: float
+    mobil_keep_right_bias: float
+
+
+@hot_kernel
+def mobil_params(params):
+    """The MobilParams of SimParams params."""
+    return MobilParams(params.idm_accel, params.idm_comfort_brake, params.idm_min_gap, params.max_brake,
+                       params.acc_time_gap, params.congestion_speed, params.mobil_politeness, params.mobil_threshold,
+                       params.mobil_keep_right_bias)
 
 
 @hot_kernel
@@ -75,6 +100,18 @@ def gap_between(vf, lane_offset, ref_length, follower, leader, k):
 
 
 @hot_kernel
+def nearer_leader(first, first_gap, first_v, second, second_gap, second_v):
+    """left_leader's choice between the leader `first` (slot or -1, gap [m], speed [m/s]) in the lane next to
+    the vehicle's and `second`, the left leader of that lane: the nearer, `first` on a tie."""
+    best, best_gap, best_v = -1, NO_LEADER_GAP, 0.0
+    if first >= 0 and first_gap < best_gap:
+        best, best_gap, best_v = first, first_gap, first_v
+    if second >= 0 and second_gap < best_gap:
+        best, best_gap, best_v = second, second_gap, second_v
+    return best, best_gap, best_v
+
+
+@hot_kernel
 def lane_change_incentive(vf, vi, lane_offset, ref_length, params, count, i, target, min_gap, safe_brake):
     """Asymmetric MOBIL incentive [m/s2] of moving slot i to the adjacent lane `target`, or UNSAFE."""
     current = vi[I_LANE, i]
@@ -97,9 +134,16 @@ def lane_change_incentive(vf, vi, lane_offset, ref_length, params, count, i, tar
         gain_new_follower = a_nf_new - a_nf_old
     old_leader, gap_old, v_old = find_leader(vf, vi, lane_offset, ref_length, count, i, current)
 
-    # own accelerations under the European rule: each lane's leader and the nearest leader left of that lane
-    left_of_new, gap_ln, v_ln = left_leader(vf, vi, lane_offset, ref_length, count, i, target)
-    left_of_old, gap_lo, v_lo = left_leader(vf, vi, lane_offset, ref_length, count, i, current)
+    # own accelerations under the European rule: each lane's leader and the nearest leader left of that lane.
+    # The lanes left of the lower of the two lanes are the upper one and those left of it, so that lane's
+    # left leader is the nearer of the upper lane's leader and the upper lane's left leader (left_leader's
+    # order: the lane nearer to it first, so it keeps a tie): one search fewer, the same result
+    if target > current:
+        left_of_new, gap_ln, v_ln = left_leader(vf, vi, lane_offset, ref_length, count, i, target)
+        left_of_old, gap_lo, v_lo = nearer_leader(new_leader, gap_front, v_front, left_of_new, gap_ln, v_ln)
+    else:
+        left_of_old, gap_lo, v_lo = left_leader(vf, vi, lane_offset, ref_length, count, i, current)
+        left_of_new, gap_ln, v_ln = nearer_leader(old_leader, gap_old, v_old, left_of_old, gap_lo, v_lo)
     a_self_new = european_idm(vf, vi, params, i, gap_front, v_front, left_of_new, gap_ln, v_ln)
     a_self_old = european_idm(vf, vi, params, i, gap_old, v_old, left_of_old, gap_lo, v_lo)
     own_gain = a_self_new - a_self_old
@@ -198,7 +242,8 @@ def decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, s
         if (lane - contested_lane == 1 or contested_lane - lane == 1) and abs(
                 ego_distance_ahead(vf, ref_length, i)) < params.competition_range:
             if uniform01(key, step, i, PURPOSE_CUT_IN, DRAW_COMPETE) < params.competition_share:
-                incentive = lane_change_incentive(vf, vi, lane_offset, ref_length, params, count, i, contested_lane,
+                incentive = lane_change_incentive(vf, vi, lane_offset, ref_length, mobil_params(params), count, i,
+                                                  contested_lane,
                                                   params.cut_in_min_gap, params.cut_in_safe_brake)
                 if incentive > UNSAFE and (contested_lane < lane or incentive > 0.0):  # left only for a gain
                     return contested_lane, params.cut_in_duration
@@ -210,6 +255,7 @@ def decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, s
     abrupt = uniform01(key, step, i, PURPOSE_CUT_IN, DRAW_CUT_IN) < params.cut_in_share
     min_gap = params.cut_in_min_gap if abrupt else params.mobil_min_gap
     safe_brake = params.cut_in_safe_brake if abrupt else params.mobil_safe_brake
-    best_lane = mobil_target_lane(vf, vi, lane_offset, ref_length, params, count, i, min_gap, safe_brake)
+    best_lane = mobil_target_lane(vf, vi, lane_offset, ref_length, mobil_params(params), count, i, min_gap,
+                                  safe_brake)
     duration = params.cut_in_duration if abrupt else params.lane_change_duration
     return best_lane, duration

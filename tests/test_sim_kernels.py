@@ -19,7 +19,7 @@ import pytest
 from hwysim import geometry as geo
 from hwysim.collisions import detect_collisions
 from hwysim.idm import NO_LEADER_GAP, acc_acceleration, ballistic_update, european_acceleration, idm_acceleration
-from hwysim.mobil import decide_lane_change, lane_change_incentive, mobil_target_lane
+from hwysim.mobil import decide_lane_change, lane_change_incentive, mobil_params, mobil_target_lane, nearer_leader
 from hwysim.neighbors import (
     find_follower, find_leader, leader_in_occupied_lanes, left_leader, occupied_lane_leaders, resort,
 )
@@ -228,6 +228,51 @@ def test_left_leader_matches_brute_force(states):
                 assert got[1] == pytest.approx(want[1], rel=1e-12, abs=1e-9)
                 two_lanes_over += got[0] >= 0 and lane == 0 and not occupying(vf, vi, count, 1)[got[0]]
     assert two_lanes_over > 0  # the nearest leader on the left may be two lanes over
+
+
+def test_left_leader_of_a_lane_is_the_nearer_of_the_next_lanes_leader_and_its_left_leader(states):
+    """lane_change_incentive finds one lane's left leader from the lane left of it (mobil.nearer_leader):
+    the same slot, gap and speed as left_leader, bit for bit, on the random states and on a tie (two leaders
+    level, one and two lanes over: left_leader keeps the nearer lane's)."""
+    road, cases = states
+    lane_offset, ref_length = road.lane_offset, road.ref_length
+    straight = np.zeros_like(lane_offset)  # a tie needs equal lane scales: no curvature term
+    tied = []
+    for vf, vi, count in cases[:2]:
+        vf, vi = vf.copy(), vi.copy()
+        vf[F_KAPPA, :count] = 0.0
+        vf[F_LC_DURATION, 1:3] = 0.0
+        vi[I_LANE, 1], vi[I_LANE, 2] = 1, 2
+        vf[F_S, 1] = vf[F_S, 2] = (vf[F_S, 0] + 2.0) % ref_length  # level, just ahead of the ego
+        vf[F_LENGTH, 1] = vf[F_LENGTH, 2]
+        vi[I_LANE, 0] = 0
+        resort(vf, vi, I64(count))
+        tied.append((vf, vi, count))
+    for vf, vi, count in cases + tied:
+        for i in range(count):
+            for lane in range(len(lane_offset) - 1):
+                want = left_leader(vf, vi, lane_offset, ref_length, I64(count), I64(i), I64(lane))
+                got = nearer_leader(*find_leader(vf, vi, lane_offset, ref_length, I64(count), I64(i), I64(lane + 1)),
+                                    *left_leader(vf, vi, lane_offset, ref_length, I64(count), I64(i), I64(lane + 1)))
+                assert got == want, (i, lane)
+    vf, vi, count = tied[0]
+    both = [find_leader(vf, vi, straight, ref_length, I64(count), I64(0), I64(k))[1] for k in (1, 2)]
+    assert both[0] == both[1] and left_leader(vf, vi, straight, ref_length, I64(count), I64(0), I64(0))[0] == 1
+
+
+def test_mobil_params_give_the_incentive_of_sim_params(states):
+    """The step passes MobilParams (mobil.mobil_params) to the MOBIL kernels instead of SimParams: the same
+    incentive bit for bit."""
+    road, cases = states
+    mp = mobil_params(P)
+    for vf, vi, count in cases:
+        for i in range(1, count):
+            lane = int(vi[I_LANE, i])
+            for target in (lane - 1, lane + 1):
+                if 0 <= target < len(road.lane_offset):
+                    args = (vf, vi, road.lane_offset, road.ref_length)
+                    rest = (I64(count), I64(i), I64(target), P.mobil_min_gap, P.mobil_safe_brake)
+                    assert lane_change_incentive(*args, mp, *rest) == lane_change_incentive(*args, P, *rest)
 
 
 def test_european_acceleration_matches_formula():
