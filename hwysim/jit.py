@@ -1,16 +1,27 @@
-"""The decorator of the simulator's hot-path kernels.
+"""The decorators of the simulator's hot-path kernels, and the entry of a compiled kernel.
 
-`hot_kernel` = `njit(cache=True, _nrt=False)`. Without the numba runtime, a call passes its array arguments
-without atomic reference counting, which is most of the cost of a short kernel called per vehicle (the leader
-search runs at less than half the time per vehicle this way; `hwysim bench` key sim_vehicle_updates_per_s). Such a kernel must
-not allocate (no np.empty, no array results); views and scalars are fine. Kernels that allocate, and the
-entry points called from Python, use plain `njit(cache=True)`.
+`hot_kernel` = `njit(cache=True, _nrt=False)`; `inlined_kernel` the same, inlined into its callers. Without
+the numba runtime, a call passes its array arguments without atomic reference counting, which is most of the
+cost of a short kernel called per vehicle (the leader search runs at less than half the time per vehicle this
+way; `hwysim bench` key sim_vehicle_updates_per_s). Such a kernel must not allocate (no np.empty, no array
+results); views and scalars are fine. Kernels that allocate, and the entry points called from Python, use
+plain `njit(cache=True)`.
 """
 from numba import njit
 
 
 def hot_kernel(function):
     return njit(cache=True, _nrt=False)(function)
+
+
+def inlined_kernel(function):
+    """`hot_kernel` inlined into its callers by numba (at its IR, `inline="always"`), for the kernels that take
+    the SimParams NamedTuple and run once per environment and step or per lane-change decision (step_env,
+    accelerate_all, travel_assist_step, decide_lane_change). numba passes a NamedTuple by value, so every call
+    copied SimParams' 55 fields; inlined, they are read where they are used (vector env 1.08-1.10x, one-step
+    calls 1.10-1.11x: docs/results/performance.md). Not for the stages that take only arrays: inlining the leader
+    sweep, the motion, the sort and the collision walk into step_env as well made the step slower (0.96x)."""
+    return njit(cache=True, _nrt=False, inline="always")(function)
 
 
 def entry_point(dispatcher, args: tuple):

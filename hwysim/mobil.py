@@ -31,7 +31,7 @@ from typing import NamedTuple
 import numpy as np
 
 from hwysim.collisions import MIN_LANE_SCALE
-from hwysim.jit import hot_kernel
+from hwysim.jit import hot_kernel, inlined_kernel
 from hwysim.idm import EUROPEAN_BLEND, NO_LEADER_GAP, european_acceleration, idm_acceleration
 from hwysim.neighbors import find_follower, find_leader, left_leader
 from hwysim.rng import PURPOSE_CUT_IN, uniform01
@@ -230,7 +230,7 @@ def risky_cut_in_lane(vf, vi, lane_offset, ref_length, params, count, i):
     return target
 
 
-@hot_kernel
+@inlined_kernel
 def decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, key, step, contested_lane):
     """(target lane or -1, lateral duration [s]) for traffic slot i this step.
 

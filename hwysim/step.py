@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from hwysim.jit import hot_kernel
+from hwysim.jit import hot_kernel, inlined_kernel
 from hwysim.collisions import detect_collisions
 from hwysim.idm import (
     EUROPEAN_BLEND, STOPPED_DESIRED_SPEED, acc_acceleration, ballistic_update, european_acceleration,
@@ -41,7 +41,7 @@ from hwysim.state import (
 from hwysim.travel_assist import lateral_progress, travel_assist_step
 
 
-@hot_kernel
+@inlined_kernel
 def accelerate_all(vf, vi, params, count, leader, gap, left_leader, left_gap):
     """vf[F_ACCEL, i] for every slot i < count from the leaders of occupied_lane_leaders.
 
@@ -149,7 +149,7 @@ def move_all(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, dt, lookah
             refresh_vehicle(vf, vi, ef, segs, zones, cells, ref_length, lookahead_brake, i)
 
 
-@hot_kernel
+@inlined_kernel
 def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, params, decision_steps,
              lane_last, leader, gap, left_leader, left_gap):
     """Advance one environment by one step (no-op when its episode is done); ORs its EV_* bits into ei.

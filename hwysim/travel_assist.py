@@ -12,7 +12,7 @@ Requests outside None are ignored (EV_LC_IGNORED); a request toward a missing la
 from __future__ import annotations
 
 
-from hwysim.jit import hot_kernel
+from hwysim.jit import hot_kernel, inlined_kernel
 from hwysim.neighbors import find_follower, find_leader
 from hwysim.state import (
     CMD_KEEP, CMD_LEFT, EF_TA_TIME, EGO, EI_CMD_LANE, EI_TA_DIR, EI_TA_ORIGIN, EI_TA_STATE, EI_TA_TARGET,
@@ -52,7 +52,7 @@ def lateral_progress(vf, i):
     return 1.0 if p > 1.0 else p
 
 
-@hot_kernel
+@inlined_kernel
 def travel_assist_step(vf, vi, ef, ei, lane_offset, ref_length, params, count):
     """Advance the Travel Assist of one environment by one step; returns the EV_* bits it raised.
 
