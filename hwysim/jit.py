@@ -15,12 +15,17 @@ def hot_kernel(function):
 
 
 def inlined_kernel(function):
-    """`hot_kernel` inlined into its callers by numba (at its IR, `inline="always"`), for the kernels that take
-    the SimParams NamedTuple and run once per environment and step or per lane-change decision (step_env,
-    accelerate_all, travel_assist_step, decide_lane_change). numba passes a NamedTuple by value, so every call
-    copied SimParams' 55 fields; inlined, they are read where they are used (vector env 1.08-1.10x, one-step
-    calls 1.10-1.11x: docs/results/performance.md). Not for the stages that take only arrays: inlining the leader
-    sweep, the motion, the sort and the collision walk into step_env as well made the step slower (0.96x)."""
+    """`hot_kernel` inlined into its callers by numba (at its IR, `inline="always"`), where LLVM left the call
+    out of line and the call cost more than inlining does:
+    - the kernels that take the SimParams NamedTuple and run once per environment and step or per lane-change
+      decision (step_env, accelerate_all, travel_assist_step, decide_lane_change). numba passes a NamedTuple
+      by value, so every call copied SimParams' 55 fields (vector env 1.08-1.10x, one-step calls 1.10-1.11x);
+    - the rule measures' helpers inside hwysim.rules.rules_step_env, each called once per step or per
+      vehicle near the ego (the rules 0.72-0.75x the time, the vector env 1.02-1.04x).
+    Measured A/B on docs/results/performance.md. Not for the stages that take only arrays: inlining the leader
+    sweep, the motion, the sort and the collision walk into step_env as well made the step slower (0.96x), and
+    so did rules_step_env itself inlined into the decision kernel; the observation's pose helpers gained
+    nothing."""
     return njit(cache=True, _nrt=False, inline="always")(function)
 
 

@@ -21,7 +21,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from hwysim.jit import hot_kernel
+from hwysim.jit import hot_kernel, inlined_kernel
 from hwysim.state import (
     EGO, EI_COUNT, EI_STEP, F_D, F_KAPPA, F_LC_DURATION, F_LENGTH, F_S, F_V, I_LANE, I_ORDER, I_RANK,
 )
@@ -42,7 +42,7 @@ WINDOW_MARGIN_M = 10.0  # [m] added to measure_window_m's bound (rounding; a veh
 MIN_WINDOW_SCALE = 0.5  # below this lane scale (a curve tighter than twice the lane offset) every vehicle is visited
 
 
-@hot_kernel
+@inlined_kernel
 def centre_lane(lane_offset, d):
     """Index of the lane whose centre is nearest to lateral offset d [m]."""
     best, best_dist = 0, abs(d - lane_offset[0])
@@ -53,7 +53,7 @@ def centre_lane(lane_offset, d):
     return best
 
 
-@hot_kernel
+@inlined_kernel
 def signed_ahead(vf, ref_length, j):
     """Reference distance [m] of slot j's centre ahead of the ego's, in (-L/2, L/2]."""
     half = 0.5 * ref_length
@@ -62,7 +62,7 @@ def signed_ahead(vf, ref_length, j):
     return delta - half
 
 
-@hot_kernel
+@inlined_kernel
 def measure_window_m(vf, count, v_ego, lane_scale, follow_range, horizon, rear_gap, rear_ttc):
     """(ahead, behind): reference distances [m] from the ego beyond which no vehicle can enter this step's
     measures.
@@ -87,7 +87,7 @@ def measure_window_m(vf, count, v_ego, lane_scale, follow_range, horizon, rear_g
     return ahead + WINDOW_MARGIN_M, behind + WINDOW_MARGIN_M
 
 
-@hot_kernel
+@inlined_kernel
 def ego_terms(vf, lane_offset, ref_length):
     """What every vehicle's measure needs of the ego: (its lane, its speed [m/s], a quarter lap [m], the lane to
     its right (-1 in the rightmost), the reference -> that lane's length scale at the ego)."""
@@ -97,7 +97,7 @@ def ego_terms(vf, lane_offset, ref_length):
     return ego_lane, vf[F_V, EGO], 0.25 * ref_length, right, scale
 
 
-@hot_kernel
+@inlined_kernel
 def finish_step(followed_lane, counts, ego_lane, leader, right_free):
     """After every vehicle's measure: the leader is followed from the ego's lane; the keep-right and rightmost
     counts."""
@@ -109,7 +109,7 @@ def finish_step(followed_lane, counts, ego_lane, leader, right_free):
         counts[C_RIGHTMOST] += 1
 
 
-@hot_kernel
+@inlined_kernel
 def measure_vehicle(vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane,
                      congestion_speed, counts, j, ego_lane, v_ego, quarter, right, scale, horizon, rear_gap,
                      rear_ttc, leader, leader_gap, right_free):
@@ -147,7 +147,7 @@ def measure_vehicle(vf, vi, lane_offset, ref_length, step, prev_delta, seen_step
     return leader, leader_gap, right_free
 
 
-@hot_kernel
+@inlined_kernel
 def _walk(vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane, congestion_speed, counts,
           ego_lane, v_ego, quarter, right, scale, horizon, rear_gap, rear_ttc, leader, leader_gap, right_free,
           count, direction, window, limit):
