@@ -21,11 +21,13 @@ def inlined_kernel(function):
       decision (step_env, accelerate_all, travel_assist_step, decide_lane_change). numba passes a NamedTuple
       by value, so every call copied SimParams' 55 fields (vector env 1.08-1.10x, one-step calls 1.10-1.11x);
     - the rule measures' helpers inside hwysim.rules.rules_step_env, each called once per step or per
-      vehicle near the ego (the rules 0.72-0.75x the time, the vector env 1.02-1.04x).
+      vehicle near the ego (the rules 0.72-0.75x the time, the vector env 1.02-1.04x);
+    - MOBIL's accelerations and gaps inside lane_change_incentive (vehicle_idm, european_idm, gap_between,
+      nearer_leader: one-step calls 1.04x).
     Measured A/B on docs/results/performance.md. Not for the stages that take only arrays: inlining the leader
     sweep, the motion, the sort and the collision walk into step_env as well made the step slower (0.96x), and
-    so did rules_step_env itself inlined into the decision kernel; the observation's pose helpers gained
-    nothing."""
+    so did rules_step_env itself inlined into the decision kernel and the leader and follower walks inlined
+    into MOBIL (0.97-1.00x); the observation's pose helpers and mobil_target_lane gained nothing."""
     return njit(cache=True, _nrt=False, inline="always")(function)
 
 

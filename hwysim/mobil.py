@@ -68,7 +68,7 @@ def mobil_params(params):
                        params.mobil_keep_right_bias)
 
 
-@hot_kernel
+@inlined_kernel
 def vehicle_idm(vf, vi, params, j, gap, v_leader):
     """IDM acceleration of slot j at its own speed behind a (hypothetical) leader; the ego uses its ACC headway."""
     time_gap = params.acc_time_gap if vi[I_BEHAVIOUR, j] == BEHAVIOUR_EGO else vf[F_TIME_GAP, j]
@@ -78,7 +78,7 @@ def vehicle_idm(vf, vi, params, j, gap, v_leader):
     )
 
 
-@hot_kernel
+@inlined_kernel
 def european_idm(vf, vi, params, i, gap, v_leader, left_leader, left_gap, v_left):
     """vehicle_idm of slot i behind its leader, limited by the leader in the lane to its left (slot or -1)
     under the no-passing-on-the-right rule (hwysim.idm.european_acceleration)."""
@@ -89,7 +89,7 @@ def european_idm(vf, vi, params, i, gap, v_leader, left_leader, left_gap, v_left
     return a
 
 
-@hot_kernel
+@inlined_kernel
 def gap_between(vf, lane_offset, ref_length, follower, leader, k):
     """Bumper gap [m] in lane k from `follower` to `leader` (leader ahead by s, wrapping the loop)."""
     ds = vf[F_S, leader] - vf[F_S, follower]
@@ -99,7 +99,7 @@ def gap_between(vf, lane_offset, ref_length, follower, leader, k):
     return ds * scale - 0.5 * (vf[F_LENGTH, follower] + vf[F_LENGTH, leader])
 
 
-@hot_kernel
+@inlined_kernel
 def nearer_leader(first, first_gap, first_v, second, second_gap, second_v):
     """left_leader's choice between the leader `first` (slot or -1, gap [m], speed [m/s]) in the lane next to
     the vehicle's and `second`, the left leader of that lane: the nearer, `first` on a tie."""
