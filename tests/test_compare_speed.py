@@ -28,3 +28,23 @@ def test_one_short_run_measures_hwysim_and_names_what_is_missing(capsys):
         if name.startswith(("envpool", "highway_env")) and "skipped" in row:
             assert row["skipped"].startswith("not installed (")
     assert "hwysim_sim_64x51_one_step_calls {" in capsys.readouterr().out
+
+
+def test_rounds_give_each_rounds_ratios_and_their_median():
+    rounds = [{"hwysim_64_envs": {"env_steps_per_s": rate}, "envpool_64_envs_2_threads": {"env_steps_per_s": 1e3}}
+              for rate in (9e3, 12e3, 10e3)]
+    from hwysim.benchmarks.compare_speed import median_ratios
+
+    assert median_ratios(rounds) == {"hwysim_64_envs_over_envpool_env_steps_per_s": (10.0, 9.0, 12.0)}
+
+
+def test_two_short_rounds_print_the_median(capsys):
+    pytest.importorskip("gymnasium")
+    results = main(["--seconds", "0.05", "--rounds", "2"])
+    assert len(results["rounds"]) == 2 and "ratios_median" in results
+    assert "round 1 hwysim_256_envs {" in capsys.readouterr().out
+
+
+def test_rounds_must_be_positive():
+    with pytest.raises(SystemExit):
+        main(["--rounds", "0"])

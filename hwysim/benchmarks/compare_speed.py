@@ -1,6 +1,6 @@
 """hwysim's Gymnasium vector env against EnvPool's C++ highway-v0 and highway-env, in one run, same settings.
 
-    python -m hwysim.benchmarks.compare_speed [--seconds 10] [--json]
+    python -m hwysim.benchmarks.compare_speed [--seconds 10] [--rounds 1] [--json]
 
 Settings (the same for every library): 50 Hz simulation, a decision every 0.1 s (5
 simulation steps per environment step), about 50 vehicles per environment, random discrete actions.
@@ -12,11 +12,16 @@ own environment: pip install envpool==1.2.5 highway-env, with hwysim on PYTHONPA
 environment-steps/s and vehicle-updates/s per library, then hwysim's ratios to EnvPool: the vector env's
 env-steps/s (`gym_vector_env_steps_per_s` against EnvPool's) and the bare simulator's vehicle-updates/s
 (`sim_vehicle_updates_per_s_one_step_calls` at 64 x 51 against EnvPool's 64 x 51).
+
+On a shared host whose speed swings within a minute, a ratio of two figures measured seconds apart moves with
+the swing: `--rounds N` measures every library N times in turn and prints each round's ratios and their
+median (with the range) over the rounds.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import time
 
 import numba
@@ -97,27 +102,48 @@ def highway_env_rates(seconds: float) -> dict:
     return {"env_steps_per_s": rate, "vehicle_updates_per_s": rate * 5 * vehicles, "vehicles": vehicles}
 
 
+def median_ratios(rounds: list[dict]) -> dict:
+    """{ratio name: (median, lowest, highest)} over the rounds' ratios (ratios() of each round)."""
+    per_round = [ratios(results) for results in rounds]
+    names = [name for name in per_round[0] if all(name in r for r in per_round)] if per_round else []
+    return {name: (statistics.median(r[name] for r in per_round), min(r[name] for r in per_round),
+                   max(r[name] for r in per_round)) for name in names}
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.compare_speed", description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=10.0, help="timed seconds per measurement")
+    p.add_argument("--rounds", type=int, default=1, help="measure every library this many times in turn; "
+                                                         "each round's ratios and their median are printed")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
+    if args.rounds < 1:
+        p.error(f"--rounds must be a positive integer, got {args.rounds}")
     threads = int(numba.config.NUMBA_NUM_THREADS)
     runs = {"hwysim_64_envs": lambda: hwysim_rates(64, args.seconds),
             "hwysim_256_envs": lambda: hwysim_rates(256, args.seconds),
             "hwysim_sim_64x51_one_step_calls": lambda: hwysim_sim_rates(args.seconds),
             f"envpool_64_envs_{threads}_threads": lambda: envpool_rates(64, threads, args.seconds),
             "highway_env": lambda: highway_env_rates(args.seconds)}
-    results = {}
-    for name, run in runs.items():
-        try:
-            results[name] = run()
-        except ImportError as exc:
-            results[name] = {"skipped": f"not installed ({exc.name})"}
-        print(name, json.dumps(results[name]), flush=True)
-    for name, value in ratios(results).items():
-        print(f"{name}: {value:.2f}x")
-    results["ratios"] = ratios(results)
+    rounds = []
+    for k in range(args.rounds):
+        results = {}
+        for name, run in runs.items():
+            try:
+                results[name] = run()
+            except ImportError as exc:
+                results[name] = {"skipped": f"not installed ({exc.name})"}
+            print(name if args.rounds == 1 else f"round {k} {name}", json.dumps(results[name]), flush=True)
+        for name, value in ratios(results).items():
+            print(f"{name}: {value:.2f}x" if args.rounds == 1 else f"round {k} {name}: {value:.2f}x", flush=True)
+        results["ratios"] = ratios(results)
+        rounds.append(results)
+    results = rounds[-1]
+    if args.rounds > 1:
+        results["rounds"] = rounds[:-1] + [dict(results)]
+        results["ratios_median"] = median_ratios(rounds)
+        for name, (median, low, high) in results["ratios_median"].items():
+            print(f"{name}: median {median:.2f}x over {args.rounds} rounds ({low:.2f}-{high:.2f}x)")
     if args.json:
         print(json.dumps(results))
     return results
