@@ -74,7 +74,8 @@ def road_tables(arrays: TrackArrays, plain: np.ndarray | None = None) -> RoadTab
 
 
 @hot_kernel
-def _cell(cells, ref_length, s):
+def cell_index(cells, ref_length, s):
+    """The row of `cells` holding s [m] in [0, ref_length): the cell [c, c + 1) * CELL_M (clamped to the table)."""
     c = int(s / CELL_M)
     if c < 0:
         c = 0
@@ -86,7 +87,7 @@ def _cell(cells, ref_length, s):
 @hot_kernel
 def segment_index(segs, cells, ref_length, s):
     """Segment containing s in [0, ref_length)."""
-    g = cells[_cell(cells, ref_length, s), CELL_SEGMENT]
+    g = cells[cell_index(cells, ref_length, s), CELL_SEGMENT]
     while g + 1 < segs.shape[0] and s >= segs[g + 1, SEG_S0]:
         g += 1
     return g
@@ -101,7 +102,7 @@ def kappa_at(segs, cells, ref_length, s):
 @hot_kernel
 def limit_ahead(zones, cells, ref_length, s):
     """(limit here [m/s], reference distance to the next zone start [m], the next zone's limit [m/s])."""
-    z = cells[_cell(cells, ref_length, s), CELL_ZONE]
+    z = cells[cell_index(cells, ref_length, s), CELL_ZONE]
     while z + 1 < zones.shape[0] and s >= zones[z + 1, ZONE_S0]:
         z += 1
     if z + 1 < zones.shape[0]:

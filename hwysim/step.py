@@ -29,7 +29,7 @@ from hwysim.idm import (
 from hwysim.kinematics import lateral_offset, refresh_vehicle
 from hwysim.mobil import decide_lane_change
 from hwysim.neighbors import occupied_lane_leaders, resort
-from hwysim.road import CELL_PLAIN, CELL_SEGMENT, CELL_ZONE, SEG_KAPPA, ZONE_LIMIT, _cell
+from hwysim.road import CELL_PLAIN, CELL_SEGMENT, CELL_ZONE, SEG_KAPPA, ZONE_LIMIT, cell_index
 from hwysim.state import (
     BEHAVIOUR_EGO, DONE_COLLISION, DONE_LAP, DONE_TIMEOUT, EF_INCIDENT_END, EF_INCIDENT_START, EGO,
     EI_COLLISION_KIND, EI_COLLISION_WITH, EI_COUNT, EI_DONE, EI_DONE_REASON, EI_EVENTS, EI_INCIDENT_SLOT,
@@ -120,8 +120,9 @@ def move_all(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, dt, lookah
     that takes these seven arrays costs about as much as the work itself (hwysim.benchmarks.kernels, stage
     kinematics). In a plain cell of the road (hwysim.kinematics.plain_cells: 84-87 % of the shipped tracks)
     a traffic vehicle's curvature and desired speed are read from the cell's segment and zone, the values
-    refresh_vehicle's searches and lookahead root give there; refresh_vehicle stays out of line for the rest
-    (written into this loop's body it was no longer inlined, and its call cost more than the search saved).
+    refresh_vehicle's searches and lookahead root give there; refresh_vehicle does the rest. (The plain path
+    written into refresh_vehicle made it too big for LLVM to inline here, and the call cost more than the
+    searches saved.)
     """
     for i in range(count):
         v_new, distance = ballistic_update(vf[F_V, i], vf[F_ACCEL, i], dt)
@@ -141,7 +142,7 @@ def move_all(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, dt, lookah
                 vf[F_LC_ELAPSED, i] = 0.0
                 vf[F_LC_DURATION, i] = 0.0
         vf[F_D, i] = lateral_offset(vf, vi, lane_offset, i)
-        c = _cell(cells, ref_length, s)
+        c = cell_index(cells, ref_length, s)
         if cells[c, CELL_PLAIN] != 0 and vi[I_BEHAVIOUR, i] != BEHAVIOUR_EGO:  # refresh_vehicle's values
             vf[F_KAPPA, i] = segs[cells[c, CELL_SEGMENT], SEG_KAPPA]
             vf[F_V_DESIRED, i] = vf[F_SPEED_FACTOR, i] * zones[cells[c, CELL_ZONE], ZONE_LIMIT]
