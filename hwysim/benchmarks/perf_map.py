@@ -2,10 +2,9 @@
 
 perf samples numba's machine code as anonymous memory ("[JIT]"), without names. A perf map
 (/tmp/perf-<pid>.map: start, size and name of each function) gives them theirs. This module compiles the
-project's kernels in a fresh numba cache (kernels loaded from the cache keep no names: a child process with
-an empty cache folder does the work), runs
-`HighwayVectorEnv` for a while, writes the map once the kernels are compiled, and prints the process id for
-perf to attach to:
+project's kernels in a fresh numba cache (kernels loaded from the cache keep no names, so a child process
+with an empty cache folder does the work), runs `HighwayVectorEnv` for a while, writes the map once the
+kernels are compiled, and prints the process id for perf to attach to:
 
     python -m hwysim.benchmarks.perf_map --envs 256 --seconds 60 &    # prints "perf map ready: pid N"
     perf record -e cpu-clock -F 4000 -p N -o perf.data -- sleep 20
