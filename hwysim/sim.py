@@ -53,25 +53,33 @@ class BatchSim:
             raise ConfigError(f"number of environments must be a positive integer, got {n_envs}")
         check_density(max_density_per_km, "max density")
         self.track = track
-        self.params = params if params is not None else SimParams()
-        validate_params(self.params)
-        # numba types a NamedTuple by its field types: an int given for a float field (SimParams(cut_in_share=0))
-        # would compile a second copy of every kernel (~5 s each time), so the float fields are stored as floats.
-        self.params = SimParams(**{name: value if name == "max_steps" else float(value)
-                                   for name, value in self.params._asdict().items()})
         self.arrays = track.arrays
-        # params are fixed from here on: the plain cells of the road and decision_steps derive from them
-        self.road = road_tables(self.arrays, plain_cells(self.arrays, self.params.zone_lookahead_brake))
+        self.params = params if params is not None else SimParams()  # also builds self.road, decision_steps
         self.n_envs = int(n_envs)
         self.max_density_per_km = float(max_density_per_km)
         self.capacity = int(np.floor(max_density_per_km * track.ref_length_m / 1000.0 + 0.5)) + 1
-        self.decision_steps = np.int64(max(1, int(round(self.params.decision_period / self.params.dt))))
         self.state = allocate(self.n_envs, self.capacity)
         self.scratch = leader_scratch(self.n_envs, self.road.lane_offset.shape[0], self.capacity)
         self.vehicles = vehicle_views(self.state)
         self.ego = ego_views(self.state)
         self.episodes = episode_views(self.state)
         self._step_batch = EntryCache(step_batch)
+
+    @property
+    def params(self) -> SimParams:
+        return self._params
+
+    @params.setter
+    def params(self, params: SimParams) -> None:
+        """Validated and stored with its float fields as floats (numba types a NamedTuple by its field types: an
+        int given for a float field, SimParams(cut_in_share=0), would compile a second copy of every kernel,
+        ~5 s each time); what derives from it is rebuilt: the road tables, whose plain cells depend on
+        zone_lookahead_brake, and decision_steps."""
+        validate_params(params)
+        self._params = SimParams(**{name: value if name == "max_steps" else float(value)
+                                    for name, value in params._asdict().items()})
+        self.road = road_tables(self.arrays, plain_cells(self.arrays, self._params.zone_lookahead_brake))
+        self.decision_steps = np.int64(max(1, int(round(self._params.decision_period / self._params.dt))))
 
     def kernel_owners(self) -> tuple:
         """The objects whose identity fixes the types of the kernels' arguments (hwysim.jit.EntryCache)."""

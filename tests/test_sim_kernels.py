@@ -639,3 +639,21 @@ def test_the_staggered_deciders_are_every_slot_whose_turn_it_is():
             for count in (1, 2, d, d + 1, 3 * d + 2):
                 want = [i for i in range(1, count) if (step + i) % d == 0]
                 assert list(range(first_decider(step, d), count, d)) == want, (d, step, count)
+
+
+def test_new_params_rebuild_what_derives_from_them(train_track):
+    """BatchSim.params replaced: the road's plain cells follow the new zone_lookahead_brake and decision_steps
+    the new decision_period, so the simulator steps as one built with those params, bit for bit."""
+    from hwysim.kinematics import plain_cells
+    from hwysim.road import CELL_PLAIN
+
+    new = P._replace(zone_lookahead_brake=0.3, decision_period=0.3)
+    built, changed = BatchSim(train_track, 3, params=new), BatchSim(train_track, 3)
+    changed.params = new
+    np.testing.assert_array_equal(changed.road.cells[:, CELL_PLAIN], plain_cells(train_track.arrays, 0.3))
+    assert changed.decision_steps == built.decision_steps == 15
+    for sim in (built, changed):
+        sim.reset(np.arange(3), np.array([15.0, 25.0, 35.0]), seed=2)
+        sim.step(n_substeps=400)
+    for a, b in zip(built.state, changed.state):
+        np.testing.assert_array_equal(a, b)
