@@ -8,6 +8,7 @@ import torch
 
 from hwysim.track import load_track
 from planner.cpu_memory import keep_freed_memory
+from planner.torch_threads import torch_threads
 from planner.data import EpochBatchSampler, PlannerData, make_loader, make_per_sample_loader, split_episodes
 from planner.losses import planner_loss
 from planner.model import PRESETS, Planner, make_config
@@ -40,9 +41,7 @@ def measure_loader_samples_per_s_per_worker(data_dir, batch_size: int = 256, bat
     if path not in ("batched", "per_sample"):
         raise ValueError(f"path must be batched or per_sample, got {path!r}")
     data = _bench_data(data_dir, image_dtype)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):  # then the count and MKL's own thread choice as before (planner/torch_threads.py)
         if path == "batched":
             sampler = EpochBatchSampler(len(data), batch_size, seed=0)
             loader = make_loader(data, sampler)
@@ -60,8 +59,6 @@ def measure_loader_samples_per_s_per_worker(data_dir, batch_size: int = 256, bat
             if i >= warmup:
                 rates.append(batch["objects"].shape[0] / (time.perf_counter() - t0))
         return float(np.median(rates))
-    finally:
-        torch.set_num_threads(threads)
 
 
 def measure_train_samples_per_s(data_dir, preset: str = "small", variant: str = "swap_aux", batch_size: int = 64,

@@ -41,6 +41,7 @@ import torch
 
 from expert.rule_based import ExpertParams
 from hwysim.errors import ConfigError
+from planner.torch_threads import restore_mkl_thread_choice
 from planner.data import split_episodes
 from planner.metrics import classification_metrics
 from planner.normalise import OBJECT_COLUMNS, lane_change_status, object_features
@@ -127,6 +128,7 @@ def probe(data: str, features: str = "lanes", steps: int = 24_000, batch_size: i
           val_every: int = 2, seed: int = 0, reports: int = 4) -> dict:
 
     torch.set_num_threads(2)
+    restore_mkl_thread_choice()  # MKL picks its threads per call again (planner/torch_threads.py)
     torch.manual_seed(seed)
     started = time.perf_counter()
     dataset = open_dataset(data)
