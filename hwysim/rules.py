@@ -38,7 +38,7 @@ C_KEEP_RIGHT = 2  # steps of keep-right violation
 C_RIGHTMOST = 3  # steps with the ego in the rightmost lane
 N_COUNTS = 4
 SERIAL_BELOW_ENVS = 16  # RuleCounter.step with fewer running environments: the serial kernel (no thread hand-off)
-WINDOW_MARGIN_M = 10.0  # [m] added to measure_window_m's bound (rounding; a vehicle moves < 2 m per step)
+WINDOW_MARGIN_M = 10.0  # [m] added to the walk's windows (rounding; a vehicle moves < 2 m per step)
 MIN_WINDOW_SCALE = 0.5  # below this lane scale (a curve tighter than twice the lane offset) every vehicle is visited
 
 
@@ -63,28 +63,39 @@ def signed_ahead(vf, ref_length, j):
 
 
 @inlined_kernel
-def measure_window_m(vf, count, v_ego, lane_scale, follow_range, horizon, rear_gap, rear_ttc):
-    """(ahead, behind): reference distances [m] from the ego beyond which no vehicle can enter this step's
-    measures.
+def ahead_windows_m(vf, v_ego, lane_scale, follow_range, horizon, longest):
+    """(ahead, narrow ahead): reference distances [m] ahead of the ego beyond which no vehicle can enter this
+    step's measures, and beyond which none can once the lane to the right is known not to be free.
 
     The ego's leader is within follow_range + half the two lengths ahead. A vehicle blocks the lane to the right
-    (centre distance = delta * lane_scale along that lane) within v_ego * horizon + half the lengths ahead, or
-    behind within max(rear_gap, rear_ttc * closing) + half the lengths, closing <= v_max - v_ego. A pass needs
-    |delta| within one step's relative motion (< 2 m). With the lengths and speeds at their maxima over the
-    environment, plus WINDOW_MARGIN_M on each side; the whole lap where the lane scale is below
-    MIN_WINDOW_SCALE (no such curve on the shipped tracks).
+    (centre distance = delta * lane_scale along that lane) within v_ego * horizon + half the lengths ahead. A
+    pass needs |delta| within one step's relative motion (< 2 m). With the longest vehicle of the episode
+    (`longest` [m], RuleCounter.longest), plus WINDOW_MARGIN_M; the whole lap where the lane scale is below
+    MIN_WINDOW_SCALE (no such curve on the shipped tracks). Without the keep-right test only the leader and the
+    passes are left: the narrow window.
     """
-    v_max, length_max = 0.0, 0.0
-    for j in range(count):
-        v, length = vf[F_V, j], vf[F_LENGTH, j]
-        v_max = v if v > v_max else v_max
-        length_max = length if length > length_max else length_max
     if lane_scale < MIN_WINDOW_SCALE:
         return np.inf, np.inf
-    half = 0.5 * (vf[F_LENGTH, EGO] + length_max)
-    ahead = max(follow_range + half, (v_ego * horizon + half) / lane_scale)
-    behind = (max(rear_gap, rear_ttc * (v_max - v_ego)) + half) / lane_scale
-    return ahead + WINDOW_MARGIN_M, behind + WINDOW_MARGIN_M
+    half = 0.5 * (vf[F_LENGTH, EGO] + longest)
+    leader = follow_range + half
+    ahead = max(leader, (v_ego * horizon + half) / lane_scale)
+    return ahead + WINDOW_MARGIN_M, leader + WINDOW_MARGIN_M
+
+
+@inlined_kernel
+def behind_window_m(vf, count, v_ego, lane_scale, rear_gap, rear_ttc, longest):
+    """Reference distance [m] behind the ego beyond which no vehicle can enter this step's keep-right test or
+    passes: a vehicle blocks the lane to the right from behind within max(rear_gap, rear_ttc * closing) + half
+    the lengths, closing <= v_max - v_ego (v_max the fastest of the `count` vehicles now), plus WINDOW_MARGIN_M
+    (which also covers the passes). Only needed while the lane to the right may still be free."""
+    if lane_scale < MIN_WINDOW_SCALE:
+        return np.inf
+    v_max = 0.0
+    for j in range(count):
+        v = vf[F_V, j]
+        v_max = v if v > v_max else v_max
+    half = 0.5 * (vf[F_LENGTH, EGO] + longest)
+    return (max(rear_gap, rear_ttc * (v_max - v_ego)) + half) / lane_scale + WINDOW_MARGIN_M
 
 
 @inlined_kernel
@@ -150,10 +161,11 @@ def measure_vehicle(vf, vi, lane_offset, ref_length, step, prev_delta, seen_step
 @inlined_kernel
 def _walk(vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane, congestion_speed, counts,
           ego_lane, v_ego, quarter, right, scale, horizon, rear_gap, rear_ttc, leader, leader_gap, right_free,
-          count, direction, window, limit):
+          count, direction, window, narrow, limit):
     """measure_vehicle for up to `limit` vehicles from the ego through the s-order of `count` vehicles,
     forward (direction 1) or backward (-1), stopping at the first farther than window [m] along the road that
-    way. Returns (leader, leader_gap, right_free, vehicles visited)."""
+    way, or than narrow [m] once the lane to the right is known not to be free (beyond it only the keep-right
+    test could use a vehicle). Returns (leader, leader_gap, right_free, vehicles visited)."""
     order = vi[I_ORDER]
     r_ego = vi[I_RANK, EGO]
     s_ego = vf[F_S, EGO]
@@ -168,7 +180,7 @@ def _walk(vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed
         distance = direction * (vf[F_S, j] - s_ego)
         if distance < 0.0:
             distance += ref_length
-        if distance > window:
+        if distance > window or (distance > narrow and not right_free):
             break
         leader, leader_gap, right_free = measure_vehicle(
             vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane, congestion_speed, counts,
@@ -178,18 +190,20 @@ def _walk(vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed
 
 
 @hot_kernel
-def rules_step_env(vf, vi, ei, lane_offset, ref_length, prev_delta, seen_step, followed_lane, congestion_speed,
-                   follow_range, horizon, rear_gap, rear_ttc, counts):
+def rules_step_env(vf, vi, ei, lane_offset, ref_length, prev_delta, seen_step, followed_lane, longest,
+                   congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts):
     """One step of the rule measures for one environment (ei = env_i[e]), after the simulator step.
 
     prev_delta (N,) [m] each slot's signed distance ahead when last measured, seen_step (N,) int64 the step it
     was measured at (both updated here); followed_lane (N,) the ego's lane when it last followed each slot,
-    NO_LANE if it has not since the last pass (updated here). counts (N_COUNTS,) int64 += this step's
-    [overtakes, right passes, keep-right violation (0/1), ego in the rightmost lane (0/1)] (columns C_*).
+    NO_LANE if it has not since the last pass (updated here); longest [m] the episode's longest vehicle
+    (RuleCounter.longest). counts (N_COUNTS,) int64 += this step's [overtakes, right passes, keep-right
+    violation (0/1), ego in the rightmost lane (0/1)] (columns C_*).
 
-    Only the vehicles within measure_window_m of the ego can change the measures, and they are the ones next
-    to the ego in the s-order: the walk goes forward and backward through the order from the ego and stops at
-    the first vehicle beyond the window on that side. A vehicle outside it keeps its old prev_delta; one that
+    Only the vehicles within the windows of the ego (ahead_windows_m, behind_window_m) can change the measures,
+    and they are the ones next to the ego in the s-order: the walk goes forward and backward through the order
+    from the ego and stops at the first vehicle beyond the window on that side (the narrow one once the lane to
+    the right is known not to be free). A vehicle outside it keeps its old prev_delta; one that
     comes back in was not measured at the previous step, so no pass is read from its old distance (it could
     not have passed: a step ago it was farther than WINDOW_MARGIN_M from the ego). The counts and followed_lane
     are those of measuring every vehicle, bit for bit (tests/test_rules.py: the plain reference, the kernel
@@ -201,47 +215,54 @@ def rules_step_env(vf, vi, ei, lane_offset, ref_length, prev_delta, seen_step, f
     step = ei[EI_STEP]
     ego_lane, v_ego, quarter, right, scale = ego_terms(vf, lane_offset, ref_length)
     leader, leader_gap, right_free = -1, follow_range, right >= 0
-    window_ahead, window_behind = measure_window_m(vf, count, v_ego, scale, follow_range, horizon, rear_gap,
-                                                   rear_ttc)
+    window_ahead, narrow_ahead = ahead_windows_m(vf, v_ego, scale, follow_range, horizon, longest)
     leader, leader_gap, right_free, ahead = _walk(
         vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane, congestion_speed, counts,
         ego_lane, v_ego, quarter, right, scale, horizon, rear_gap, rear_ttc, leader, leader_gap, right_free, count,
-        1, window_ahead, count - 1)
+        1, window_ahead, narrow_ahead, count - 1)
+    # behind: the passes' WINDOW_MARGIN_M, and the keep-right test's rear window only while the lane may be free
+    window_behind = behind_window_m(vf, count, v_ego, scale, rear_gap, rear_ttc, longest) if right_free \
+        else WINDOW_MARGIN_M
     leader, leader_gap, right_free, _ = _walk(
         vf, vi, lane_offset, ref_length, step, prev_delta, seen_step, followed_lane, congestion_speed, counts,
         ego_lane, v_ego, quarter, right, scale, horizon, rear_gap, rear_ttc, leader, leader_gap, right_free, count,
-        -1, window_behind, count - 1 - ahead)  # not reaching the ones visited forward
+        -1, window_behind, WINDOW_MARGIN_M, count - 1 - ahead)  # not reaching the ones visited forward
     finish_step(followed_lane, counts, ego_lane, leader, right_free)
 
 
 @njit(cache=True, parallel=True)
 def rules_step_batch(vehicle_f, vehicle_i, env_i, lane_offset, ref_length, running, prev_delta, seen_step,
-                     followed_lane, congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts):
+                     followed_lane, longest, congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts):
     """rules_step_env for each environment e in running (R,) int64, in parallel; prev_delta (E, N) float64,
-    seen_step, followed_lane (E, N) int64, counts (E, N_COUNTS) int64 accumulated."""
+    seen_step, followed_lane (E, N) int64, longest (E,) [m], counts (E, N_COUNTS) int64 accumulated."""
     for r in prange(running.shape[0]):
         e = running[r]
         rules_step_env(vehicle_f[e], vehicle_i[e], env_i[e], lane_offset, ref_length, prev_delta[e], seen_step[e],
-                       followed_lane[e], congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts[e])
+                       followed_lane[e], longest[e], congestion_speed, follow_range, horizon, rear_gap, rear_ttc,
+                       counts[e])
 
 
 @njit(cache=True)
 def rules_step_serial(vehicle_f, vehicle_i, env_i, lane_offset, ref_length, running, prev_delta, seen_step,
-                      followed_lane, congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts):
+                      followed_lane, longest, congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts):
     """rules_step_batch on the calling thread: the same counts, without a parallel region for a few environments."""
     for r in range(running.shape[0]):
         e = running[r]
         rules_step_env(vehicle_f[e], vehicle_i[e], env_i[e], lane_offset, ref_length, prev_delta[e], seen_step[e],
-                       followed_lane[e], congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts[e])
+                       followed_lane[e], longest[e], congestion_speed, follow_range, horizon, rear_gap, rear_ttc,
+                       counts[e])
 
 
 @njit(cache=True)
-def rules_start_envs(vehicle_f, env_i, ref_length, envs, prev_delta, seen_step, followed_lane, counts):
+def rules_start_envs(vehicle_f, env_i, ref_length, envs, prev_delta, seen_step, followed_lane, longest, counts):
     """Reset the per-vehicle memory and the counts of environments envs (n,) int64 at the start of an episode:
-    every vehicle measured at the episode's current step."""
+    every vehicle measured at the episode's current step, longest (E,) [m] its longest vehicle."""
     for k in range(envs.shape[0]):
         e = envs[k]
         vf = vehicle_f[e]
+        longest[e] = 0.0
+        for j in range(env_i[e, EI_COUNT]):
+            longest[e] = max(longest[e], vf[F_LENGTH, j])
         for j in range(prev_delta.shape[1]):
             prev_delta[e, j] = signed_ahead(vf, ref_length, j) if j < env_i[e, EI_COUNT] else 0.0
             seen_step[e, j] = env_i[e, EI_STEP]
@@ -261,13 +282,16 @@ class RuleCounter:
         self.prev_delta = np.zeros((e, n))  # [m] each slot's signed distance ahead of the ego when last measured
         self.seen_step = np.zeros((e, n), np.int64)  # the step of that measurement (rules_step_env)
         self.followed_lane = np.full((e, n), NO_LANE)  # the ego's lane when it last followed the slot
+        # [m] each episode's longest vehicle, which bounds the window walked (vehicle lengths are set when an
+        # episode starts, hwysim.spawn); inf until start(): every vehicle walked
+        self.longest = np.full(e, np.inf)
         self.counts = np.zeros((e, N_COUNTS), np.int64)
 
     def start(self, envs) -> None:
         """Episodes just started in environments envs (n,): nothing passed or followed yet, counts zeroed."""
         st = self.sim.state
         rules_start_envs(st.vehicle_f, st.env_i, self.ref_length, np.ascontiguousarray(envs, dtype=np.int64),
-                         self.prev_delta, self.seen_step, self.followed_lane, self.counts)
+                         self.prev_delta, self.seen_step, self.followed_lane, self.longest, self.counts)
 
     def step(self, running) -> None:
         """After one simulator step: add its measures for `running` (R,), the environments running before it."""
@@ -275,6 +299,6 @@ class RuleCounter:
         running = np.ascontiguousarray(running, dtype=np.int64)
         kernel = rules_step_batch if running.shape[0] >= SERIAL_BELOW_ENVS else rules_step_serial
         kernel(st.vehicle_f, st.vehicle_i, st.env_i, self.sim.road.lane_offset, self.ref_length, running,
-               self.prev_delta, self.seen_step, self.followed_lane, self.congestion_speed, FOLLOW_RANGE_M,
+               self.prev_delta, self.seen_step, self.followed_lane, self.longest, self.congestion_speed, FOLLOW_RANGE_M,
                KEEP_RIGHT_HORIZON_S,
                KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S, self.counts)

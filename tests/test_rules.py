@@ -98,6 +98,24 @@ def test_the_window_counts_what_measuring_every_vehicle_counts(request, track_na
     assert counts[:, 2].sum() > 0 and counts[:, 3].sum() > 0  # the keep-right measures were exercised
 
 
+def test_the_window_is_bounded_by_each_episodes_longest_vehicle(train_track):
+    """RuleCounter.longest, the bound on the window walked: unknown (inf: every vehicle walked) until an episode
+    starts, then its longest vehicle, ego included, per environment."""
+    from hwysim.rules import RuleCounter
+    from hwysim.state import EI_COUNT, F_LENGTH
+
+    sim = BatchSim(train_track, 3, max_density_per_km=25.0)
+    sim.reset(np.arange(3), 25.0, seed=4)
+    rules = RuleCounter(sim)
+    assert np.all(np.isinf(rules.longest))
+    rules.start(np.array([0, 2]))
+    st = sim.state
+    for e in (0, 2):
+        assert rules.longest[e] == st.vehicle_f[e, F_LENGTH, :st.env_i[e, EI_COUNT]].max()
+    assert rules.longest[0] > sim.params.ego_length  # trucks in the traffic
+    assert np.isinf(rules.longest[1])
+
+
 def test_a_car_that_laps_a_slow_ego_is_no_overtake(train_track):
     """The ego follows a car in the right lane, moves to the middle lane and crawls at 5 m/s; the car drives
     away, leaves the window ahead, goes round the lap and comes back into it from behind, still in the right

@@ -200,8 +200,9 @@ class HighwayCore:
         self._advance_decision(
             (*sim.kernel_owners(), self.rules, rules),
             (*sim._kernel_args(), sim.decision_steps, np.int64(self.config.decision_steps), self.cmd_lane,
-             self.cmd_speed, rules.prev_delta, rules.seen_step, rules.followed_lane, rules.congestion_speed,
-             FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S, rules.counts,
+             self.cmd_speed, rules.prev_delta, rules.seen_step, rules.followed_lane, rules.longest,
+             rules.congestion_speed, FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M,
+             KEEP_RIGHT_REAR_TTC_S, rules.counts,
              self.rules.dt, self.rules.acc, self.events, self.steps_taken, *sim.scratch))
         self.tuner.tick(int(self.steps_taken.sum()))
 

@@ -29,13 +29,13 @@ from hwysim.step import step_env
 
 @njit(cache=True, parallel=True)
 def advance_decision(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length, params,
-                     decision_steps, n_steps, cmd_lane, cmd_speed, prev_delta, seen_step, followed_lane,
+                     decision_steps, n_steps, cmd_lane, cmd_speed, prev_delta, seen_step, followed_lane, longest,
                      congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts, dt, acc, events,
                      steps_taken, lane_last, leader, gap, left_leader, left_gap):
     """Up to n_steps steps of every running environment (environments in parallel).
 
     cmd_lane (E,) CMD_* sent at the first step (CMD_KEEP after), cmd_speed (E,) [m/s] the ACC set speed;
-    prev_delta, seen_step, followed_lane, counts: hwysim.rules.RuleCounter's arrays, acc (E, N_TERMS) the gym's
+    prev_delta, seen_step, followed_lane, longest, counts: hwysim.rules.RuleCounter's arrays, acc (E, N_TERMS) the gym's
     terms, both accumulated; events (E,) int64 |= each step's EV_* bits; steps_taken (E,) int64 = the steps run
     (0 for an environment whose episode had ended); lane_last ... left_gap: step_batch's scratch
     (BatchSim.scratch)."""
@@ -54,7 +54,7 @@ def advance_decision(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cell
                          decision_steps, lane_last[e], leader[e], gap[e], left_leader[e], left_gap[e])
                 taken += 1
                 rules_step_env(vf, vi, ei, lane_offset, ref_length, prev_delta[e], seen_step[e], followed_lane[e],
-                               congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts[e])
+                               longest[e], congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts[e])
                 speed_and_lane_change_env(vf, ei, zones, cells, ref_length, dt, acc[e])
                 events[e] |= ei[EI_EVENTS]
         else:
