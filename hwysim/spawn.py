@@ -12,7 +12,7 @@ capacity or the environment slot, so an episode does not depend on the simulator
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
 
 from hwysim.kinematics import refresh_vehicle
 from hwysim.neighbors import find_leader, resort
@@ -25,6 +25,7 @@ from hwysim.state import (
     EI_TA_DIR, EI_TA_ORIGIN, EI_TA_STATE, EI_TA_TARGET, EI_TRAFFIC_COLLISIONS, F_D, F_LENGTH, F_S, F_SPEED_FACTOR,
     F_TIME_GAP, F_V, F_V_DESIRED, F_WIDTH, I_BEHAVIOUR, I_LANE, I_LANE_FROM, I_ORDER, TA_NONE,
 )
+from hwysim.threads import run_ranges
 
 # Named draws of the spawn stream (step 0, PURPOSE_SPAWN); np.int64 to avoid literal specialisations
 STEP0 = np.int64(0)
@@ -42,6 +43,7 @@ CAR_LENGTH_M = (3.8, 5.2)  # [m] uniform range
 TRUCK_LENGTH_M = (8.0, 12.0)  # [m]
 CAR_WIDTH_M = 1.8
 TRUCK_WIDTH_M = 2.5
+SERIAL_BELOW_ENVS = 16  # spawn_batch: fewer environments are reset on the calling thread
 
 
 @njit(cache=True)
@@ -221,11 +223,27 @@ def spawn_env(vf, vi, ef, ei, keys, e, segs, zones, cells, lane_offset, ref_leng
         vf[F_V, i] = max(0.0, min(vf[F_V_DESIRED, i], v_gap))
 
 
-@njit(cache=True, parallel=True)
-def spawn_batch(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length, params,
-                env_ids, seed, episodes, densities, share_slow, share_normal):
-    """Reset the environments env_ids (n,) to episodes (n,) at densities (n,) [veh/km], in parallel."""
-    for q in prange(env_ids.shape[0]):
+@njit(cache=True, nogil=True)
+def spawn_range(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length, params,
+                env_ids, seed, episodes, densities, share_slow, share_normal, start, stop):
+    """spawn_env for the environments env_ids[start:stop] (episodes, densities and shares indexed alike)."""
+    for q in range(start, stop):
         e = env_ids[q]
         spawn_env(vehicle_f[e], vehicle_i[e], env_f[e], env_i[e], keys, e, segs, zones, cells, lane_offset,
                   ref_length, params, seed, episodes[q], densities[q], share_slow[q], share_normal[q])
+
+
+def spawn_batch(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length, params,
+                env_ids, seed, episodes, densities, share_slow, share_normal) -> None:
+    """Reset the environments env_ids (n,) to episodes (n,) at densities (n,) [veh/km]: on hwysim.threads' threads
+    from SERIAL_BELOW_ENVS environments on, on the calling thread below (no hand-off for the few environments an
+    autoreset restarts). Not a numba parallel=True kernel: a reset is not hot, and that form took about 2.7 s
+    more to compile cold (the bench key compile_cold_s). The environments are independent, so the result does
+    not depend on the thread count."""
+    args = (vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length, params, env_ids,
+            seed, episodes, densities, share_slow, share_normal)
+    n = env_ids.shape[0]
+    if n < SERIAL_BELOW_ENVS:
+        spawn_range(*args, 0, n)
+    else:
+        run_ranges(spawn_range, n, *args)

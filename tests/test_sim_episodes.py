@@ -331,6 +331,12 @@ def test_one_kernel_specialisation_whatever_the_arguments(train_track, monkeypat
                 calls.setdefault(_name, set()).add(tuple(numba.typeof(a) for a in args))
                 return _kernel(*args)
             monkeypatch.setattr(hwysim.sim, name, recorder)
+    reset_kernel = hwysim.spawn.spawn_range  # what hwysim.spawn.spawn_batch (plain Python) runs on each range
+
+    def record_reset(*args):
+        calls.setdefault("spawn_range", set()).add(tuple(numba.typeof(a) for a in args))
+        return reset_kernel(*args)
+    monkeypatch.setattr(hwysim.spawn, "spawn_range", record_reset)
     entry_call = EntryCache.__call__
 
     def record_entry(cache, owners, args):  # the step, called through its machine-code entry
@@ -350,6 +356,8 @@ def test_one_kernel_specialisation_whatever_the_arguments(train_track, monkeypat
     default.step(np.array([CMD_LEFT]), np.array([20.0]))
     default.world_poses()
     sim.world_poses()
-    assert len(calls) >= 3  # reset, step and world_poses went through recorded kernels
+    many = BatchSim(train_track, hwysim.spawn.SERIAL_BELOW_ENVS)  # reset on hwysim.threads' threads
+    many.reset(np.arange(hwysim.spawn.SERIAL_BELOW_ENVS), 5.0)
+    assert {"spawn_range", "step_batch"} <= set(calls) and len(calls) >= 3  # reset, step, world_poses recorded
     for name, signatures in calls.items():
         assert len(signatures) == 1, (name, signatures)
