@@ -237,9 +237,9 @@ def spawn_batch(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, la
                 env_ids, seed, episodes, densities, share_slow, share_normal) -> None:
     """Reset the environments env_ids (n,) to episodes (n,) at densities (n,) [veh/km]: on hwysim.threads' threads
     from SERIAL_BELOW_ENVS environments on, on the calling thread below (no hand-off for the few environments an
-    autoreset restarts). Not a numba parallel=True kernel: a reset is not hot, and that form took about 2.7 s
-    more to compile cold (the bench key compile_cold_s). The environments are independent, so the result does
-    not depend on the thread count."""
+    autoreset restarts). Not a numba parallel=True kernel: a reset is not hot, and that form compiles seconds
+    slower cold (the bench key compile_cold_s). The environments are independent, so the result does not depend
+    on the thread count."""
     args = (vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length, params, env_ids,
             seed, episodes, densities, share_slow, share_normal)
     n = env_ids.shape[0]

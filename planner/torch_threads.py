@@ -3,16 +3,13 @@
 `torch.set_num_threads(n)` does more than set torch's OpenMP thread count: it also pins MKL to n threads for every
 call (`mkl_set_num_threads_local(n)`) and turns MKL's dynamic adjustment off (`mkl_set_dynamic(0)`). A process that
 never sets torch's thread count keeps MKL's defaults, where MKL picks the threads per call itself and runs the
-small matrix products of the small planner preset on fewer of them. Pinned, the small preset's training step ran
-at 0.82x (forward + backward + Adam, batch 256, 2 threads, a 2-core AMD EPYC with AVX2; the decision step within
-noise), so a process that trains or decides should not be left pinned by code that only needed another thread
-count for a while. `torch_threads` sets the count for a block and, after it, puts back the count and MKL's
-defaults. That recovers most of the loss, not all: in fresh processes alternated, training after even a
-`torch.set_num_threads` to the same count with MKL's defaults restored ran slower than a process that never
-called it (0.72-0.95x), for reasons not found (the call also starts one more, idle, thread: a thread pool of torch's). Work
-that needs another count and must leave the process as it found it runs in a process of its own, as `hwysim
-bench` measures a DataLoader worker's job (hwysim/benchmarks/training.py). docs/results/performance.md has the
-measurements.
+small matrix products of the small planner preset on fewer of them, which trains it faster. So code that only
+needs another count for a while should not leave a training or deciding process pinned: `torch_threads` sets the
+count for a block and, after it, puts back the count and MKL's defaults. That recovers most of the speed, not
+all (a process that called `torch.set_num_threads` at all, even to the count it had, trained slower than one
+that never did, for reasons not found), so work that must leave a process as it found it runs in a process of
+its own, as `hwysim bench` measures a DataLoader worker's job (hwysim/benchmarks/training.py). The measurements
+are on docs/results/performance.md.
 """
 from __future__ import annotations
 

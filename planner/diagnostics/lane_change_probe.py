@@ -41,10 +41,10 @@ import torch
 
 from expert.rule_based import ExpertParams
 from hwysim.errors import ConfigError
-from planner.torch_threads import restore_mkl_thread_choice
 from planner.data import split_episodes
 from planner.metrics import classification_metrics
 from planner.normalise import OBJECT_COLUMNS, lane_change_status, object_features
+from planner.torch_threads import restore_mkl_thread_choice
 from planner.train import open_dataset
 
 RELATIVE_LANES = (-1, 0, 1, 2)  # right, own, left, second left
