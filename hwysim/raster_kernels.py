@@ -2,7 +2,7 @@
 
 (One file: the piece and candidate table columns below are shared by every kernel; numba compiles them together.)
 
-How it is fast (5000 pixels per image; ~150k images/s on one core here, see hwysim/benchmarks/raster.py).
+How it is fast (5000 pixels per image; hwysim/benchmarks/raster.py measures images per second).
 Per image, the ego's distance to every "piece" of the reference line is computed once (pieces = the track's
 straights, and its arcs cut into pieces of at most 180 deg); only pieces within ``dmin + 2 * COVER_RADIUS_M``
 of the ego can hold the nearest point of any pixel (triangle inequality; COVER_RADIUS_M bounds the pixel
@@ -11,7 +11,8 @@ pieces. For a piece, "the pixel projects inside it" (0 <= u <= length on a strai
 end radial lines on an arc piece) is a pair of affine inequalities in (r, c). Where one piece holds the
 whole image (most images), each pixel needs only an affine lateral offset and a floor (straight), or its
 squared distance to the arc centre compared with the squared radii of the lane edges (arc; no square root),
-in loops that LLVM vectorises (unsigned column indices, so numba emits no negative-index wraparound).
+in loops that LLVM vectorises (unsigned column indices, so numba emits no negative-index wraparound;
+float64 floors and int32 column counters, which AVX2 converts four at a time).
 Rows crossed by a joint are split into the column intervals of the pieces; where intervals overlap or
 leave a gap (only off the road's neighbourhood, or exactly on a joint line by rounding) each pixel takes
 the nearest piece, or the exact clamped-end projection. Inner helpers take plain arrays and scalars (never
@@ -228,9 +229,19 @@ def _nearest(pc, idx, n_idx, x, y):
 
 
 @_hot
+def _column(c):
+    """Column index c as a float64, through int32: AVX2 has no packed int64 -> float64 conversion, so `c * x`
+    with an int64 c converts one column at a time; from int32 the loop stays vectorised. Exact for c < 2^31."""
+    return np.float64(np.int32(c))
+
+
+@_hot
 def _lane_value(d, half_w, inv_w, left_edge, top_lane):
-    """Pixel value of lateral offset d: lane_of_offset(d) + 1, or 0 off-road (branch-free)."""
-    f = math.floor((d + half_w) * inv_w)
+    """Pixel value of lateral offset d: lane_of_offset(d) + 1, or 0 off-road (branch-free).
+
+    np.floor keeps the floor a float64 (math.floor's int64 result needs a float64 -> int64 conversion that
+    AVX2 has only one value at a time; the values are the same)."""
+    f = np.floor((d + half_w) * inv_w)
     if f > top_lane:
         f = top_lane
     v = f + 1.0
@@ -243,18 +254,31 @@ def _lane_value(d, half_w, inv_w, left_edge, top_lane):
 def _fill_straight(out, b, r, lo, hi, d_row, d_col, half_w, inv_w, left_edge, top_lane):
     """Lane values of columns lo..hi (>= 0) of row r from an affine lateral offset d_row + c * d_col.
 
-    Unsigned column indices: numba then emits no negative-index wraparound, and LLVM vectorises (3x)."""
+    Unsigned column indices: numba then emits no negative-index wraparound, and LLVM vectorises."""
     for c in range(lo, hi + 1):
-        d = d_row + c * d_col
+        d = d_row + _column(c) * d_col
         out[b, r, np.uint64(c)] = np.uint8(_lane_value(d, half_w, inv_w, left_edge, top_lane))
 
 
 @_hot
 def _fill_arc(out, b, r, lo, hi, vx_row, vx_col, vy_row, vy_col, sign, t0, t1, t2, t3, t4, t5, t_off):
-    """Lane values on an arc piece by squared-radius thresholds (see build_pieces): no square root."""
+    """Lane values on an arc piece by squared-radius thresholds (see build_pieces): no square root.
+
+    Up to three lanes (both built-in tracks) t3..t5 are the -inf padding, below every finite q, so the loop
+    compares with t0..t2 only: the same values, half the comparisons."""
+    if t3 == -np.inf:
+        for c in range(lo, hi + 1):
+            vx = vx_row + _column(c) * vx_col
+            vy = vy_row + _column(c) * vy_col
+            q = sign * (vx * vx + vy * vy)
+            v = (1 if q <= t0 else 0) + (1 if q <= t1 else 0) + (1 if q <= t2 else 0)
+            if q < t_off:
+                v = 0
+            out[b, r, np.uint64(c)] = np.uint8(v)
+        return
     for c in range(lo, hi + 1):
-        vx = vx_row + c * vx_col
-        vy = vy_row + c * vy_col
+        vx = vx_row + _column(c) * vx_col
+        vy = vy_row + _column(c) * vy_col
         q = sign * (vx * vx + vy * vy)
         v = ((1 if q <= t0 else 0) + (1 if q <= t1 else 0) + (1 if q <= t2 else 0)
              + (1 if q <= t3 else 0) + (1 if q <= t4 else 0) + (1 if q <= t5 else 0))
@@ -396,10 +420,16 @@ def fill_whole_image(pc, cand, k, out, b, half_w, inv_w, left_edge, top_lane):
         for r in range(n_rows):
             _fill_straight(out, b, r, 0, n_cols - 1, cand[k, C_E1] + r * cand[k, C_E1 + 1],
                            cand[k, C_E1 + 2], half_w, inv_w, left_edge, top_lane)
-    else:
+    else:  # the piece's numbers read once per image, not per row through _fill_interval (faster)
+        p = np.int64(cand[k, C_PIECE])
+        vx0, vx_row, vx_col = cand[k, C_E1], cand[k, C_E1 + 1], cand[k, C_E1 + 2]
+        vy0, vy_row, vy_col = cand[k, C_E2], cand[k, C_E2 + 1], cand[k, C_E2 + 2]
+        sign, t_off = cand[k, C_SIGN], pc[p, P_TOFF]
+        t0, t1, t2 = pc[p, P_T], pc[p, P_T + 1], pc[p, P_T + 2]
+        t3, t4, t5 = pc[p, P_T + 3], pc[p, P_T + 4], pc[p, P_T + 5]
         for r in range(n_rows):
-            _fill_interval(pc, cand, k, out, b, r, np.int64(0), n_cols - 1, half_w, inv_w, left_edge,
-                           top_lane)
+            _fill_arc(out, b, r, np.int64(0), n_cols - 1, vx0 + r * vx_row, vx_col, vy0 + r * vy_row, vy_col, sign,
+                      t0, t1, t2, t3, t4, t5, t_off)
 
 
 @_hot
@@ -445,7 +475,7 @@ def fill_row_mixed(pc, cand, n_cand, cand_idx, out, b, r, p00x, p00y, drx, dry, 
             d_row = cand[k, C_E1] + r * cand[k, C_E1 + 1]
             d_col = cand[k, C_E1 + 2]
             for c in range(lo, hi + 1):
-                d = d_row + c * d_col
+                d = d_row + _column(c) * d_col
                 ad = abs(d)
                 if ad < best[c]:
                     best[c] = ad
@@ -458,8 +488,8 @@ def fill_row_mixed(pc, cand, n_cand, cand_idx, out, b, r, p00x, p00y, drx, dry, 
             invk = cand[k, C_INVK]
             sign = cand[k, C_SIGN]
             for c in range(lo, hi + 1):
-                vx = vx_row + c * vx_col
-                vy = vy_row + c * vy_col
+                vx = vx_row + _column(c) * vx_col
+                vy = vy_row + _column(c) * vy_col
                 d = invk - sign * math.sqrt(vx * vx + vy * vy)
                 ad = abs(d)
                 if ad < best[c]:

@@ -12,6 +12,7 @@ import math
 import os
 import subprocess
 import sys
+from functools import lru_cache
 
 import numpy as np
 import pytest
@@ -22,6 +23,7 @@ from hwysim.raster import (
     EGO_COL, EGO_PIXEL, EGO_ROW, IMAGE_COLS, IMAGE_ROWS, METRES_PER_PIXEL, OFF_ROAD, VEHICLE_PIXEL,
     VEHICLE_WIDTH_M, render_lane_images,
 )
+from hwysim.track import track_from_dict
 
 from helpers import track
 
@@ -30,7 +32,25 @@ K = 20
 
 # Right-turning loop with tight 180 deg arcs (R 100 m, cut into two pieces) and an S-bump of 30/-60/30 deg.
 
-get_track = track  # tests/helpers.py: train, eval or clockwise, each built once per session
+# Five lanes: the arcs' lane thresholds t3, t4 are real, not the -inf padding of three lanes or fewer, so the
+# renderer's general arc loop is compared with the reference too (the built-in tracks take its 3-lane loop).
+FIVE_LANES = {
+    "name": "five_lanes", "lanes": 5, "lane_width_m": 3.5, "start_x_m": 0.0, "start_y_m": 0.0,
+    "start_heading_deg": 0.0,
+    "segment": [{"kind": "straight", "length_m": 400.0}, {"kind": "arc", "radius_m": 150.0, "angle_deg": 180.0},
+                {"kind": "straight", "length_m": 400.0}, {"kind": "arc", "radius_m": 150.0, "angle_deg": 180.0}],
+    "zone": [{"start_m": 0.0, "limit_kmh": 80}],
+}
+
+
+@lru_cache(maxsize=1)
+def five_lane_track():
+    return track_from_dict(FIVE_LANES, "five lanes (test)")
+
+
+def get_track(name: str):
+    """train, eval, clockwise (tests/helpers.py, each built once per session) or five_lanes."""
+    return five_lane_track() if name == "five_lanes" else track(name)
 
 
 # ---- slow reference ---------------------------------------------------------------------------------------
@@ -127,10 +147,10 @@ def make_batch(track, rng, n_random):
     return ex, ey, eh, ox, oy, olen, oval
 
 
-@pytest.mark.parametrize("name", ["train", "eval", "clockwise"])
+@pytest.mark.parametrize("name", ["train", "eval", "clockwise", "five_lanes"])
 def test_matches_per_pixel_reference(name):
     track = get_track(name)
-    rng = np.random.default_rng({"train": 1, "eval": 2, "clockwise": 3}[name])
+    rng = np.random.default_rng({"train": 1, "eval": 2, "clockwise": 3, "five_lanes": 4}[name])
     ex, ey, eh, ox, oy, olen, oval = make_batch(track, rng, 6)
     imgs = render_lane_images(track, ex, ey, eh, ox, oy, olen, oval)
     assert imgs.shape == (len(ex), IMAGE_ROWS, IMAGE_COLS) and imgs.dtype == np.uint8
