@@ -16,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from helpers import REPO, hwysim
@@ -83,6 +84,23 @@ def copy_of(reference, tmp_path, name="copy"):
     out = tmp_path / name
     shutil.copytree(reference, out)  # copy2: sizes, bytes and modification times kept
     return out
+
+
+def test_take_equals_the_concatenated_column_at_any_rows(reference):
+    """Dataset.take groups the rows by shard (and reuses the grouping while the rows repeat): the values of
+    column[rows] for rows across all four shards, in any order and shape, repeated, after other rows."""
+    ds = Dataset(reference)
+    rng = np.random.default_rng(0)
+    columns = {name: np.concatenate([np.asarray(np.load(reference / "shards" / shard / f"{name}.npy"))
+                                     for shard in SHARD_NAMES]) for name in ("ego_x", "obj_y", "future_label")}
+    shard_start = np.cumsum([0] + [len(np.load(reference / "shards" / s / "ego_x.npy")) for s in SHARD_NAMES])
+    edges = np.concatenate([shard_start[1:-1] - 1, shard_start[1:-1]])  # the last and first row of each joint
+    for rows in (rng.integers(0, len(ds), (64, 6)), rng.integers(0, len(ds), (64, 6)), edges, edges[::-1],
+                 np.zeros(0, np.int64), np.full(5, len(ds) - 1)):
+        for name, column in columns.items():
+            got = ds.take(name, rows)
+            assert got.shape == rows.shape + column.shape[1:]
+            np.testing.assert_array_equal(got, column[rows])
 
 
 # --------------------------------------------------------------------------- determinism

@@ -35,6 +35,7 @@ class Dataset:
             for name in self.shard_names:
                 verify_shard(self.root, name)
         self._columns: dict[str, list[np.ndarray]] = {}
+        self._last_split = None  # (rows, split) of the last take (_by_shard)
         self.shard_samples = np.array([m["samples"] for m in metas], dtype=np.int64)
         self.shard_start = np.concatenate([[0], np.cumsum(self.shard_samples)[:-1]]).astype(np.int64)
         check_episode_table(self)
@@ -59,8 +60,9 @@ class Dataset:
         """One memory-mapped array per shard (no copy)."""
         if name not in COLUMNS:
             raise DatasetError(f"unknown column {name!r}; columns: {', '.join(COLUMNS)}")
-        if name not in self._columns:
-            self._columns[name] = [self._load(s, f"{name}.npy") for s in self.shard_names]
+        if name not in self._columns:  # plain ndarray views of the memory maps: np.memmap's own indexing runs
+            # Python code on every call, once per shard in every take
+            self._columns[name] = [self._load(s, f"{name}.npy").view(np.ndarray) for s in self.shard_names]
         return self._columns[name]
 
     def column(self, name: str) -> np.ndarray:
@@ -69,17 +71,34 @@ class Dataset:
         return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
     def take(self, name: str, rows: np.ndarray) -> np.ndarray:
-        """column[rows] for global rows of any shape, without loading whole columns."""
+        """column[rows] for global rows of any shape, without loading whole columns: one fancy index per shard
+        that holds any of the rows."""
         rows = np.asarray(rows, dtype=np.int64)
         flat = rows.ravel()
         parts = self.shard_column(name)
         dtype, shape, _ = COLUMNS[name]
         out = np.empty((flat.shape[0],) + shape, dtype)
-        shard_of = np.searchsorted(self.shard_start, flat, side="right") - 1
-        for k in np.unique(shard_of):
-            sel = shard_of == k
-            out[sel] = parts[k][flat[sel] - self.shard_start[k]]
+        for k, positions, local in self._by_shard(flat):
+            out[positions] = parts[k][local]
         return out.reshape(rows.shape + shape)
+
+    def _by_shard(self, flat: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """[(shard k, positions in flat, rows within shard k)] for the shards that hold rows of flat (n,) int64.
+
+        A training batch takes a dozen columns at the same rows, so the last split is kept and reused while the
+        rows are equal (compared, not trusted by identity)."""
+        last = self._last_split
+        if last is not None and last[0].shape == flat.shape and np.array_equal(last[0], flat):
+            return last[1]
+        shard_of = np.searchsorted(self.shard_start, flat, side="right") - 1  # (n,)
+        order = np.argsort(shard_of, kind="stable")  # positions grouped by shard
+        bounds = np.searchsorted(shard_of[order], np.arange(len(self.shard_start) + 1))  # (S + 1,)
+        split = []
+        for k in np.flatnonzero(bounds[1:] > bounds[:-1]):
+            positions = order[bounds[k]:bounds[k + 1]]
+            split.append((int(k), positions, flat[positions] - self.shard_start[k]))
+        self._last_split = (flat.copy(), split)
+        return split
 
     def _episode_table(self) -> dict[str, np.ndarray]:
         table = {name: [] for name in EPISODE_COLUMNS}
