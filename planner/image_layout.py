@@ -25,10 +25,12 @@ def lut_channels_last(images_uint8: np.ndarray, lut: np.ndarray) -> np.ndarray:
 
 @numba.njit(cache=True, nogil=True)
 def apply_lut_channels_last(src, lut, dst):  # (B, T, H, W) uint8, (256,) float32 or int16, (B, H, W, T) as lut
+    # per image row: each frame's row read in order, written at stride T into the row's (W, T) block (which
+    # stays in cache), rather than T frames read at once for each pixel
     for b in range(src.shape[0]):
         for r in range(src.shape[2]):
-            for c in range(src.shape[3]):
-                for t in range(src.shape[1]):
+            for t in range(src.shape[1]):
+                for c in range(src.shape[3]):
                     dst[b, r, c, t] = lut[src[b, t, r, c]]
 
 
