@@ -30,7 +30,12 @@ from helpers import track
 MAX_DIFF_PER_IMAGE = 3
 K = 20
 
-# Right-turning loop with tight 180 deg arcs (R 100 m, cut into two pieces) and an S-bump of 30/-60/30 deg.
+
+def get_track(name: str):
+    """train, eval, clockwise (tests/helpers.py, each built once per session: clockwise is a right-turning loop
+    with tight 180 deg arcs, R 100 m, cut into two pieces, and an S-bump of 30/-60/30 deg) or five_lanes."""
+    return five_lane_track() if name == "five_lanes" else track(name)
+
 
 # Five lanes: the arcs' lane thresholds t3, t4 are real, not the -inf padding of three lanes or fewer, so the
 # renderer's general arc loop is compared with the reference too (the built-in tracks take its 3-lane loop).
@@ -46,11 +51,6 @@ FIVE_LANES = {
 @lru_cache(maxsize=1)
 def five_lane_track():
     return track_from_dict(FIVE_LANES, "five lanes (test)")
-
-
-def get_track(name: str):
-    """train, eval, clockwise (tests/helpers.py, each built once per session) or five_lanes."""
-    return five_lane_track() if name == "five_lanes" else track(name)
 
 
 # ---- slow reference ---------------------------------------------------------------------------------------

@@ -85,8 +85,9 @@ class Dataset:
     def _by_shard(self, flat: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
         """[(shard k, positions in flat, rows within shard k)] for the shards that hold rows of flat (n,) int64.
 
-        A training batch takes a dozen columns at the same rows, so the last split is kept and reused while the
-        rows are equal (compared, not trusted by identity)."""
+        A training batch takes its ~25 columns in runs at the same rows (19 at the history's, then those at the
+        samples'), so the last split is kept and reused while the rows are equal (compared, not trusted by
+        identity)."""
         last = self._last_split
         if last is not None and last[0].shape == flat.shape and np.array_equal(last[0], flat):
             return last[1]
