@@ -299,6 +299,5 @@ class RuleCounter:
         running = np.ascontiguousarray(running, dtype=np.int64)
         kernel = rules_step_batch if running.shape[0] >= SERIAL_BELOW_ENVS else rules_step_serial
         kernel(st.vehicle_f, st.vehicle_i, st.env_i, self.sim.road.lane_offset, self.ref_length, running,
-               self.prev_delta, self.seen_step, self.followed_lane, self.longest, self.congestion_speed, FOLLOW_RANGE_M,
-               KEEP_RIGHT_HORIZON_S,
-               KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S, self.counts)
+               self.prev_delta, self.seen_step, self.followed_lane, self.longest, self.congestion_speed,
+               FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M, KEEP_RIGHT_REAR_TTC_S, self.counts)

@@ -21,6 +21,7 @@ import pytest
 
 from helpers import REPO, hwysim
 from helpers import assert_one_line_error as one_line_error
+from hwysim.dataset.multi import MultiDataset
 from hwysim.dataset.reader import Dataset
 from hwysim.dataset.schema import COLUMNS, EPISODE_COLUMNS
 from hwysim.dataset.storage import DatasetError, verify_shard
@@ -101,6 +102,11 @@ def test_take_equals_the_concatenated_column_at_any_rows(reference):
             got = ds.take(name, rows)
             assert got.shape == rows.shape + column.shape[1:]
             np.testing.assert_array_equal(got, column[rows])
+    both = MultiDataset([ds, Dataset(reference)])  # the same grouping by dataset, then by shard within each
+    twice = np.concatenate([columns["obj_y"], columns["obj_y"]])
+    joint = np.array([len(ds) - 1, len(ds)])  # the last row of the first dataset, the first of the second
+    for rows in (rng.integers(0, len(both), (64, 6)), rng.integers(0, len(both), (64, 6)), joint):
+        np.testing.assert_array_equal(both.take("obj_y", rows), twice[rows])
 
 
 # --------------------------------------------------------------------------- determinism

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from hwysim.dataset.reader import Dataset
+from hwysim.dataset.reader import Dataset, RowGroups
 from hwysim.dataset.schema import COLUMNS
 from hwysim.dataset.storage import DatasetError
 
@@ -37,6 +37,7 @@ class MultiDataset(Dataset):
         self.roots = [p.root for p in parts]
         sizes = np.array([len(p) for p in parts], np.int64)
         self.part_start = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)  # (K,) first global row
+        self._by_part = RowGroups(self.part_start)
         self.manifest = {"schema_version": versions.pop() if len(versions) == 1 else -1,
                          "totals": {"datasets": [dict(p.manifest["totals"]) for p in parts]},
                          "config": {"track": tracks[0], "datasets": [dict(p.manifest["config"]) for p in parts]}}
@@ -74,9 +75,7 @@ class MultiDataset(Dataset):
         flat = rows.ravel()
         dtype, shape, _ = COLUMNS[name]
         out = np.empty((flat.shape[0],) + shape, dtype)
-        part_of = np.searchsorted(self.part_start, flat, side="right") - 1
-        for k in np.unique(part_of):
-            sel = part_of == k
-            values = self.parts[k].take(name, flat[sel] - self.part_start[k])
-            out[sel] = values + k * EPISODE_ID_STRIDE if name == "episode" else values
+        for k, positions, local in self._by_part(flat):
+            values = self.parts[k].take(name, local)
+            out[positions] = values + k * EPISODE_ID_STRIDE if name == "episode" else values
         return out.reshape(rows.shape + shape)

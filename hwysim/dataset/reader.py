@@ -22,6 +22,34 @@ HISTORY_FRAMES = 6
 HISTORY_SPACING_STEPS = 50  # 1 s at 50 Hz
 
 
+class RowGroups:
+    """Global rows grouped by the block holding them (blocks of consecutive rows starting at starts (K,) int64:
+    a dataset's shards, or the datasets of a MultiDataset): calling it on flat (n,) int64 rows gives
+    [(block k, positions in flat, rows within block k)] for the blocks that hold any of them.
+
+    A training batch takes its ~25 columns in runs at the same rows (19 at the history's, then those at the
+    samples'), so the last grouping is kept and reused while the rows are equal (compared, not trusted by
+    identity)."""
+
+    def __init__(self, starts: np.ndarray):
+        self.starts = np.asarray(starts, np.int64)
+        self._last = None  # (rows, groups) of the last call
+
+    def __call__(self, flat: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        last = self._last
+        if last is not None and last[0].shape == flat.shape and np.array_equal(last[0], flat):
+            return last[1]
+        block = np.searchsorted(self.starts, flat, side="right") - 1  # (n,)
+        order = np.argsort(block, kind="stable")  # positions grouped by block
+        bounds = np.searchsorted(block[order], np.arange(len(self.starts) + 1))  # (K + 1,)
+        groups = []
+        for k in np.flatnonzero(bounds[1:] > bounds[:-1]):
+            positions = order[bounds[k]:bounds[k + 1]]
+            groups.append((int(k), positions, flat[positions] - self.starts[k]))
+        self._last = (flat.copy(), groups)
+        return groups
+
+
 class Dataset:
     def __init__(self, root, verify: bool = False):
         self.root = Path(root)
@@ -35,9 +63,9 @@ class Dataset:
             for name in self.shard_names:
                 verify_shard(self.root, name)
         self._columns: dict[str, list[np.ndarray]] = {}
-        self._last_split = None  # (rows, split) of the last take (_by_shard)
         self.shard_samples = np.array([m["samples"] for m in metas], dtype=np.int64)
         self.shard_start = np.concatenate([[0], np.cumsum(self.shard_samples)[:-1]]).astype(np.int64)
+        self._by_shard = RowGroups(self.shard_start)
         check_episode_table(self)
         self.episodes = self._episode_table()
         if verify:
@@ -81,25 +109,6 @@ class Dataset:
         for k, positions, local in self._by_shard(flat):
             out[positions] = parts[k][local]
         return out.reshape(rows.shape + shape)
-
-    def _by_shard(self, flat: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
-        """[(shard k, positions in flat, rows within shard k)] for the shards that hold rows of flat (n,) int64.
-
-        A training batch takes its ~25 columns in runs at the same rows (19 at the history's, then those at the
-        samples'), so the last split is kept and reused while the rows are equal (compared, not trusted by
-        identity)."""
-        last = self._last_split
-        if last is not None and last[0].shape == flat.shape and np.array_equal(last[0], flat):
-            return last[1]
-        shard_of = np.searchsorted(self.shard_start, flat, side="right") - 1  # (n,)
-        order = np.argsort(shard_of, kind="stable")  # positions grouped by shard
-        bounds = np.searchsorted(shard_of[order], np.arange(len(self.shard_start) + 1))  # (S + 1,)
-        split = []
-        for k in np.flatnonzero(bounds[1:] > bounds[:-1]):
-            positions = order[bounds[k]:bounds[k + 1]]
-            split.append((int(k), positions, flat[positions] - self.shard_start[k]))
-        self._last_split = (flat.copy(), split)
-        return split
 
     def _episode_table(self) -> dict[str, np.ndarray]:
         table = {name: [] for name in EPISODE_COLUMNS}
