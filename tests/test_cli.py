@@ -86,3 +86,8 @@ def test_bench_quick_json_has_the_keys():
 
     for name in (*STAGES, "sum_of_kernels", "full_step", "dispatch", "observation"):  # the per-kernel table
         assert figures[f"sim_ns_per_vehicle_{name}"] >= 0.0, name
+    from hwysim.benchmarks.host import HOST_KEYS
+
+    for key in HOST_KEYS:  # the host's phase at the start, before the planner's keys and at the end
+        for suffix in ("", "_planner", "_end"):
+            assert figures[key + suffix] > 0.0, key + suffix

@@ -51,6 +51,9 @@ Figures (medians over repeats after warm-up, so that a shared, noisy machine mov
   sim_ns_per_vehicle_* / gym_overhead_ns_per_env_*   where a step's time goes, stage by stage, and the vector
                               env's own work per decision, part by part (hwysim/benchmarks/kernels.py)
   *_contended, *_contended_fraction, collect_two_shards_*   beside a busy process / two shards (contended.py)
+  host_*, host_*_planner, host_*_end   the machine's own speed on fixed workloads (hwysim/benchmarks/host.py) at
+                              the start, just before the planner's keys and at the end: the host's phase, so that
+                              two runs' figures can be compared
 """
 from __future__ import annotations
 
@@ -69,6 +72,7 @@ import numpy as np
 from expert.quality import expert_quality
 from expert.rule_based import ExpertPolicy
 from hwysim.benchmarks.contended import measure_contended
+from hwysim.benchmarks.host import measure_host
 from hwysim.benchmarks.kernels import benchmark_sim
 from hwysim.benchmarks.raster import measure_raster_images_per_s
 from hwysim.benchmarks.sim_rate import BENCH_ENVS, count_vehicle_steps, measure_step_rate
@@ -241,6 +245,7 @@ def measure_expert_episodes_per_min(n_episodes: int = 50, density: float = 15.0)
 def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
     results = {"quick": quick, "threads": int(numba.config.NUMBA_NUM_THREADS), "track": track_name,
                "envs": BENCH_ENVS}
+    results.update(measure_host())
     results.update(measure_compile_times(cached_repeats=1 if quick else 3))
     steps, repeats = (100, 3) if quick else (300, 7)
     fused = measure_step_rate(track_name, steps=steps, repeats=repeats, steps_per_call=10)
@@ -258,6 +263,7 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results["raster_images_per_s_per_core"] = measure_raster_images_per_s(n_images=1024, repeats=3)
         results.update(expert_quality(load_track(track_name), episodes=4, n_envs=12, max_steps=3000))
         results.update(measure_expert_episodes_per_min(n_episodes=10))
+        results.update(measure_host("_planner"))
         results.update(measure_planner(quick=True))
         results["rrd_logging_overhead_fraction_expert"] = _rrd_overhead(repeats=1, steps=1000)
     else:
@@ -268,6 +274,7 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results["raster_images_per_s_per_core"] = measure_raster_images_per_s(n_images=4096, repeats=7)
         results.update(expert_quality(load_track(track_name), episodes=30, n_envs=45, max_steps=20_000))
         results.update(measure_expert_episodes_per_min(n_episodes=50))
+        results.update(measure_host("_planner"))
         results.update(measure_planner(quick=False))
         results["rrd_logging_overhead_fraction_expert"] = _rrd_overhead(repeats=7)
     try:  # lazy: the Gymnasium environments need the optional `gym` extra; the bench runs without them
@@ -278,7 +285,8 @@ def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
         results.update(measure_gym(quick=quick, track_name=track_name))
         from hwysim.benchmarks.gym_overhead import benchmark_gym
         results.update(benchmark_gym(decisions=20 if quick else 60, repeats=3 if quick else 5, track_name=track_name))
-    results.update(measure_contended(results, quick, track_name))  # last: it starts a busy process beside this one
+    results.update(measure_contended(results, quick, track_name))  # it starts a busy process beside this one
+    results.update(measure_host("_end"))  # after the busy process has stopped
     return results
 
 

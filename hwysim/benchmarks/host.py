@@ -1,0 +1,112 @@
+"""How fast the machine itself runs at the moment, on fixed workloads that hwysim's changes never touch.
+
+A shared host's speed swings 2-4x from hour to hour; these keys put a bench run's figures in context. When a
+figure and the host keys move together between two runs, the host moved; when the figure moves alone, the
+code did. `hwysim bench` measures them at its start and again at its end (`_end`), since the host can change
+within one run.
+
+Keys:
+  host_sgemm_gflops_fp32            torch.mm of two (768, 768) float32 matrices on torch's threads (the planner's
+                                    linear layers and convolutions run on the same BLAS and oneDNN), GFLOP/s
+  host_memory_copy_gb_per_s         numpy copy of 64 MiB into a preallocated array, bytes read + written per s
+                                    (the loader's image passes and the raster are bound by memory)
+  host_numba_idm_vehicle_updates_per_s   a plain numba IDM ring road (64 envs x 51 vehicles, one lane, no lane
+                                    changes, 20 ms Euler steps) on numba's threads: the simulator's shapes
+                                    without its model, an upper bound for its one-step calls
+Each is the median of its repeats after a warm-up.
+
+    python -m hwysim.benchmarks.host       (prints the keys as one JSON line)
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+from numba import njit, prange
+
+IDM_ENVS, IDM_VEHICLES = 64, 51
+IDM_DT_S = 0.02
+
+
+def _median_seconds(run, repeats: int) -> float:
+    run()  # warm-up (and compile)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def measure_sgemm_gflops(n: int = 768, repeats: int = 15) -> float:
+    import torch
+
+    generator = torch.Generator().manual_seed(0)
+    a = torch.rand(n, n, generator=generator)  # (n, n) float32
+    b = torch.rand(n, n, generator=generator)
+    out = torch.empty(n, n)
+    seconds = _median_seconds(lambda: torch.mm(a, b, out=out), repeats)
+    return 2.0 * n ** 3 / seconds / 1e9
+
+
+def measure_memory_copy_gb_per_s(mib: int = 64, repeats: int = 15) -> float:
+    source = np.ones(mib * 2 ** 20 // 8)  # float64
+    target = np.empty_like(source)
+    seconds = _median_seconds(lambda: np.copyto(target, source), repeats)
+    return 2.0 * source.nbytes / seconds / 1e9
+
+
+@njit(cache=True, parallel=True)
+def _idm_ring_steps(x, v, length, gap_m, n_steps, dt):
+    """n_steps IDM Euler steps of x, v (E, N) [m, m/s] on rings of length gap_m[e] [m]: vehicle i follows i + 1
+    (the last the first), so the order never changes. Fixed parameters (desired speed 30 m/s, headway 1.5 s,
+    s0 2 m, a 1.5 m/s^2, b 2 m/s^2)."""
+    for e in prange(x.shape[0]):
+        n = x.shape[1]
+        for _ in range(n_steps):
+            for i in range(n):
+                j = i + 1 if i + 1 < n else 0
+                ahead = x[e, j] - x[e, i] - length[e, j]
+                if ahead < 0.0:
+                    ahead += gap_m[e]
+                ahead = max(ahead, 0.1)
+                dv = v[e, i] - v[e, j]
+                s_star = 2.0 + max(0.0, v[e, i] * 1.5 + v[e, i] * dv / (2.0 * np.sqrt(1.5 * 2.0)))
+                acc = 1.5 * (1.0 - (v[e, i] / 30.0) ** 4 - (s_star / ahead) ** 2)
+                v[e, i] = max(0.0, v[e, i] + acc * dt)
+            for i in range(n):
+                x[e, i] += v[e, i] * dt
+                if x[e, i] >= gap_m[e]:
+                    x[e, i] -= gap_m[e]
+
+
+def measure_numba_idm_updates_per_s(n_steps: int = 200, repeats: int = 9) -> float:
+    ring_m = np.full(IDM_ENVS, 3000.0)  # (E,) ring lengths [m]: 17 vehicles/km
+    x = np.linspace(0.0, 3000.0, IDM_VEHICLES, endpoint=False)[None, :].repeat(IDM_ENVS, 0)  # (E, N) [m]
+    v = np.full((IDM_ENVS, IDM_VEHICLES), 25.0)  # (E, N) [m/s]
+    length = np.full((IDM_ENVS, IDM_VEHICLES), 4.5)  # (E, N) [m]
+    seconds = _median_seconds(lambda: _idm_ring_steps(x, v, length, ring_m, n_steps, IDM_DT_S), repeats)
+    return IDM_ENVS * IDM_VEHICLES * n_steps / seconds
+
+
+HOST_KEYS = ("host_sgemm_gflops_fp32", "host_memory_copy_gb_per_s", "host_numba_idm_vehicle_updates_per_s")
+
+
+def measure_host(suffix: str = "") -> dict:
+    """The HOST_KEYS, each name followed by `suffix` (e.g. "_end")."""
+    figures = (measure_sgemm_gflops(), measure_memory_copy_gb_per_s(), measure_numba_idm_updates_per_s())
+    return {key + suffix: figure for key, figure in zip(HOST_KEYS, figures)}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.host", description=__doc__.splitlines()[0])
+    parser.parse_args(argv)
+    print(json.dumps(measure_host()))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
