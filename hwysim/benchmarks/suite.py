@@ -27,7 +27,8 @@ Figures (medians over repeats after warm-up, so that a shared, noisy machine mov
                               (ego-fault) collisions, overtakes, speed difference
   loader_samples_per_s_per_worker   planner batches (6-frame history + 6 rendered images per sample), one worker
   train_samples_per_s_small_cpu   optimiser steps (forward + backward + Adam) of small swap_aux, batch 256 (the
-                              training default), on this CPU, batches prepared beforehand (target >= 3,000)
+                              training default), on this CPU, batches prepared beforehand (target >= 5,000 on
+                              AVX-512/AMX, >= 2,000 on AVX2)
   train_samples_per_s_paper_cpu   the same for the paper preset (ResNet-18), batch 256 too (target >= 150)
   train_samples_per_s_small_cpu_bf16 / train_samples_per_s_paper_cpu_bf16   the same two with
                               `hwysim train --precision bf16` (bf16 autocast, fp32 attention and loss; planner/
