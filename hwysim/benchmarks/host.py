@@ -2,14 +2,14 @@
 
 A shared host's speed swings 2-4x from hour to hour; these keys put a bench run's figures in context. When a
 figure and the host keys move together between two runs, the host moved; when the figure moves alone, the
-code did. `hwysim bench` measures them at its start and again at its end (`_end`), since the host can change
-within one run.
+code did. `hwysim bench` measures them at its start, again just before the planner's keys (`_planner`) and at
+its end (`_end`), since the host can change within one run.
 
 Keys:
   host_sgemm_gflops_fp32            torch.mm of two (768, 768) float32 matrices on torch's threads (the planner's
-                                    linear layers and convolutions run on the same BLAS and oneDNN), GFLOP/s
+                                    linear layers run on the same MKL), GFLOP/s
   host_memory_copy_gb_per_s         numpy copy of 64 MiB into a preallocated array, bytes read + written per s
-                                    (the loader's image passes and the raster are bound by memory)
+                                    (the loader's image passes and a decision's image gather move tens of MB)
   host_numba_idm_vehicle_updates_per_s   a plain numba IDM ring road (64 envs x 51 vehicles, one lane, no lane
                                     changes, 20 ms Euler steps) on numba's threads: the simulator's shapes
                                     without its model, an upper bound for its one-step calls
