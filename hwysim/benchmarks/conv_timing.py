@@ -18,28 +18,17 @@ the weight gradient as much again each. The forward FLOPs summed over the rows a
 from __future__ import annotations
 
 import argparse
-import time
 
-import numpy as np
 import torch
 import torch.nn as nn
 
+from hwysim.benchmarks.host import measure_sgemm_gflops
+from hwysim.benchmarks.timing import median_seconds
 from planner.cpu_memory import keep_freed_memory
 from planner.model import PRESETS, Planner, make_config
 from planner.precision import prepare_model
 
 IMAGE_SHAPE = (6, 100, 50)  # history frames, rows, columns of the lane-ID image stack
-
-
-def _median_seconds(fn, repeats: int, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
 
 
 def _conv_inputs(encoder: nn.Module, images: torch.Tensor) -> list[tuple[nn.Conv2d, torch.Tensor, tuple]]:
@@ -90,7 +79,7 @@ def time_convolutions(preset: str = "paper", batch: int = 256, repeats: int = 3,
         def step():
             conv(x).backward(grad)
 
-        seconds = _median_seconds(step, repeats)
+        seconds = median_seconds(step, repeats, warmup=2)
         forward = conv_forward_flops(conv, output_shape)
         flops = forward * (3 if index > 0 else 2)
         layout = "NHWC" if x.is_contiguous(memory_format=torch.channels_last) and not x.is_contiguous() else "NCHW"
@@ -100,11 +89,9 @@ def time_convolutions(preset: str = "paper", batch: int = 256, repeats: int = 3,
         total_s += seconds
         total_flops += flops
         forward_flops += forward
-    a, b = torch.randn(matmul_size, matmul_size), torch.randn(matmul_size, matmul_size)
-    matmul_s = _median_seconds(lambda: a @ b, repeats)
     return {"rows": rows, "total_s": total_s, "total_flops": total_flops, "forward_flops": forward_flops,
             "bound_samples_per_s": batch / total_s if total_s > 0 else float("inf"),
-            "matmul_gflops": 2 * matmul_size ** 3 / matmul_s / 1e9, "matmul_size": matmul_size, "batch": batch,
+            "matmul_gflops": measure_sgemm_gflops(matmul_size, repeats), "matmul_size": matmul_size, "batch": batch,
             "preset": preset, "threads": torch.get_num_threads()}
 
 

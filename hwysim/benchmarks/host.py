@@ -21,24 +21,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import time
 
 import numpy as np
 from numba import njit, prange
 
+from hwysim.benchmarks.timing import median_seconds
+
 IDM_ENVS, IDM_VEHICLES = 64, 51
 IDM_DT_S = 0.02
-
-
-def _median_seconds(run, repeats: int) -> float:
-    run()  # warm-up (and compile)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def measure_sgemm_gflops(n: int = 768, repeats: int = 15) -> float:
@@ -48,14 +38,14 @@ def measure_sgemm_gflops(n: int = 768, repeats: int = 15) -> float:
     a = torch.rand(n, n, generator=generator)  # (n, n) float32
     b = torch.rand(n, n, generator=generator)
     out = torch.empty(n, n)
-    seconds = _median_seconds(lambda: torch.mm(a, b, out=out), repeats)
+    seconds = median_seconds(lambda: torch.mm(a, b, out=out), repeats)
     return 2.0 * n ** 3 / seconds / 1e9
 
 
 def measure_memory_copy_gb_per_s(mib: int = 64, repeats: int = 15) -> float:
     source = np.ones(mib * 2 ** 20 // 8)  # float64
     target = np.empty_like(source)
-    seconds = _median_seconds(lambda: np.copyto(target, source), repeats)
+    seconds = median_seconds(lambda: np.copyto(target, source), repeats)
     return 2.0 * source.nbytes / seconds / 1e9
 
 
@@ -88,7 +78,7 @@ def measure_numba_idm_updates_per_s(n_steps: int = 200, repeats: int = 9) -> flo
     x = np.linspace(0.0, 3000.0, IDM_VEHICLES, endpoint=False)[None, :].repeat(IDM_ENVS, 0)  # (E, N) [m]
     v = np.full((IDM_ENVS, IDM_VEHICLES), 25.0)  # (E, N) [m/s]
     length = np.full((IDM_ENVS, IDM_VEHICLES), 4.5)  # (E, N) [m]
-    seconds = _median_seconds(lambda: _idm_ring_steps(x, v, length, ring_m, n_steps, IDM_DT_S), repeats)
+    seconds = median_seconds(lambda: _idm_ring_steps(x, v, length, ring_m, n_steps, IDM_DT_S), repeats)
     return IDM_ENVS * IDM_VEHICLES * n_steps / seconds
 
 
