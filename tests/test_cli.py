@@ -91,3 +91,5 @@ def test_bench_quick_json_has_the_keys():
     for key in HOST_KEYS:  # the host's phase at the start, before the planner's keys and at the end
         for suffix in ("", "_planner", "_end"):
             assert figures[key + suffix] > 0.0, key + suffix
+    assert figures["host_cpu_model"] and figures["host_cpus"] >= 1  # what the run ran on
+    assert figures["host_cpu_native_bf16"] == cpu_has_native_bf16() and figures["torch_version"]

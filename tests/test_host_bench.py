@@ -1,11 +1,13 @@
 """hwysim/benchmarks/host.py: the host's reference workloads, whose IDM ring is checked like any kernel."""
 
+import json
 import math
+import os
 
 import numpy as np
 import pytest
 
-from hwysim.benchmarks.host import HOST_KEYS, _idm_ring_steps, measure_host
+from hwysim.benchmarks.host import HOST_KEYS, _idm_ring_steps, machine_info, measure_host
 
 
 def idm_ring_reference(x, v, length, ring_m, n_steps, dt):
@@ -64,3 +66,31 @@ def test_measure_host_gives_every_key_with_its_suffix():
     figures = measure_host("_end")
     assert sorted(figures) == sorted(key + "_end" for key in HOST_KEYS)
     assert all(math.isfinite(value) and value > 0.0 for value in figures.values())
+
+
+def test_machine_info_names_the_cpu_kind_and_the_libraries():
+    import numba
+    import torch
+
+    from planner.precision import cpu_has_native_bf16
+
+    info = machine_info()
+    assert sorted(info) == sorted(["host_cpu_model", "host_cpu_capability", "host_cpu_native_bf16", "host_cpus",
+                                   "torch_version", "numba_version", "numpy_version"])
+    assert isinstance(info["host_cpu_model"], str) and info["host_cpu_model"]
+    assert info["host_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert info["host_cpu_native_bf16"] is cpu_has_native_bf16()
+    assert 1 <= info["host_cpus"] <= (os.cpu_count() or 1)
+    assert (info["torch_version"], info["numba_version"], info["numpy_version"]) == \
+        (torch.__version__, numba.__version__, np.__version__)
+    json.dumps(info)  # the bench prints it as JSON
+
+
+def test_cpu_model_name_reads_proc_cpuinfo(tmp_path, monkeypatch):
+    import hwysim.benchmarks.host as host
+
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 9R14\n")
+    real_path = host.Path
+    monkeypatch.setattr(host, "Path", lambda name: cpuinfo if name == "/proc/cpuinfo" else real_path(name))
+    assert host.cpu_model_name() == "AMD EPYC 9R14"

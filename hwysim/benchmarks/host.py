@@ -15,12 +15,24 @@ Keys:
                                     without its model, an upper bound for its one-step calls
 Each is the median of its repeats after a warm-up.
 
-    python -m hwysim.benchmarks.host       (prints the keys as one JSON line)
+And what the run ran on (`machine_info`, measured once, at the start): the machine's kind changes what every
+figure means (the development machine is a Sapphire Rapids with AMX on some days, an AMD EPYC with AVX2 only or
+with AVX-512 on others), so a run names it:
+  host_cpu_model                    the CPU's model name, as `lscpu` shows it (/proc/cpuinfo)
+  host_cpu_capability               the vector instruction set torch's CPU kernels dispatch to (DEFAULT, AVX2,
+                                    AVX512, ...: torch.backends.cpu.get_cpu_capability())
+  host_cpu_native_bf16              AVX512-BF16 or AMX-BF16 present (the bench's bf16 keys exist only then)
+  host_cpus                         the CPUs this process may run on (os.sched_getaffinity)
+  torch_version, numba_version, numpy_version
+
+    python -m hwysim.benchmarks.host       (prints all of these as one JSON line)
 """
 from __future__ import annotations
 
 import argparse
 import json
+import platform
+from pathlib import Path
 
 import numpy as np
 from numba import njit, prange
@@ -91,10 +103,34 @@ def measure_host(suffix: str = "") -> dict:
     return {key + suffix: figure for key, figure in zip(HOST_KEYS, figures)}
 
 
+def cpu_model_name() -> str:
+    """The CPU's model name as `lscpu` shows it (/proc/cpuinfo), or the platform's processor string."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def machine_info() -> dict:
+    """The host_cpu_* keys and the library versions (module docstring)."""
+    import numba
+    import torch
+
+    from hwysim.cpu import available_cpus
+    from planner.precision import cpu_has_native_bf16
+
+    return {"host_cpu_model": cpu_model_name(), "host_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "host_cpu_native_bf16": cpu_has_native_bf16(), "host_cpus": available_cpus(),
+            "torch_version": torch.__version__, "numba_version": numba.__version__, "numpy_version": np.__version__}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hwysim.benchmarks.host", description=__doc__.splitlines()[0])
     parser.parse_args(argv)
-    print(json.dumps(measure_host()))
+    print(json.dumps({**machine_info(), **measure_host()}))
     return 0
 
 

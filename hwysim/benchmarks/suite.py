@@ -55,6 +55,8 @@ Figures (medians over repeats after warm-up, so that a shared, noisy machine mov
   host_*, host_*_planner, host_*_end   the machine's own speed on fixed workloads (hwysim/benchmarks/host.py) at
                               the start, just before the planner's keys and at the end: the host's phase, so that
                               two runs' figures can be compared
+  host_cpu_*, *_version        what the run ran on: the CPU's model name and vector instruction set, native bf16,
+                              the CPUs this process may use, and the torch, numba and numpy versions (host.py)
 """
 from __future__ import annotations
 
@@ -73,7 +75,7 @@ import numpy as np
 from expert.quality import expert_quality
 from expert.rule_based import ExpertPolicy
 from hwysim.benchmarks.contended import measure_contended
-from hwysim.benchmarks.host import measure_host
+from hwysim.benchmarks.host import machine_info, measure_host
 from hwysim.benchmarks.kernels import benchmark_sim
 from hwysim.benchmarks.raster import measure_raster_images_per_s
 from hwysim.benchmarks.sim_rate import BENCH_ENVS, count_vehicle_steps, measure_step_rate
@@ -246,6 +248,7 @@ def measure_expert_episodes_per_min(n_episodes: int = 50, density: float = 15.0)
 def run_benchmarks(quick: bool = False, track_name: str = "train") -> dict:
     results = {"quick": quick, "threads": int(numba.config.NUMBA_NUM_THREADS), "track": track_name,
                "envs": BENCH_ENVS}
+    results.update(machine_info())  # what the figures ran on: the CPU's kind changes what they mean
     results.update(measure_host())
     results.update(measure_compile_times(cached_repeats=1 if quick else 3))
     steps, repeats = (100, 3) if quick else (300, 7)

@@ -36,7 +36,6 @@ object features and normalisation -> model inputs, outputs -> commands and Bezie
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import sys
 import tempfile
@@ -46,6 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from hwysim.benchmarks.host import cpu_model_name
 from hwysim.benchmarks.training import _bench_data
 from hwysim.benchmarks.workloads import EVAL_BENCH_ENVS, planner_fixture
 from hwysim.dataset.reader import Dataset
@@ -62,7 +62,7 @@ from planner.policy import ModelPolicy
 from planner.precision import PRECISIONS, check_precision, forward, prepare_model
 from planner.train_loop import make_optimizer, to_device, training_image_dtype
 
-__all__ = ["TRAIN_PARTS", "DECISION_PARTS", "breakdown_train_step", "breakdown_eval_decisions", "cpu_model_name"]
+__all__ = ["TRAIN_PARTS", "DECISION_PARTS", "breakdown_train_step", "breakdown_eval_decisions"]
 
 # (key, label) of each part of a training step, in the step's order; the keys name `hwysim bench`'s
 # train_step_ms_<key>_small_cpu figures
@@ -87,17 +87,6 @@ DECISION_PARTS = (
     ("forward", "forward"),
     ("decision", "decision layer"),
 )
-
-
-def cpu_model_name() -> str:
-    """The CPU's model name as `lscpu` shows it (/proc/cpuinfo), or the platform's processor string."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 class _Timed:
