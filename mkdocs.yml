@@ -94,5 +94,6 @@ nav:
           - Recordings: reference/api/viz.md
   - Results:
       - Performance: results/performance.md
+      - Performance log: results/performance-log.md
       - Ablation: results/ablation.md
       - Decisions: results/decisions.md

@@ -24,7 +24,7 @@ def inlined_kernel(function):
       vehicle near the ego (the rules 0.72-0.75x the time, the vector env 1.02-1.04x);
     - MOBIL's accelerations and gaps inside lane_change_incentive (vehicle_idm, european_idm, gap_between,
       nearer_leader: one-step calls 1.04x).
-    Measured A/B on docs/results/performance.md. Not for the stages that take only arrays: inlining the leader
+    Measured A/B on docs/results/performance-log.md. Not for the stages that take only arrays: inlining the leader
     sweep, the motion, the sort and the collision walk into step_env as well made the step slower (0.96x), and
     so did rules_step_env itself inlined into the decision kernel and the leader and follower walks inlined
     into MOBIL (0.97-1.00x); the observation's pose helpers and mobil_target_lane gained nothing."""

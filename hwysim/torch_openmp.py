@@ -5,7 +5,7 @@ torch's CPU threads wait for work by spinning GOMP_SPINCOUNT iterations, then sl
 training beside a busy process slows many times over; a passive wait (0) wakes a sleeping thread for each of
 the thousands of small parallel regions of a training step and slows a quiet machine. TORCH_SPIN_COUNT is the
 largest spin that keeps training beside one busy process at a useful share of its quiet speed (`hwysim bench`
-key train_samples_per_s_small_cpu_contended_fraction; docs/results/performance.md). torch and numba load
+key train_samples_per_s_small_cpu_contended_fraction; docs/results/performance-log.md). torch and numba load
 separate copies of libgomp, each reading GOMP_SPINCOUNT once when it loads, so torch's copy gets the short spin
 and numba's keeps the default. Nothing here imports torch or numba.
 """

@@ -9,7 +9,7 @@ count for a block and, after it, puts back the count and MKL's defaults. That re
 all (a process that called `torch.set_num_threads` at all, even to the count it had, trained slower than one
 that never did, for reasons not found), so work that must leave a process as it found it runs in a process of
 its own, as `hwysim bench` measures a DataLoader worker's job (hwysim/benchmarks/training.py). The measurements
-are on docs/results/performance.md.
+are on docs/results/performance-log.md.
 """
 from __future__ import annotations
 

@@ -63,7 +63,7 @@ def make_optimizer(model: torch.nn.Module, lr: float) -> torch.optim.Adam:
     """The run's Adam (betas ADAM_BETAS) in its multi-tensor form (foreach=True): on a CPU torch's default is the
     per-tensor loop, which runs a dozen small ops per parameter tensor (67 tensors in the small preset); the
     foreach form runs each op once over all of them, bit for bit the same values, in 0.6x the step time
-    (docs/results/performance.md, "Training step on an AVX2 CPU"). (fused=True is faster still but rounds
+    (docs/results/performance.md, "Training step and decision, part by part"). (fused=True is faster still but rounds
     differently, so runs made before it would no longer be retraced.)"""
     return torch.optim.Adam(model.parameters(), lr=lr, betas=ADAM_BETAS, foreach=True)
 

@@ -38,7 +38,7 @@ def measure_loader_samples_per_s_per_worker(data_dir, batch_size: int = 256, bat
     Runs the worker's job in a process of its own, set up as a DataLoader worker is (planner.data.worker_init:
     one torch thread, threads=1 rendering): changing torch's thread count in this process would leave the
     training and decision figures measured after it slower, even with MKL's thread choice given back
-    (planner/torch_threads.py; docs/results/performance.md). path "batched" (the trainer's: one take per column
+    (planner/torch_threads.py; docs/results/performance-log.md). path "batched" (the trainer's: one take per column
     and one render call per batch) or "per_sample" (one __getitem__ per sample and default collate).
     image_dtype "float32" (CPU fp32 training: channels_last) or "uint8" (GPU and CPU bf16 training ship uint8
     and convert in the training process). Median over `batches` batches after `warmup`.
