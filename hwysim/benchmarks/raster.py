@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import numpy as np
 
 from hwysim import raster
+from hwysim.benchmarks.timing import median_seconds
 from hwysim.geometry import frenet_to_world_batch
 from hwysim.track import load_track
 
@@ -71,15 +71,11 @@ def measure_raster_images_per_s(n_images: int = 4096, repeats: int = 7, seed: in
         track = load_track(name)
         batches.append((track, sample_scenes(track, count, seed=seed), np.empty(
             (count, raster.IMAGE_ROWS, raster.IMAGE_COLS), dtype=np.uint8)))
-    for track, scenes, out in batches:  # warm-up (compile / load the cache)
-        raster.render_lane_images(track, out=out, threads=1, **scenes)
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+    def render_all():
         for track, scenes, out in batches:
             raster.render_lane_images(track, out=out, threads=1, **scenes)
-        times.append(time.perf_counter() - t0)
-    return n_images / float(np.median(times))
+
+    return n_images / median_seconds(render_all, repeats)  # one warm-up call: compile / load the cache
 
 
 def main(argv=None) -> None:
