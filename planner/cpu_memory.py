@@ -6,8 +6,7 @@ training step of the `paper` preset allocates and frees tensors of up to 82 MB e
 (256, 64, 50, 25) activations and their gradients), so each step faults their pages in again: tens of
 thousands of minor page faults per forward and backward pass as glibc ships, none once this has run. The paper
 preset trains a few per cent faster with it, for a somewhat higher peak memory (`hwysim bench` key
-train_samples_per_s_paper_cpu); the small preset's tensors are small and gain
-nothing measurable.
+train_samples_per_s_paper_cpu); the small preset's tensors are small and gain nothing measurable.
 
 `keep_freed_memory` turns mmap off for malloc (M_MMAP_MAX = 0, so every block comes from the heap) and keeps up
 to 2 GiB of freed memory at the heap's top instead of returning it (M_TRIM_THRESHOLD), so a step reuses the
