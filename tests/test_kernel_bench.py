@@ -78,6 +78,13 @@ def test_gym_overhead_gives_every_part():
     env, sim = results["gym_env_ns_per_env_decision"], results["gym_sim_ns_per_env_substeps"]
     assert results["gym_overhead_ns_per_env_total"] == pytest.approx(max(env - sim, 0.0))
     assert results["gym_overhead_fraction_of_sim"] > -1.0
+    # one round: the rows are differences within it, so they add up to the total (a row clipped at 0 only adds)
+    rows = sum(results[f"gym_overhead_ns_per_env_{name}"] for name in GYM_ROWS if name != "total")
+    clipped = ("rule_kernels", "advance_bookkeeping", "other")
+    if all(results[f"gym_overhead_ns_per_env_{name}"] > 0.0 for name in clipped) and env > sim:
+        assert rows == pytest.approx(results["gym_overhead_ns_per_env_total"])
+    else:
+        assert rows >= results["gym_overhead_ns_per_env_total"] - 1e-6
 
 
 def test_gym_overhead_runs_both_sides_on_one_fixed_thread_count(monkeypatch):

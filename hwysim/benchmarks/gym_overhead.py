@@ -18,6 +18,7 @@ GYM_PARTS = {  # key suffix -> (object path on the env, attribute): what Highway
     "observation_dict": ("core", "build"),
     "infos": ("core", "infos"),
 }
+ADVANCE_KERNEL = ("core", "_advance_decision")  # inside `advance`: the decision kernel's call (its entry point)
 
 
 def _owner(env, path: str):
@@ -40,11 +41,14 @@ def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, trac
     simulator is a BatchSim of the env's configuration given a copy of the env's state at the start of each
     round and advanced the same number of decisions, each one `step(n_substeps=decision_steps)` call (the
     simulator's fastest form: no observation, no reward); rounds of the env and of the bare simulator alternate.
-    `rule_kernels` is the env's advance less the bare simulator's steps (the reward's rule terms inside the
-    decision kernel), `other` step()'s time less the parts, `total` step()'s time less the bare simulator's.
-    The ns figures are medians over rounds; gym_overhead_fraction_of_sim is the median over the rounds of
-    (env round / the bare round next to it) - 1, which a host whose speed drifts between rounds moves less than
-    a ratio of two medians (the two sides of a pair run back to back, in alternating order)."""
+    `rule_kernels` is the decision kernel's call less the bare simulator's steps (the reward's rule terms inside
+    it), `advance_bookkeeping` the env's advance less that call (its Python: clearing the terms, the ego's
+    distance, the kernel's arguments, the thread tuner, reading the terms back), `other` step()'s time less the
+    parts, `total` step()'s time less the bare simulator's. Each difference is taken within a round (an env
+    round and the bare round next to it: the two sides of a pair run back to back, in alternating order) and
+    the figure is its median over the rounds, which a host whose speed drifts between rounds moves less than a
+    difference of two medians; the parts are medians over rounds. gym_overhead_fraction_of_sim is the median
+    over the rounds of (env round / the bare round next to it) - 1."""
     from hwysim.benchmarks.gym import _config
     from hwysim.gym import HighwayVectorEnv
     from hwysim.sim import BatchSim
@@ -60,7 +64,7 @@ def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, trac
     envs.reset(seed=0)
     envs.action_space.seed(0)
     actions = [envs.action_space.sample() for _ in range(8)]
-    spent = {name: 0.0 for name in GYM_PARTS}
+    spent = {name: 0.0 for name in (*GYM_PARTS, "advance_kernel")}
     bare = BatchSim(envs.sim.track, n_envs, max_density_per_km=max(config.density_max, 1.0),
                     params=config.sim_params())  # the env's own construction (hwysim/gym/core.py)
     keep = np.full(n_envs, CMD_KEEP, np.int64)
@@ -87,6 +91,7 @@ def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, trac
 
     for name, (path, attribute) in GYM_PARTS.items():
         wrap(_owner(envs, path), attribute, name)
+    wrap(_owner(envs, ADVANCE_KERNEL[0]), ADVANCE_KERNEL[1], "advance_kernel")
     for k in range(5):  # warm-up (compiles on a cold cache)
         envs.step(actions[k % 8])
     per_round, bare_rounds = [], []
@@ -111,20 +116,27 @@ def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, trac
             env_round()
     envs.close()
     per_env = 1e9 / (decisions * n_envs)  # seconds of a round -> ns per environment and decision
-    results = {name: statistics.median(parts[name] for _, parts in per_round) * per_env for name in GYM_PARTS}
-    total = statistics.median(t for t, _ in per_round) * per_env
-    sim = statistics.median(bare_rounds) * per_env
-    out = {f"gym_overhead_ns_per_env_{name}": results[name] for name in GYM_PARTS if name != "advance"}
-    out["gym_overhead_ns_per_env_rule_kernels"] = max(results["advance"] - sim, 0.0)
-    out["gym_overhead_ns_per_env_other"] = max(total - sum(results.values()), 0.0)
-    out["gym_overhead_ns_per_env_total"] = max(total - sim, 0.0)
-    out["gym_env_ns_per_env_decision"] = total
-    out["gym_sim_ns_per_env_substeps"] = sim
+
+    def median(values) -> float:
+        return statistics.median(values) * per_env
+
+    def paired(difference) -> float:  # median over rounds of a difference within the round, >= 0
+        return max(median(difference(t, parts, b) for (t, parts), b in zip(per_round, bare_rounds)), 0.0)
+
+    out = {f"gym_overhead_ns_per_env_{name}": median(parts[name] for _, parts in per_round)
+           for name in GYM_PARTS if name != "advance"}
+    out["gym_overhead_ns_per_env_rule_kernels"] = paired(lambda t, parts, b: parts["advance_kernel"] - b)
+    out["gym_overhead_ns_per_env_advance_bookkeeping"] = paired(
+        lambda t, parts, b: parts["advance"] - parts["advance_kernel"])
+    out["gym_overhead_ns_per_env_other"] = paired(lambda t, parts, b: t - sum(parts[name] for name in GYM_PARTS))
+    out["gym_overhead_ns_per_env_total"] = paired(lambda t, parts, b: t - b)
+    out["gym_env_ns_per_env_decision"] = median(t for t, _ in per_round)
+    out["gym_sim_ns_per_env_substeps"] = median(bare_rounds)
     out["gym_overhead_fraction_of_sim"] = statistics.median(
         t / max(b, 1e-12) for (t, _), b in zip(per_round, bare_rounds)) - 1.0
     out["gym_threads"] = threads
     return out
 
 
-GYM_ROWS = ("decode", "rule_kernels", "reward", "autoreset", "observe", "observation_dict", "infos", "other",
-            "total")  # gym_overhead_ns_per_env_<row>
+GYM_ROWS = ("decode", "rule_kernels", "advance_bookkeeping", "reward", "autoreset", "observe", "observation_dict",
+            "infos", "other", "total")  # gym_overhead_ns_per_env_<row>
