@@ -75,15 +75,18 @@ class ObservationBuffers(NamedTuple):
     """What observe_batch writes, laid out so that every Observation field is a contiguous view of it (the
     observation needs no copy after the kernel). E environments, K objects.
 
-    ego_f:     (4, E) float64   [x [m], y [m], heading [rad], speed limit [m/s]]
-    ego_lane:  (E,) int64       lane id under the ego, 1 = rightmost
+    ego_f:     (6, E) float64   [x [m], y [m], heading [rad], speed limit [m/s], speed [m/s], Travel Assist
+                                time in its state [s]]
+    ego_i:     (3, E) int64     [lane id under the ego (1 = rightmost), Travel Assist state, direction]
+    ego_b:     (2, E) bool      [a lane to the left, a lane to the right]
     obj_f:     (5, E, K) float64 [speed [m/s], x [m], y [m], length [m], distance [m]]
     obj_i:     (2, E, K) int64   [lane id, slot (-1 where invalid)]
     obj_valid: (E, K) bool
     """
 
     ego_f: np.ndarray
-    ego_lane: np.ndarray
+    ego_i: np.ndarray
+    ego_b: np.ndarray
     obj_f: np.ndarray
     obj_i: np.ndarray
     obj_valid: np.ndarray
@@ -93,13 +96,13 @@ def allocate_observation(n_envs: int, n_objects: int = N_OBJECTS) -> tuple:
     """(Observation, ObservationBuffers): the buffers the kernel fills and an Observation whose fields are views
     of them (filled in place)."""
     e, k = n_envs, n_objects
-    b = ObservationBuffers(ego_f=np.zeros((4, e)), ego_lane=np.zeros(e, np.int64), obj_f=np.zeros((5, e, k)),
-                           obj_i=np.zeros((2, e, k), np.int64), obj_valid=np.zeros((e, k), np.bool_))
+    b = ObservationBuffers(ego_f=np.zeros((6, e)), ego_i=np.zeros((3, e), np.int64), ego_b=np.zeros((2, e), np.bool_),
+                           obj_f=np.zeros((5, e, k)), obj_i=np.zeros((2, e, k), np.int64),
+                           obj_valid=np.zeros((e, k), np.bool_))
     b.obj_i[1] = -1
     obs = Observation(
-        ego_speed=np.zeros(e), speed_limit=b.ego_f[3], lane_id=b.ego_lane,
-        left_available=np.zeros(e, np.bool_), right_available=np.zeros(e, np.bool_),
-        ta_state=np.zeros(e, np.int64), ta_dir=np.zeros(e, np.int64), ta_time=np.zeros(e),
+        ego_speed=b.ego_f[4], speed_limit=b.ego_f[3], lane_id=b.ego_i[0], left_available=b.ego_b[0],
+        right_available=b.ego_b[1], ta_state=b.ego_i[1], ta_dir=b.ego_i[2], ta_time=b.ego_f[5],
         ego_x=b.ego_f[0], ego_y=b.ego_f[1], ego_heading=b.ego_f[2],
         obj_speed=b.obj_f[0], obj_x=b.obj_f[1], obj_y=b.obj_f[2], obj_lane_id=b.obj_i[0], obj_length=b.obj_f[3],
         obj_valid=b.obj_valid, obj_slot=b.obj_i[1], obj_distance=b.obj_f[4],
@@ -173,8 +176,8 @@ def arc_cutoff_m(road, range_m: float, lane_width: float) -> float:
 
 @hot_kernel
 def observe_env(vf, vi, ef, ei, segs, zones, cells, lane_offset, lane_width, ref_length, range_m, cutoff_m,
-                ego_f, ego_lane, obj_f, obj_i, obj_valid, e):
-    """Fill observation row e of ObservationBuffers' arrays (ego_f, ego_lane, obj_f, obj_i, obj_valid).
+                ego_f, ego_i, ego_b, obj_f, obj_i, obj_valid, e):
+    """Fill observation row e of ObservationBuffers' arrays (ego_f, ego_i, ego_b, obj_f, obj_i, obj_valid).
     Distances ascend. cutoff_m [m]: arc_cutoff_m for range_m (vehicles farther along the reference line are
     skipped)."""
     n_objects = obj_valid.shape[1]
@@ -187,7 +190,14 @@ def observe_env(vf, vi, ef, ei, segs, zones, cells, lane_offset, lane_width, ref
     ego_f[2, e] = eh
     limit, _, _ = limit_ahead(zones, cells, ref_length, vf[0, EGO])
     ego_f[3, e] = limit
-    ego_lane[e] = lane_under(lane_offset, lane_width, vf[F_D, EGO]) + 1
+    ego_f[4, e] = vf[F_V, EGO]
+    ego_f[5, e] = ef[EF_TA_TIME]
+    lane_id = lane_under(lane_offset, lane_width, vf[F_D, EGO]) + 1
+    ego_i[0, e] = lane_id
+    ego_i[1, e] = ei[EI_TA_STATE]
+    ego_i[2, e] = ei[EI_TA_DIR]
+    ego_b[0, e] = lane_id < lane_offset.shape[0]  # lane ids 1..n_lanes
+    ego_b[1, e] = lane_id > 1
     n_found = 0
     distances = obj_f[4, e]
     s_ego = vf[F_S, EGO]
@@ -234,11 +244,11 @@ def observe_env(vf, vi, ef, ei, segs, zones, cells, lane_offset, lane_width, ref
 
 @njit(cache=True, parallel=True)
 def observe_batch(vehicle_f, vehicle_i, env_f, env_i, segs, zones, cells, lane_offset, lane_width, ref_length,
-                  range_m, cutoff_m, ego_f, ego_lane, obj_f, obj_i, obj_valid):
+                  range_m, cutoff_m, ego_f, ego_i, ego_b, obj_f, obj_i, obj_valid):
     """Every environment's row of ObservationBuffers' arrays. See observe() for the named result."""
     for e in prange(env_i.shape[0]):
         observe_env(vehicle_f[e], vehicle_i[e], env_f[e], env_i[e], segs, zones, cells, lane_offset, lane_width,
-                    ref_length, range_m, cutoff_m, ego_f, ego_lane, obj_f, obj_i, obj_valid, e)
+                    ref_length, range_m, cutoff_m, ego_f, ego_i, ego_b, obj_f, obj_i, obj_valid, e)
 
 
 class Observer:
@@ -251,15 +261,8 @@ class Observer:
         self.obs, self.buffers = allocate_observation(sim.n_envs, n_objects)
 
     def observe(self) -> Observation:
-        sim, r, o, b = self.sim, self.sim.road, self.obs, self.buffers
+        sim, r, b = self.sim, self.sim.road, self.buffers
         observe_batch(sim.state.vehicle_f, sim.state.vehicle_i, sim.state.env_f, sim.state.env_i, r.segs, r.zones,
                       r.cells, r.lane_offset, float(sim.arrays.lane_width), r.ref_length, self.range_m,
-                      self.cutoff_m, b.ego_f, b.ego_lane, b.obj_f, b.obj_i, b.obj_valid)
-        n_lanes = sim.track.n_lanes
-        o.ego_speed[:] = sim.vehicles.v[:, EGO]
-        np.less(o.lane_id, n_lanes, out=o.left_available)
-        np.greater(o.lane_id, 1, out=o.right_available)
-        o.ta_state[:] = sim.state.env_i[:, EI_TA_STATE]
-        o.ta_dir[:] = sim.state.env_i[:, EI_TA_DIR]
-        o.ta_time[:] = sim.state.env_f[:, EF_TA_TIME]
-        return o
+                      self.cutoff_m, b.ego_f, b.ego_i, b.ego_b, b.obj_f, b.obj_i, b.obj_valid)
+        return self.obs
