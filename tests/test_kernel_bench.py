@@ -125,3 +125,37 @@ def test_command_line(capsys):
     assert all(results[key] >= 0.0 for key in SIM_KEYS)
     assert main(["--envs", "0"]) == 2
     assert "must be" in capsys.readouterr().err
+
+
+def test_the_bare_side_replays_the_envs_simulator_work_bit_for_bit():
+    """The gym overhead's bare simulator, given a round's start state and its decisions' commands, ends where
+    the env's simulator did (every environment whose episode did not end; the last call's event bits aside)."""
+    pytest.importorskip("gymnasium")
+    from hwysim.benchmarks.gym import _config
+    from hwysim.benchmarks.gym_overhead import replay_decisions
+    from hwysim.gym import HighwayVectorEnv
+    from hwysim.state import CMD_KEEP, EI_EVENTS
+
+    config = _config("train")
+    envs = HighwayVectorEnv(6, config)
+    envs.reset(seed=3)
+    envs.action_space.seed(3)
+    bare = BatchSim(envs.sim.track, 6, max_density_per_km=max(config.density_max, 1.0), params=config.sim_params())
+    start = {name: array.copy() for name, array in envs.sim.state._asdict().items()}
+    commands, ended, lane_commands = [], np.zeros(6, bool), 0
+    for _ in range(40):
+        _, _, terminated, truncated, _ = envs.step(envs.action_space.sample())
+        ended |= terminated | truncated
+        commands.append((envs.core.cmd_lane.copy(), envs.core.cmd_speed.copy()))
+        lane_commands += int(np.sum(commands[-1][0] != CMD_KEEP))
+    assert lane_commands > 10  # the ego's requests are part of the work replayed
+    for name, array in start.items():
+        getattr(bare.state, name)[...] = array
+    replay_decisions(bare, commands, config.decision_steps, np.full(6, CMD_KEEP, np.int64))
+    kept = ~ended
+    assert kept.sum() >= 5
+    for name, array in envs.sim.state._asdict().items():
+        ours, replayed = array[kept], getattr(bare.state, name)[kept]
+        if name == "env_i":
+            ours, replayed = np.delete(ours, EI_EVENTS, axis=1), np.delete(replayed, EI_EVENTS, axis=1)
+        np.testing.assert_array_equal(ours, replayed, err_msg=name)

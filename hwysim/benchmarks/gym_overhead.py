@@ -27,6 +27,17 @@ def _owner(env, path: str):
     return env
 
 
+def replay_decisions(sim, commands: list, decision_steps: int, keep: np.ndarray) -> None:
+    """The simulator's steps of the vector env's decisions, with nothing else: for each decision's (cmd_lane (E,),
+    cmd_speed (E,) [m/s]) one step with the lane command, then decision_steps - 1 with `keep` (CMD_KEEP for every
+    environment), as the env's decision kernel sends them; two step_batch calls a decision (one call holding the
+    lane command over the decision's steps would start a second lane change where the first ends within it)."""
+    for cmd_lane, cmd_speed in commands:
+        sim.step(cmd_lane, cmd_speed)
+        if decision_steps > 1:
+            sim.step(keep, n_substeps=decision_steps - 1)
+
+
 def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, track_name: str = "train",
                   threads: int | None = None) -> dict:
     """gym_overhead_ns_per_env_* of HighwayVectorEnv (the `hwysim bench` configuration: 0.1 s decisions,
@@ -38,23 +49,23 @@ def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, trac
     the bare round beside it.
 
     Each part is timed around its call in step() (a wrapper on the instance, the code unchanged). The bare
-    simulator is a BatchSim of the env's configuration given a copy of the env's state at the start of each
-    round and advanced the same number of decisions, each one `step(n_substeps=decision_steps)` call (the
-    simulator's fastest form: no observation, no reward); rounds of the env and of the bare simulator alternate.
-    `rule_kernels` is the decision kernel's call less the bare simulator's steps (the reward's rule terms inside
-    it), `advance_bookkeeping` the env's advance less that call (its Python: clearing the terms, the ego's
-    distance, the kernel's arguments, the thread tuner, reading the terms back), `other` step()'s time less the
-    parts, `total` step()'s time less the bare simulator's. Each difference is taken within a round (an env
-    round and the bare round next to it: the two sides of a pair run back to back, in alternating order) and
-    the figure is its median over the rounds, which a host whose speed drifts between rounds moves less than a
-    difference of two medians; the parts are medians over rounds. gym_overhead_fraction_of_sim is the median
-    over the rounds of (env round / the bare round next to it) - 1."""
+    simulator is a BatchSim of the env's configuration that replays each env round right after it
+    (`replay_decisions`): from a copy of the state the round started from, the commands the env's decisions
+    sent, with no observation and no reward. Both sides do the same simulator work, the ego's requested lane
+    changes included (the replay ends in the env's state, bit for bit: tests/test_kernel_bench.py), and what
+    differs is the env's own. `rule_kernels` is the decision kernel's
+    call less the bare simulator's steps (the rule measures and the reward's per-step terms inside it),
+    `advance_bookkeeping` the env's advance less that call (its Python: the kernel's arguments, the thread
+    tuner, reading the terms back), `other` step()'s time less the parts, `total` step()'s time less the bare
+    simulator's. Each difference is taken within a round (an env round and its replay) and the figure is its
+    median over the rounds, which a host whose speed drifts between rounds moves less than a difference of two
+    medians; the parts are medians over rounds. gym_overhead_fraction_of_sim is the median over the rounds of
+    (env round / its replay) - 1."""
     from hwysim.benchmarks.gym import _config
     from hwysim.gym import HighwayVectorEnv
+    from hwysim.cpu import FixedThreads, numba_thread_cap
     from hwysim.sim import BatchSim
     from hwysim.state import CMD_KEEP
-
-    from hwysim.cpu import FixedThreads, numba_thread_cap
 
     threads = numba_thread_cap() if threads is None else int(threads)
     config = _config(track_name)
@@ -79,41 +90,40 @@ def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, trac
             return out
         setattr(owner, attribute, timed)
 
-    def bare_round() -> float:
-        for name, array in envs.sim.state._asdict().items():
+    def bare_round(start: dict, commands: list) -> float:
+        for name, array in start.items():
             getattr(bare.state, name)[...] = array
-        speed = envs.core.cmd_speed.copy()
-        bare.step(keep, speed, n_substeps=config.decision_steps)  # warm (and compiled) before the timer
         t0 = time.perf_counter()
-        for _ in range(decisions):
-            bare.step(keep, speed, n_substeps=config.decision_steps)
+        replay_decisions(bare, commands, config.decision_steps, keep)
         return time.perf_counter() - t0
 
     for name, (path, attribute) in GYM_PARTS.items():
         wrap(_owner(envs, path), attribute, name)
     wrap(_owner(envs, ADVANCE_KERNEL[0]), ADVANCE_KERNEL[1], "advance_kernel")
-    for k in range(5):  # warm-up (compiles on a cold cache)
-        envs.step(actions[k % 8])
     per_round, bare_rounds = [], []
     k = 0
 
-    def env_round() -> None:
+    def env_round() -> tuple[dict, list]:
+        """One round of the env; returns (the state it started from, each decision's (cmd_lane, cmd_speed))."""
         nonlocal k
+        start = {name: array.copy() for name, array in envs.sim.state._asdict().items()}
         for name in spent:
             spent[name] = 0.0
-        t0 = time.perf_counter()
+        elapsed, commands = 0.0, []
         for _ in range(decisions):
+            t0 = time.perf_counter()
             envs.step(actions[k % 8])
+            elapsed += time.perf_counter() - t0
+            commands.append((envs.core.cmd_lane.copy(), envs.core.cmd_speed.copy()))  # outside the timer
             k += 1
-        per_round.append((time.perf_counter() - t0, dict(spent)))
+        per_round.append((elapsed, dict(spent)))
+        return start, commands
 
-    for r in range(repeats):
-        if r % 2 == 0:
-            env_round()
-            bare_rounds.append(bare_round())
-        else:  # the bare round first: from the state the previous env round left, as in even rounds
-            bare_rounds.append(bare_round())
-            env_round()
+    for _ in range(1):  # warm-up of both sides (compiles on a cold cache)
+        bare_round(*env_round())
+    per_round.clear()
+    for _ in range(repeats):
+        bare_rounds.append(bare_round(*env_round()))
     envs.close()
     per_env = 1e9 / (decisions * n_envs)  # seconds of a round -> ns per environment and decision
 
