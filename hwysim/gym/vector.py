@@ -144,7 +144,7 @@ class HighwayVectorEnv(VectorEnv):
             mask[ended] = True
             infos["final_obs"], infos["_final_obs"] = final_obs, mask
             infos["final_info"], infos["_final_info"] = _with_masks(final["info"]), mask.copy()
-        return obs, reward.astype(np.float64), terminated, truncated, infos
+        return obs, reward, terminated, truncated, infos  # reward: a fresh (E,) float64 (HighwayCore.outcome)
 
     def _autoreset(self, envs) -> None:
         self.episode_round[envs] += 1
