@@ -32,10 +32,11 @@ Keys (`hwysim bench`):
   sim_ns_per_vehicle_observation    hwysim.observe.Observer.observe() after the step (the policy's input)
   gym_overhead_ns_per_env_<part>    HighwayVectorEnv.step's own work per environment and decision (0.1 s,
                                     5 steps of 20 ms), per part (`GYM_ROWS`); `_total` is the env's step less
-                                    `gym_sim_ns_per_env_substeps`, the bare simulator's 5 steps (one
-                                    BatchSim.step(n_substeps=5) call on a copy of the env's state), both
-                                    on gym_threads numba threads; gym_overhead_fraction_of_sim: the median
-                                    over rounds of the env's time / the bare simulator's, less 1
+                                    `gym_sim_ns_per_env_substeps`, the bare simulator's 5 steps (the env
+                                    round replayed: its start state, its decisions' commands; see
+                                    gym_overhead.py), both on gym_threads numba threads;
+                                    gym_overhead_fraction_of_sim: the median over rounds of the env's time /
+                                    the bare simulator's, less 1
 """
 from __future__ import annotations
 
