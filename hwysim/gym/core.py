@@ -95,7 +95,6 @@ class HighwayCore:
         self.keep = np.full(e, CMD_KEEP, np.int64)
         self.events = np.zeros(e, np.int64)
         self.steps_taken = np.zeros(e, np.int64)  # simulator steps of each environment in the last decision
-        self.travelled0 = np.zeros(e)  # [m] the ego's distance travelled before the last decision
         self.fused = True  # advance in one numba call (False: one call per step, the recorder's form)
         self._advance_decision = EntryCache(advance_decision)
         self.seed = 0
@@ -185,27 +184,27 @@ class HighwayCore:
         """One decision for the running environments with self.cmd_lane / cmd_speed.
         Returns (stepped (n,) the environments that were running, their reward terms: RuleMeasures.terms())."""
         sim, ep = self.sim, self.sim.episodes
+        self.rules.clear()
+        self.events[:] = 0
         stepped = np.flatnonzero(ep.done == 0)
+        self.travelled0 = sim.vehicles.travelled[:, 0].copy()
         if self.recorder is None and self.fused:
-            self._advance_fused()  # clears the terms and the event bits, keeps travelled0
+            self._advance_fused()
         else:
-            self.rules.clear()
-            self.events[:] = 0
-            self.travelled0[:] = sim.vehicles.travelled[:, 0]
             self._advance_per_step(stepped)
         return stepped, self.rules.terms()
 
     def _advance_fused(self) -> None:
         """The decision in one call (hwysim/gym/decision_kernel.py): the same state and terms as _advance_per_step."""
         sim, rules = self.sim, self.rules.rules
-        steps = self._advance_decision(
+        self._advance_decision(
             (*sim.kernel_owners(), self.rules, rules),
             (*sim._kernel_args(), sim.decision_steps, np.int64(self.config.decision_steps), self.cmd_lane,
              self.cmd_speed, rules.prev_delta, rules.seen_step, rules.followed_lane, rules.longest,
              rules.congestion_speed, FOLLOW_RANGE_M, KEEP_RIGHT_HORIZON_S, KEEP_RIGHT_REAR_GAP_M,
              KEEP_RIGHT_REAR_TTC_S, rules.counts,
-             self.rules.dt, self.rules.acc, self.events, self.steps_taken, self.travelled0, *sim.scratch))
-        self.tuner.tick(int(steps))
+             self.rules.dt, self.rules.acc, self.events, self.steps_taken, *sim.scratch))
+        self.tuner.tick(int(self.steps_taken.sum()))
 
     def _advance_per_step(self, stepped: np.ndarray) -> None:
         """The decision one simulator step per call, the rule terms and the recorder after each step."""

@@ -7,10 +7,7 @@ Python-to-numba calls and three parallel regions per step, each walking every en
 `advance_decision` does the same per environment inside one parallel loop: for each of the decision's steps
 while the episode runs, the Travel Assist command (at the first step only, keep after), step_env, then
 rules_step_env and speed_and_lane_change_env on the state it left, so an environment's arrays are walked while
-they are still in cache, and a decision costs one call. It also does the decision's bookkeeping that the plain
-form does in numpy before its steps (the terms and event bits cleared, the ego's distance so far kept) and
-counts the steps for the thread tuner: half a dozen numpy calls of a few microseconds each, on the first
-Python after a kernel that has pushed numpy's code and data out of the caches.
+they are still in cache, and a decision costs one call.
 
 The same functions in the same order per environment, and environments are independent, so the state, the
 counts and the terms are those of the plain form bit for bit (tests/test_gym_vector.py compares the two over
@@ -26,7 +23,7 @@ from numba import njit, prange
 
 from hwysim.gym.rules_reward import speed_and_lane_change_env
 from hwysim.rules import rules_step_env
-from hwysim.state import CMD_KEEP, EF_CMD_SPEED, EGO, EI_CMD_LANE, EI_DONE, EI_EVENTS, F_TRAVELLED
+from hwysim.state import CMD_KEEP, EF_CMD_SPEED, EI_CMD_LANE, EI_DONE, EI_EVENTS
 from hwysim.step import step_env
 
 
@@ -34,25 +31,17 @@ from hwysim.step import step_env
 def advance_decision(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length, params,
                      decision_steps, n_steps, cmd_lane, cmd_speed, prev_delta, seen_step, followed_lane, longest,
                      congestion_speed, follow_range, horizon, rear_gap, rear_ttc, counts, dt, acc, events,
-                     steps_taken, travelled0, lane_last, leader, gap, left_leader, left_gap):
-    """Up to n_steps steps of every running environment (environments in parallel); returns the steps run in
-    all.
+                     steps_taken, lane_last, leader, gap, left_leader, left_gap):
+    """Up to n_steps steps of every running environment (environments in parallel).
 
     cmd_lane (E,) CMD_* sent at the first step (CMD_KEEP after), cmd_speed (E,) [m/s] the ACC set speed;
     prev_delta, seen_step, followed_lane, longest, counts: hwysim.rules.RuleCounter's arrays, acc (E, N_TERMS) the gym's
-    terms, both cleared, then accumulated; events (E,) int64 = the OR of each step's EV_* bits; steps_taken (E,)
-    int64 = the steps run (0 for an environment whose episode had ended); travelled0 (E,) [m] = the ego's
-    distance travelled before the decision; lane_last ... left_gap: step_batch's scratch (BatchSim.scratch)."""
-    total = 0
+    terms, both accumulated; events (E,) int64 |= each step's EV_* bits; steps_taken (E,) int64 = the steps run
+    (0 for an environment whose episode had ended); lane_last ... left_gap: step_batch's scratch
+    (BatchSim.scratch)."""
     for e in prange(env_i.shape[0]):
         ei = env_i[e]
         taken = 0
-        for c in range(counts.shape[1]):
-            counts[e, c] = 0
-        for c in range(acc.shape[1]):
-            acc[e, c] = 0.0
-        events[e] = 0
-        travelled0[e] = vehicle_f[e, F_TRAVELLED, EGO]
         if ei[EI_DONE] == 0:
             vf, vi, ef = vehicle_f[e], vehicle_i[e], env_f[e]
             for k in range(n_steps):
@@ -71,5 +60,3 @@ def advance_decision(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cell
         else:
             ei[EI_EVENTS] = 0  # as step_batch leaves a finished environment
         steps_taken[e] = taken
-        total += taken
-    return total
