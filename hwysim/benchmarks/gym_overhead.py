@@ -56,7 +56,8 @@ def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, trac
     differs is the env's own. `rule_kernels` is the decision kernel's call less the bare simulator's steps (the
     rule measures and the reward's per-step terms inside it, and what its steps cost more amid the env's other
     work than back to back: docs/results/performance.md), `advance_bookkeeping` the env's advance less that
-    call (its Python: the kernel's arguments, the thread tuner, reading the terms back), `other` step()'s time
+    call (its Python: clearing the terms and event bits, the ego's distance so far, the kernel's arguments, the
+    thread tuner, reading the terms back), `other` step()'s time
     less the parts, `total` step()'s time less the bare simulator's. Each difference is taken within a round
     (an env round and its replay) and the figure is its median over the rounds, which a host whose speed drifts
     between rounds moves less than a difference of two medians; the parts are medians over rounds.
