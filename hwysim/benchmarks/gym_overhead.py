@@ -54,14 +54,13 @@ def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, trac
     sent, with no observation and no reward. Both sides do the same simulator work, the ego's requested lane
     changes included (the replay ends in the env's state, bit for bit: tests/test_kernel_bench.py), and what
     differs is the env's own. `rule_kernels` is the decision kernel's call less the bare simulator's steps (the
-    rule measures and the reward's per-step terms inside it, and what its steps cost more amid the env's other
-    work than back to back: docs/results/performance.md), `advance_bookkeeping` the env's advance less that
+    rule measures and the reward's per-step terms inside it), `advance_bookkeeping` the env's advance less that
     call (its Python: clearing the terms and event bits, the ego's distance so far, the kernel's arguments, the
-    thread tuner, reading the terms back), `other` step()'s time
-    less the parts, `total` step()'s time less the bare simulator's. Each difference is taken within a round
-    (an env round and its replay) and the figure is its median over the rounds, which a host whose speed drifts
-    between rounds moves less than a difference of two medians; the parts are medians over rounds.
-    gym_overhead_fraction_of_sim is the median over the rounds of (env round / its replay) - 1."""
+    thread tuner, reading the terms back), `other` step()'s time less the parts, `total` step()'s time less the
+    bare simulator's. Each difference is taken within a round (an env round and its replay) and the figure is
+    its median over the rounds, which a host whose speed drifts between rounds moves less than a difference of
+    two medians; the parts are medians over rounds. gym_overhead_fraction_of_sim is the median over the rounds
+    of (env round / its replay) - 1."""
     from hwysim.benchmarks.gym import _config
     from hwysim.cpu import FixedThreads, numba_thread_cap
     from hwysim.gym import HighwayVectorEnv
