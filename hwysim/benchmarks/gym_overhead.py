@@ -119,8 +119,7 @@ def benchmark_gym(n_envs: int = 256, decisions: int = 60, repeats: int = 5, trac
         per_round.append((elapsed, dict(spent)))
         return start, commands
 
-    for _ in range(1):  # warm-up of both sides (compiles on a cold cache)
-        bare_round(*env_round())
+    bare_round(*env_round())  # warm-up of both sides (compiles on a cold cache), not counted
     per_round.clear()
     for _ in range(repeats):
         bare_rounds.append(bare_round(*env_round()))
