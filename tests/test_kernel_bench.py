@@ -1,12 +1,15 @@
-"""The per-kernel cost table (hwysim/benchmarks/kernels.py): its stages are the step's own, in the step's order,
-and the tool gives every key with non-negative figures on a tiny batch. No timed assertions."""
+"""The per-kernel cost table (hwysim/benchmarks/kernels.py, stages.py): its stages, its timed step and its step
+without reference counting are the step's own, in the step's order, and the tool gives every key on a tiny batch.
+No timed assertions."""
 import json
 
 import numpy as np
 import pytest
 
-from hwysim.benchmarks.kernels import (
-    GYM_ROWS, STAGES, Scratch, benchmark_sim, main, stage_args, state_arrays,
+from hwysim.benchmarks import cycle_counter
+from hwysim.benchmarks.kernels import GYM_ROWS, benchmark_sim, main
+from hwysim.benchmarks.stages import (
+    N_STAGES, STAGES, Scratch, stage_args, state_arrays, step_batch_without_refcounts, step_timed_in_stages,
 )
 from hwysim.jit import entry_point
 from hwysim.params import SimParams
@@ -14,7 +17,9 @@ from hwysim.sim import BatchSim
 from hwysim.track import load_track
 
 SIM_KEYS = [f"sim_ns_per_vehicle_{name}" for name in
-            (*STAGES, "sum_of_kernels", "full_step", "call", "dispatch", "observation")]
+            (*STAGES, "sum_of_kernels", "full_step", "full_step_without_refcounts", "call", "dispatch",
+             "observation")]
+IN_STEP_KEYS = [f"sim_ns_per_vehicle_in_step_{name}" for name in (*STAGES, "sum", "timer", "wall")]
 
 
 def _twins(n_envs=4, density=30.0, max_steps=400):
@@ -58,12 +63,56 @@ def test_timed_stage_calls_reproduce_the_production_step():
     assert staged.episodes.done.all() and staged.episodes.step.max() == 400  # the last 20 steps skipped them all
 
 
+def _step_args(sim: BatchSim) -> tuple:
+    r, p = sim.road, sim.state
+    return (p.vehicle_f, p.vehicle_i, p.env_f, p.env_i, p.key, r.segs, r.zones, r.cells, r.lane_offset,
+            r.ref_length, sim.params, sim.decision_steps, np.int64(1), *sim.scratch)
+
+
+def test_the_step_without_reference_counting_is_the_production_step():
+    production, uncounted = _twins()
+    for step in range(420):
+        production.step()
+        step_batch_without_refcounts(*_step_args(uncounted))
+        _assert_same_state(production, uncounted, step)
+    assert uncounted.episodes.done.all()
+
+
+@pytest.mark.skipif(not cycle_counter.AVAILABLE, reason="the cycle counter is read on x86-64 only")
+def test_the_step_timed_in_stages_is_the_production_step_and_counts_every_stage():
+    """Each environment's stages in turn, the cycle counter read between them: step_batch's state bit for bit
+    for every step (episodes ending on the way), and every stage's interval counted."""
+    production, timed = _twins()
+    scratch = Scratch(timed.n_envs, timed.road.lane_offset.shape[0], timed.capacity)
+    ticks = np.zeros(N_STAGES + 1, np.int64)
+    for step in range(420):
+        production.step()
+        step_timed_in_stages(*stage_args(timed, state_arrays(timed), scratch.arrays()), ticks)
+        _assert_same_state(production, timed, step)
+    assert timed.episodes.done.all()
+    assert (ticks > 0).all()  # each stage's intervals, and the reads' own cost
+    assert (ticks[:N_STAGES] >= ticks[N_STAGES]).all()  # an interval holds a read at least
+
+
+@pytest.mark.skipif(not cycle_counter.AVAILABLE, reason="the cycle counter is read on x86-64 only")
+def test_the_cycle_counter_ticks_forward_at_a_positive_rate():
+    rate = cycle_counter.ticks_per_second(0.01)
+    assert rate > 1e6  # ticks per second: any x86-64 time-stamp counter runs at hundreds of MHz or more
+
+
 def test_table_gives_every_key_non_negative():
     results = benchmark_sim(n_envs=2, vehicles=8, rounds=2, repeats=1, warmup_steps=5)
-    for key in SIM_KEYS:
+    for key in SIM_KEYS + (IN_STEP_KEYS if cycle_counter.AVAILABLE else []):
         assert key in results and np.isfinite(results[key]) and results[key] >= 0.0, key
     parts = sum(results[f"sim_ns_per_vehicle_{name}"] for name in STAGES)
     assert results["sim_ns_per_vehicle_sum_of_kernels"] == pytest.approx(parts)
+    assert results["sim_ns_per_vehicle_refcounts"] == pytest.approx(
+        results["sim_ns_per_vehicle_full_step"] - results["sim_ns_per_vehicle_full_step_without_refcounts"])
+    if cycle_counter.AVAILABLE:
+        in_step = sum(results[f"sim_ns_per_vehicle_in_step_{name}"] for name in STAGES)
+        assert results["sim_ns_per_vehicle_in_step_sum"] == pytest.approx(in_step)
+    else:
+        assert not any(key.startswith("sim_ns_per_vehicle_in_step_") for key in results)
 
 
 def test_gym_overhead_gives_every_part():
