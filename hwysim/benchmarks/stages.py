@@ -10,9 +10,9 @@ stage loops give the state `step_batch(n_substeps=1)` gives, bit for bit, and so
 
 The loops and the timed step are compiled without numba's reference counting (`hot_kernel`), so that a stage's
 figure is its own work: with it, every loop counted references on its environment's views (vehicle_f[e] and the
-rest) once per environment, eight times per step where the step does it once. `step_batch_without_refcounts`
-is the production step_batch compiled the same way, so that the table can show what the step's own counting
-costs.
+rest) once per environment, eight times per step where the step does it once (about 1 ns per vehicle a loop).
+`step_batch_without_refcounts` is the production step_batch compiled the same way, so that the table can show
+what the step's own counting costs.
 """
 from __future__ import annotations
 
@@ -316,8 +316,9 @@ def step_batch_without_refcounts(vehicle_f, vehicle_i, env_f, env_i, keys, segs,
                                  left_gap):
     """hwysim.step.step_batch's body (its arguments), compiled without reference counting: the same state bit for
     bit (tests/test_kernel_bench.py). (Not step_batch.py_func recompiled: numba's cache would hold both under one
-    name.) The production step keeps its counting: without it, one step per call on one thread took 0.88-0.93x
-    the time, but on two threads 0.97-1.00x and with ten steps per call 0.99-1.04x (docs/results/performance-log.md)."""
+    name.) Beside the production step it shows whether the step's own counting costs anything: in the kernel
+    table's runs it read from 4 ns per vehicle faster to 7 ns slower than the step (of 48-115), the host's noise
+    (docs/results/performance-log.md), so the production step keeps it."""
     for e in prange(env_i.shape[0]):
         env_i[e, EI_EVENTS] = 0
         for _ in range(n_substeps):
