@@ -38,7 +38,6 @@ def _median_rate(step, n_calls: int, per_call: int, repeats: int) -> float:
 
 
 def measure_gym(quick: bool = False, track_name: str = "train") -> dict:
-    from hwysim.gym import HighwayEnv, HighwayVectorEnv
     config = _config(track_name)
     calls, repeats = (20, 3) if quick else (60, 5)
     envs = HighwayVectorEnv(BENCH_GYM_ENVS, config)
