@@ -20,6 +20,9 @@ def inlined_kernel(function):
     - the kernels that take the SimParams NamedTuple and run once per environment and step or per lane-change
       decision (step_env, accelerate_all, travel_assist_step, decide_lane_change). numba passes a NamedTuple
       by value, so every call copied SimParams' 55 fields (vector env 1.08-1.10x, one-step calls 1.10-1.11x);
+      step_env's own parts decide_lane_changes and end_step are inlined functions so that the kernel table's
+      stages (hwysim/benchmarks/stages.py) call the step's code (step_batch's machine code is the same as with
+      them written out in step_env);
     - the rule measures' helpers inside hwysim.rules.rules_step_env, each called once per step or per
       vehicle near the ego (the rules 0.72-0.75x the time, the vector env 1.02-1.04x);
     - MOBIL's accelerations and gaps inside lane_change_incentive (vehicle_idm, european_idm, gap_between,

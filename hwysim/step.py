@@ -167,6 +167,19 @@ def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, p
     events = travel_assist_step(vf, vi, ef, ei, lane_offset, ref_length, params, count)
     contested = contested_lane(vf, ei)
 
+    decide_lane_changes(vf, vi, lane_offset, ref_length, params, decision_steps, count, step, key, contested)
+    occupied_lane_leaders(vf, vi, lane_offset, ref_length, count, lane_last, leader, gap, left_leader, left_gap)
+    accelerate_all(vf, vi, params, count, leader, gap, left_leader, left_gap)
+    move_all(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params.dt, params.zone_lookahead_brake, count)
+    resort(vf, vi, count)
+
+    end_step(vf, vi, ei, ref_length, params, count, step, events)
+
+
+@inlined_kernel
+def decide_lane_changes(vf, vi, lane_offset, ref_length, params, decision_steps, count, step, key, contested):
+    """Step 2: this step's traffic deciders (staggered) choose by MOBIL, and a chosen lane change starts at once,
+    so that a later decider sees it in its target lane."""
     for i in range(first_decider(step, decision_steps), count, decision_steps):  # (step + i) % decision_steps == 0
         if vf[F_LC_DURATION, i] > 0.0 or vf[F_LC_COOLDOWN, i] > 0.0:
             continue
@@ -181,11 +194,11 @@ def step_env(vf, vi, ef, ei, key, segs, zones, cells, lane_offset, ref_length, p
             vf[F_LC_DURATION, i] = duration
             vf[F_LC_COOLDOWN, i] = params.lane_change_cooldown
 
-    occupied_lane_leaders(vf, vi, lane_offset, ref_length, count, lane_last, leader, gap, left_leader, left_gap)
-    accelerate_all(vf, vi, params, count, leader, gap, left_leader, left_gap)
-    move_all(vf, vi, ef, segs, zones, cells, lane_offset, ref_length, params.dt, params.zone_lookahead_brake, count)
-    resort(vf, vi, count)
 
+@inlined_kernel
+def end_step(vf, vi, ei, ref_length, params, count, step, events):
+    """The step's end (step 5 after the sort): collisions, the step counter (`step` the one just taken), the
+    episode's end (a collision, a lap or the step budget), and the step's EV_* bits `events` ORed into ei."""
     other, kind, new_traffic = detect_collisions(vf, vi, ref_length, count,
                                                  params.lane_change_cooldown - params.cut_in_fault_time,
                                                  params.lane_change_cooldown)

@@ -20,19 +20,14 @@ import numpy as np
 from numba import njit, prange
 
 from hwysim.benchmarks.cycle_counter import read_cycles
-from hwysim.collisions import detect_collisions
-from hwysim.idm import STOPPED_DESIRED_SPEED
 from hwysim.jit import hot_kernel, inlined_kernel
 from hwysim.kinematics import refresh_vehicle
-from hwysim.mobil import decide_lane_change
 from hwysim.neighbors import occupied_lane_leaders, resort
 from hwysim.sim import BatchSim
-from hwysim.state import (
-    DONE_COLLISION, DONE_LAP, DONE_TIMEOUT, EGO, EI_COLLISION_KIND, EI_COLLISION_WITH, EI_COUNT, EI_DONE,
-    EI_DONE_REASON, EI_EVENTS, EI_STEP, EI_TRAFFIC_COLLISIONS, EV_COLLISION, EV_LAP, EV_TIMEOUT,
-    F_LC_COOLDOWN, F_LC_DURATION, F_LC_ELAPSED, F_TRAVELLED, F_V_DESIRED, I_LANE, I_LANE_FROM,
+from hwysim.state import EGO, EI_COUNT, EI_DONE, EI_EVENTS, EI_STEP
+from hwysim.step import (
+    accelerate_all, apply_incident, contested_lane, decide_lane_changes, end_step, move_all, step_env,
 )
-from hwysim.step import accelerate_all, apply_incident, contested_lane, first_decider, move_all, step_env
 from hwysim.travel_assist import travel_assist_step
 
 
@@ -105,21 +100,8 @@ def mobil_env(e, vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, l
     ei = env_i[e]
     if ei[EI_DONE] != 0:
         return
-    vf, vi = vehicle_f[e], vehicle_i[e]
-    count, step = ei[EI_COUNT], ei[EI_STEP]
-    for i in range(first_decider(step, decision_steps), count, decision_steps):
-        if vf[F_LC_DURATION, i] > 0.0 or vf[F_LC_COOLDOWN, i] > 0.0:
-            continue
-        if vf[F_V_DESIRED, i] < STOPPED_DESIRED_SPEED:
-            continue
-        target, duration = decide_lane_change(vf, vi, lane_offset, ref_length, params, count, i, keys[e], step,
-                                              contested[e])
-        if target >= 0:
-            vi[I_LANE_FROM, i] = vi[I_LANE, i]
-            vi[I_LANE, i] = target
-            vf[F_LC_ELAPSED, i] = 0.0
-            vf[F_LC_DURATION, i] = duration
-            vf[F_LC_COOLDOWN, i] = params.lane_change_cooldown
+    decide_lane_changes(vehicle_f[e], vehicle_i[e], lane_offset, ref_length, params, decision_steps, ei[EI_COUNT],
+                        ei[EI_STEP], keys[e], contested[e])
 
 
 @hot_kernel
@@ -210,33 +192,11 @@ def stage_ordering(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells,
 @inlined_kernel
 def collisions_env(e, vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset, ref_length,
                    params, decision_steps, events, contested, lane_last, leader, gap, left_leader, left_gap):
-    """detect_collisions and the step's end: step counter, done flags, events."""
+    """hwysim.step.end_step: detect_collisions and the step's end (step counter, done flags, events)."""
     ei = env_i[e]
     if ei[EI_DONE] != 0:
         return
-    vf, vi = vehicle_f[e], vehicle_i[e]
-    other, kind, new_traffic = detect_collisions(vf, vi, ref_length, ei[EI_COUNT],
-                                                 params.lane_change_cooldown - params.cut_in_fault_time,
-                                                 params.lane_change_cooldown)
-    ev = events[e]
-    ei[EI_TRAFFIC_COLLISIONS] += new_traffic
-    step = ei[EI_STEP] + 1
-    ei[EI_STEP] = step
-    if other >= 0:
-        ev |= EV_COLLISION
-        ei[EI_COLLISION_WITH] = other
-        ei[EI_COLLISION_KIND] = kind
-        ei[EI_DONE] = 1
-        ei[EI_DONE_REASON] = DONE_COLLISION
-    elif vf[F_TRAVELLED, EGO] >= ref_length:
-        ev |= EV_LAP
-        ei[EI_DONE] = 1
-        ei[EI_DONE_REASON] = DONE_LAP
-    elif step >= params.max_steps:
-        ev |= EV_TIMEOUT
-        ei[EI_DONE] = 1
-        ei[EI_DONE_REASON] = DONE_TIMEOUT
-    ei[EI_EVENTS] |= ev
+    end_step(vehicle_f[e], vehicle_i[e], ei, ref_length, params, ei[EI_COUNT], ei[EI_STEP], events[e])
 
 
 @hot_kernel
