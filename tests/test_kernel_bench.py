@@ -1,6 +1,5 @@
-"""The per-kernel cost table (hwysim/benchmarks/kernels.py, stages.py): its stages, its timed step and its step
-without reference counting are the step's own, in the step's order, and the tool gives every key on a tiny batch.
-No timed assertions."""
+"""The per-kernel cost table (hwysim/benchmarks/kernels.py, stages.py): its stages and its timed step are the
+step's own, in the step's order, and the tool gives every key on a tiny batch. No timed assertions."""
 import json
 
 import numpy as np
@@ -9,7 +8,7 @@ import pytest
 from hwysim.benchmarks import cycle_counter
 from hwysim.benchmarks.kernels import GYM_ROWS, benchmark_sim, main
 from hwysim.benchmarks.stages import (
-    N_STAGES, STAGES, Scratch, stage_args, state_arrays, step_batch_without_refcounts, step_timed_in_stages,
+    N_STAGES, STAGES, Scratch, stage_args, state_arrays, step_timed_in_stages,
 )
 from hwysim.jit import entry_point
 from hwysim.params import SimParams
@@ -17,8 +16,7 @@ from hwysim.sim import BatchSim
 from hwysim.track import load_track
 
 SIM_KEYS = [f"sim_ns_per_vehicle_{name}" for name in
-            (*STAGES, "sum_of_kernels", "full_step", "full_step_without_refcounts", "call", "dispatch",
-             "observation")]
+            (*STAGES, "sum_of_kernels", "full_step", "call", "dispatch", "observation")]
 IN_STEP_KEYS = [f"sim_ns_per_vehicle_in_step_{name}" for name in (*STAGES, "sum", "timer", "wall")]
 
 
@@ -63,21 +61,6 @@ def test_timed_stage_calls_reproduce_the_production_step():
     assert staged.episodes.done.all() and staged.episodes.step.max() == 400  # the last 20 steps skipped them all
 
 
-def _step_args(sim: BatchSim) -> tuple:
-    r, p = sim.road, sim.state
-    return (p.vehicle_f, p.vehicle_i, p.env_f, p.env_i, p.key, r.segs, r.zones, r.cells, r.lane_offset,
-            r.ref_length, sim.params, sim.decision_steps, np.int64(1), *sim.scratch)
-
-
-def test_the_step_without_reference_counting_is_the_production_step():
-    production, uncounted = _twins()
-    for step in range(420):
-        production.step()
-        step_batch_without_refcounts(*_step_args(uncounted))
-        _assert_same_state(production, uncounted, step)
-    assert uncounted.episodes.done.all()
-
-
 @pytest.mark.skipif(not cycle_counter.AVAILABLE, reason="the cycle counter is read on x86-64 only")
 def test_the_step_timed_in_stages_is_the_production_step_and_counts_every_stage():
     """Each environment's stages in turn, the cycle counter read between them: step_batch's state bit for bit
@@ -106,8 +89,6 @@ def test_table_gives_every_key_non_negative():
         assert key in results and np.isfinite(results[key]) and results[key] >= 0.0, key
     parts = sum(results[f"sim_ns_per_vehicle_{name}"] for name in STAGES)
     assert results["sim_ns_per_vehicle_sum_of_kernels"] == pytest.approx(parts)
-    assert results["sim_ns_per_vehicle_refcounts"] == pytest.approx(
-        results["sim_ns_per_vehicle_full_step"] - results["sim_ns_per_vehicle_full_step_without_refcounts"])
     if cycle_counter.AVAILABLE:
         in_step = sum(results[f"sim_ns_per_vehicle_in_step_{name}"] for name in STAGES)
         assert results["sim_ns_per_vehicle_in_step_sum"] == pytest.approx(in_step)

@@ -12,9 +12,7 @@ of the state (the copy outside the timer):
   - in the step: `step_timed_in_stages` on the state before the step, each environment's stages in turn as
     step_env runs them (its arrays in cache from the stage before), the cycle counter read between stages
     (x86-64 only: hwysim/benchmarks/cycle_counter.py), one read's cost taken off each stage;
-  - the full step (step_batch(n_substeps=1) at its compiled entry), and the same code compiled without
-    reference counting (`step_batch_without_refcounts`): the stages are compiled without it too, and the
-    difference is what the step's counting of references on its per-environment views costs.
+  - the full step (step_batch(n_substeps=1) at its compiled entry).
 A figure is the mean over the rounds (so that the staggered MOBIL decisions of different steps are all in it,
 and the parts add up). Everything runs on `threads` numba threads (default 1: ns per vehicle on one core).
 
@@ -27,8 +25,6 @@ Keys (`hwysim bench`):
   sim_ns_per_vehicle_<stage>        each stage below; ns per vehicle of the running environments, per step
   sim_ns_per_vehicle_sum_of_kernels the stages' sum (observation not included: it is not part of the step)
   sim_ns_per_vehicle_full_step      step_batch(n_substeps=1) on the same states
-  sim_ns_per_vehicle_full_step_without_refcounts   the same code without reference counting
-  sim_ns_per_vehicle_refcounts      full_step less that: the step's own reference counting
   sim_ns_per_vehicle_in_step_<stage>  each stage timed inside the step (x86-64; `_sum` their sum, `_timer` the
                                     cycle reads' cost taken off them, `_wall` the timed step's whole time)
   sim_ns_per_vehicle_call           a call at a stage's entry that does nothing (the arguments' unboxing and
@@ -63,8 +59,7 @@ import numpy as np
 from hwysim.benchmarks import cycle_counter
 from hwysim.benchmarks.gym_overhead import GYM_ROWS, benchmark_gym
 from hwysim.benchmarks.stages import (
-    N_STAGES, STAGES, Scratch, stage_args, stage_call, state_arrays, step_batch_without_refcounts,
-    step_timed_in_stages,
+    N_STAGES, STAGES, Scratch, stage_args, stage_call, state_arrays, step_timed_in_stages,
 )
 from hwysim.jit import EntryCache, entry_point
 from hwysim.observe import Observer
@@ -112,7 +107,6 @@ def benchmark_sim(n_envs: int = 64, vehicles: int = 51, rounds: int = 120, repea
                      sim.decision_steps, np.int64(1), *sim.scratch)
         full_owners = (*work_state, sim.road, sim.params, sim.scratch)
         step_entry = entry_point(step_batch, full_args)
-        uncounted_entry = entry_point(step_batch_without_refcounts, full_args)
         through_cache = EntryCache(step_batch)  # as BatchSim.step calls it; looked up here, not in a round
         through_cache(full_owners, full_args)  # on the work copies, overwritten before every timed call
         entries = {name: entry_point(stage, work_args) for name, stage in STAGES.items()}
@@ -121,8 +115,7 @@ def benchmark_sim(n_envs: int = 64, vehicles: int = 51, rounds: int = 120, repea
         timed_args = (*work_args, ticks)
         timed_entry = entry_point(step_timed_in_stages, timed_args) if cycle_counter.AVAILABLE else None
         observer.observe()  # compiled before the rounds (a single timed call per round would include it)
-        seconds = {name: [] for name in (*STAGES, "full_step", "dispatch", "observation", "call", "uncounted",
-                                         "in_step_wall")}
+        seconds = {name: [] for name in (*STAGES, "full_step", "dispatch", "observation", "call", "in_step_wall")}
         vehicle_steps = []
         for _ in range(rounds):
             running = sim.episodes.done == 0
@@ -131,8 +124,8 @@ def benchmark_sim(n_envs: int = 64, vehicles: int = 51, rounds: int = 120, repea
             seconds["full_step"].append(_timed(lambda: step_entry(*full_args), work_state, before, repeats))
             through_step = _timed(lambda: through_cache(full_owners, full_args), work_state, before, repeats)
             seconds["dispatch"].append(max(through_step - seconds["full_step"][-1], 0.0))
-            seconds["uncounted"].append(_timed(lambda: uncounted_entry(*full_args), work_state, before, repeats))
             if timed_entry is not None:  # the step once more, each environment's stages timed where they run
+                # (once per round whatever `repeats`: its ticks add up over every call)
                 seconds["in_step_wall"].append(_timed(lambda: timed_entry(*timed_args), work_state, before, 1))
             args = stage_args(sim, state_arrays(sim), scratch.arrays())
             for name, stage in STAGES.items():
@@ -152,9 +145,6 @@ def benchmark_sim(n_envs: int = 64, vehicles: int = 51, rounds: int = 120, repea
     results = {f"sim_ns_per_vehicle_{name}": max(per_vehicle(name) - call, 0.0) for name in STAGES}
     results["sim_ns_per_vehicle_sum_of_kernels"] = sum(results.values())
     results["sim_ns_per_vehicle_full_step"] = max(per_vehicle("full_step") - call, 0.0)
-    results["sim_ns_per_vehicle_full_step_without_refcounts"] = max(per_vehicle("uncounted") - call, 0.0)
-    results["sim_ns_per_vehicle_refcounts"] = (results["sim_ns_per_vehicle_full_step"]
-                                               - results["sim_ns_per_vehicle_full_step_without_refcounts"])
     results["sim_ns_per_vehicle_call"] = call
     results["sim_ns_per_vehicle_dispatch"] = per_vehicle("dispatch")
     results["sim_ns_per_vehicle_observation"] = per_vehicle("observation")
@@ -192,8 +182,6 @@ def format_table(results: dict) -> str:
         lines.append(row(name, f"sim_ns_per_vehicle_{name}", f"sim_ns_per_vehicle_in_step_{name}"))
     lines.append(row("sum of the stages", "sim_ns_per_vehicle_sum_of_kernels", "sim_ns_per_vehicle_in_step_sum"))
     lines.append(row("full step", "sim_ns_per_vehicle_full_step"))
-    lines.append(row("full step without reference counting", "sim_ns_per_vehicle_full_step_without_refcounts"))
-    lines.append(row("the step's reference counting (the difference)", "sim_ns_per_vehicle_refcounts"))
     if in_step:
         lines.append(row("the timed step, whole (cycle reads included)", None, "sim_ns_per_vehicle_in_step_wall"))
         lines.append(row("its cycle reads (taken off the stages)", None, "sim_ns_per_vehicle_in_step_timer"))

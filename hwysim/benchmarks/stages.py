@@ -10,14 +10,13 @@ stage loops give the state `step_batch(n_substeps=1)` gives, bit for bit, and so
 
 The loops and the timed step are compiled without numba's reference counting (`hot_kernel`), so that a stage's
 figure is its own work: with it, every loop counted references on its environment's views (vehicle_f[e] and the
-rest) once per environment, eight times per step where the step does it once (about 1 ns per vehicle a loop).
-`step_batch_without_refcounts` is the production step_batch compiled the same way, so that the table can show
-what the step's own counting costs.
+rest) once per environment, eight times per step where the step does it once (1.0-3.4 ns per vehicle a loop).
+The step's own counting costs nothing measurable: step_batch compiled without it read 0.94-1.08x its time
+(docs/results/performance-log.md).
 """
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange
 
 from hwysim.benchmarks.cycle_counter import read_cycles
 from hwysim.jit import hot_kernel, inlined_kernel
@@ -26,7 +25,7 @@ from hwysim.neighbors import occupied_lane_leaders, resort
 from hwysim.sim import BatchSim
 from hwysim.state import EGO, EI_COUNT, EI_DONE, EI_EVENTS, EI_STEP
 from hwysim.step import (
-    accelerate_all, apply_incident, contested_lane, decide_lane_changes, end_step, move_all, step_env,
+    accelerate_all, apply_incident, contested_lane, decide_lane_changes, end_step, move_all,
 )
 from hwysim.travel_assist import travel_assist_step
 
@@ -268,23 +267,6 @@ def stage_call(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lan
     """Nothing, with a stage's arguments: what calling a stage at its entry costs (unboxing 19 arguments, the
     SimParams NamedTuple among them, about 1.5 us), which is not the stage's work and is taken off each figure."""
     return
-
-
-@njit(cache=True, parallel=True, _nrt=False)
-def step_batch_without_refcounts(vehicle_f, vehicle_i, env_f, env_i, keys, segs, zones, cells, lane_offset,
-                                 ref_length, params, decision_steps, n_substeps, lane_last, leader, gap, left_leader,
-                                 left_gap):
-    """hwysim.step.step_batch's body (its arguments), compiled without reference counting: the same state bit for
-    bit (tests/test_kernel_bench.py). (Not step_batch.py_func recompiled: numba's cache would hold both under one
-    name.) Beside the production step it shows whether the step's own counting costs anything: in the kernel
-    table's runs it read from 4 ns per vehicle faster to 7 ns slower than the step (of 48-115), the host's noise
-    (docs/results/performance-log.md), so the production step keeps it."""
-    for e in prange(env_i.shape[0]):
-        env_i[e, EI_EVENTS] = 0
-        for _ in range(n_substeps):
-            step_env(vehicle_f[e], vehicle_i[e], env_f[e], env_i[e], keys[e], segs, zones, cells, lane_offset,
-                     ref_length, params, decision_steps, lane_last[e], leader[e], gap[e], left_leader[e],
-                     left_gap[e])
 
 
 STAGES = {  # key suffix -> the stage, in step_env's order
