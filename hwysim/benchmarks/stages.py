@@ -10,9 +10,8 @@ stage loops give the state `step_batch(n_substeps=1)` gives, bit for bit, and so
 
 The loops and the timed step are compiled without numba's reference counting (`hot_kernel`), so that a stage's
 figure is its own work: with it, every loop counted references on its environment's views (vehicle_f[e] and the
-rest) once per environment, eight times per step where the step does it once (1.0-3.4 ns per vehicle a loop).
-The step's own counting costs nothing measurable: step_batch compiled without it read 0.94-1.08x its time
-(docs/results/performance-log.md).
+rest) once per environment, eight times per step where the step does it once. (The step's own counting, once
+per environment, costs nothing measurable: docs/results/performance-log.md.)
 """
 from __future__ import annotations
 
